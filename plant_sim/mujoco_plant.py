@@ -1,0 +1,114 @@
+"""The chain as a MuJoCo model: MJCF generation, a MuJoCo C plant, and an MJX backend.
+
+Each mass is a body directly under the world with one slide joint along x, so qpos = q (absolute positions), and a
+motor actuator with gear 1 (ctrl = force on that mass). The spring forces, linear and cubic, are applied every step as
+the generalised force `qfrc_applied = plant_sim.dynamics.spring_force(q)`, the single implementation of the spring law.
+Optional damping is MuJoCo joint damping, which the Euler integrator treats implicitly (reproduced by plant_step).
+"""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from plant_sim.chain import ChainDescription
+from plant_sim.dynamics import spring_force
+
+
+def chain_mjcf(chain: ChainDescription) -> str:
+    """MJCF text of the chain: Euler integrator, no gravity, no contacts, slide joints, motors with gear 1."""
+    bodies, motors = [], []
+    for i, name in enumerate(chain.joint_names):
+        bodies.append(
+            f'    <body name="{name}" pos="0 0 0">\n'
+            f'      <joint name="{name}" type="slide" axis="1 0 0" damping="{chain.damping[i]!r}"/>\n'
+            f'      <inertial pos="0 0 0" mass="{chain.masses[i]!r}" diaginertia="1e-6 1e-6 1e-6"/>\n'
+            f'      <geom type="box" size="0.02 0.02 0.02" pos="0 {0.06 * i!r} 0" contype="0" conaffinity="0"/>\n'
+            f'    </body>')
+        motors.append(f'    <motor name="{name}" joint="{name}" gear="1"/>')
+    return (f'<mujoco model="mass_spring_chain_{chain.n}">\n'
+            f'  <option timestep="{chain.timestep!r}" integrator="Euler" gravity="0 0 0">\n'
+            f'    <flag contact="disable"/>\n'
+            f'  </option>\n'
+            f'  <worldbody>\n' + '\n'.join(bodies) + '\n  </worldbody>\n'
+            f'  <actuator>\n' + '\n'.join(motors) + '\n  </actuator>\n'
+            f'</mujoco>\n')
+
+
+class MujocoPlant:
+    """The chain simulated by MuJoCo C. `step(force)` applies the force for one timestep (zero-order hold)."""
+
+    def __init__(self, chain: ChainDescription):
+        self.chain = chain
+        self.model = mujoco.MjModel.from_xml_string(chain_mjcf(chain))
+        self.data = mujoco.MjData(self.model)
+        self._k_linear = np.asarray(chain.k_linear, float)
+        self._k_cubic = np.asarray(chain.k_cubic, float)
+        self.reset()
+
+    def reset(self, q0=None, v0=None) -> None:
+        """Back to the chain's initial state (or the given one), time 0."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = self.chain.initial_positions if q0 is None else q0
+        self.data.qvel[:] = self.chain.initial_velocities if v0 is None else v0
+        mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos.copy()
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.data.qvel.copy()
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def step(self, force) -> None:
+        force = np.asarray(force, float)
+        if force.shape != (self.chain.n,) or not np.all(np.isfinite(force)):
+            raise ValueError(f'force must be {self.chain.n} finite numbers, got {force!r}')
+        self.data.ctrl[:] = force
+        self.data.qfrc_applied[:] = spring_force(self._k_linear, self._k_cubic, self.data.qpos)
+        mujoco.mj_step(self.model, self.data)
+
+    def rollout(self, forces) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities after each force in `forces` (N, n), from the current state."""
+        qs, vs = [], []
+        for f in np.asarray(forces, float):
+            self.step(f)
+            qs.append(self.q)
+            vs.append(self.v)
+        return np.array(qs), np.array(vs)
+
+
+class MjxPlant:
+    """The same MJCF stepped by MJX (JAX), with the same spring forces: the generic path for MJCF plants.
+
+    About 500x slower than plant_sim.dynamics.plant_step on a CPU; use it to cross-check, not to train.
+    """
+
+    def __init__(self, chain: ChainDescription):
+        from mujoco import mjx
+        self.chain = chain
+        self.model = mujoco.MjModel.from_xml_string(chain_mjcf(chain))
+        self.mjx_model = mjx.put_model(self.model)
+        self._mjx = mjx
+
+    def rollout(self, q0, v0, forces):
+        """(q, v) after each force of `forces` (N, n) from (q0, v0); jitted lax.scan over mjx.step."""
+        import jax
+        import jax.numpy as jnp
+        mjx = self._mjx
+        k_l = jnp.asarray(self.chain.k_linear)
+        k_n = jnp.asarray(self.chain.k_cubic)
+        data = mjx.make_data(self.mjx_model)
+        data = data.replace(qpos=jnp.asarray(q0), qvel=jnp.asarray(v0))
+
+        def body(d, force):
+            d = d.replace(ctrl=force, qfrc_applied=spring_force(k_l, k_n, d.qpos))
+            d = mjx.step(self.mjx_model, d)
+            return d, (d.qpos, d.qvel)
+
+        _, (qs, vs) = jax.jit(lambda d, f: jax.lax.scan(body, d, f))(data, jnp.asarray(forces))
+        return qs, vs

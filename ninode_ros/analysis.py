@@ -1,0 +1,590 @@
+"""`ninode analyze SESSION.mcap [...] --out DIR`: report.md, report.json and PNG plots of recorded sessions.
+
+Per session (report.json `sessions[i]`):
+* J: the session cost sum_k x_{k+1}^T Q x_{k+1} + u_k^T R u_k, x = (q, qdot), Q = I, R = 0.1 I -- the training cost
+  (`closed_loop.cost`, the one implementation) on the recorded plant states and the force the plant applied during
+  each step (JointState.effort of the state the step ended in).
+* q_final_ratio: |q_final| / |q_0| (`closed_loop.q_final_ratio`).
+* convergence_rate (1/s): lambda of the least-squares fit log|q(t)| = a - lambda t over the session.
+* W_max_increase: the closed-loop storage W = H1 + H2 - q^T C2 (`certified_loop.lyapunov`, math §1.4) recomputed at
+  every measurement from the recorded plant state and the recorded controller state (H1 with the recorded plant
+  description; H2, C2 from the controller loaded from the session's parameter file), and its largest rise above its
+  running minimum, max_j (W_j - min_{i<=j} W_i), relative to W_0. For a certified controller the continuous-time W
+  never increases; MuJoCo's semi-implicit Euler only conserves a modified energy, so the sampled W oscillates by a
+  bounded amount (math §5.2: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to 3.1 %).
+  Hence `W_TOLERANCE` = 5 % of W_0, the bound math §5.3 item 3 sets for MuJoCo/MJX trajectories; a larger rise under
+  a certified controller means energy entered the loop from outside the guarantee (timing fault, wrong plant, a
+  controller that is not the one certified).
+* timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
+  histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
+  late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in
+  lockstep where no schedule exists); dropped messages (measurement stamp gaps, commands missing for answered
+  measurements, controller diagnostics missing for computed ticks).
+* messages (all topics), duration_s (sim time spanned by the measurements), wall_duration_s.
+
+Session pairing (`session_record`): measurements are the /joint_states messages with distinct stamps, in order (a
+lockstep plant republishes an unanswered state with the same stamp; the first copy is kept). In lockstep mode
+command k answers measurement k; this is checked through the plant's JointState.effort (state k+1 carries the force
+applied during step k, which must be command k bit for bit).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+Q_WEIGHT = 1.0
+R_WEIGHT = 0.1
+W_TOLERANCE = 0.05
+LATE_FACTOR = 1.5
+# custom_data keys for the controller node's run settings (written by the session tool when it knows them).
+KEY_CONTROLLER_MODE = 'ninode.controller_mode'
+KEY_CONTROLLER_H = 'ninode.controller_h'
+KEY_CONTROLLER_Z = 'ninode.controller_z'
+
+
+class AnalysisError(ValueError):
+    """A session that cannot be analysed as asked; the message names the file and what is missing."""
+
+
+# ------------------------------------------------------------------------------------------------ pure metrics
+def session_cost(q_next, v_next, forces, q_weight: float = Q_WEIGHT, r_weight: float = R_WEIGHT) -> float:
+    """J = sum_k |x_{k+1}|^2_Q + |u_k|^2_R with x = (q, qdot): `closed_loop.cost` on recorded arrays.
+    q_next, v_next: (K, n) the states after each step; forces: (K, n) the force applied during each step."""
+    from ninode_ros.closed_loop import Trajectory, cost
+
+    q_next, v_next, forces = (np.asarray(a, float) for a in (q_next, v_next, forces))
+    if not (q_next.shape == v_next.shape == forces.shape):
+        raise AnalysisError(f'session_cost: shapes differ: q {q_next.shape}, v {v_next.shape}, u {forces.shape}')
+    traj = Trajectory(q_next, v_next, forces, np.zeros((len(forces), 0)))
+    return float(cost(traj, q_weight=q_weight, r_weight=r_weight))
+
+
+def convergence_fit(t, q) -> tuple[float, float]:
+    """(rate, intercept) of the least-squares fit log|q(t)| = intercept - rate t (rate in 1/s; > 0 converges).
+    Samples with q = 0 exactly are left out (log undefined); needs two distinct times."""
+    t = np.asarray(t, float)
+    norm = np.linalg.norm(np.asarray(q, float), axis=-1)
+    keep = norm > 0
+    if keep.sum() < 2 or np.ptp(t[keep]) == 0:
+        raise AnalysisError('convergence_fit: needs at least two samples with q != 0 at distinct times')
+    slope, intercept = np.polyfit(t[keep], np.log(norm[keep]), 1)
+    return float(-slope), float(intercept)
+
+
+def max_storage_increase(w) -> float:
+    """max_j (W_j - min_{i<=j} W_i) / W_0: the largest rise of W above any earlier value, relative to W_0 (>= 0)."""
+    w = np.asarray(w, float)
+    if w.size == 0 or not np.all(np.isfinite(w)):
+        raise AnalysisError('max_storage_increase: W is empty or not finite')
+    if w[0] <= 0:
+        raise AnalysisError(f'max_storage_increase: W_0 = {w[0]} must be positive (the loop started at rest?)')
+    return float(np.max(w - np.minimum.accumulate(w)) / w[0])
+
+
+def _storage_trace(params, chain_arrays, q, v, x2):
+    import jax
+
+    from ninode_ros.certified_loop import lyapunov
+
+    return jax.vmap(lambda qk, vk, xk: lyapunov(params, chain_arrays, qk, vk, xk))(q, v, x2)
+
+
+def storage_trace(params, chain_arrays, q, v, x2) -> np.ndarray:
+    """W_k = H1(q_k, v_k) + H2(x2_k) - q_k^T C2(x2_k) for every row (`certified_loop.lyapunov`, float64).
+    q, v: (K, n) plant states; x2: (K, m) the controller state paired with each."""
+    import jax
+    import jax.numpy as jnp
+
+    q, v, x2 = (jnp.asarray(np.asarray(a, float)) for a in (q, v, x2))
+    if q.shape != v.shape or q.shape[0] != x2.shape[0]:
+        raise AnalysisError(f'storage_trace: q {q.shape}, v {v.shape} and x2 {x2.shape} do not pair row by row')
+    return np.asarray(jax.jit(_storage_trace)(params, chain_arrays, q, v, x2))
+
+
+def stamp_gaps(stamp_ns, timestep: float) -> int:
+    """Measurements missing between consecutive distinct stamps: sum over gaps of round(dt / h) - 1."""
+    steps = np.rint(np.diff(np.asarray(stamp_ns, np.int64)) * 1e-9 / timestep).astype(np.int64)
+    return int(np.sum(np.maximum(steps - 1, 0)))
+
+
+def tick_timing(publish_time_ns, nominal_period: float | None = None, late_factor: float = LATE_FACTOR) -> dict:
+    """Tick periods (s) from the controller's publish times; nominal = given period or the median; late ticks =
+    periods > late_factor x nominal; jitter = period - nominal."""
+    periods = np.diff(np.asarray(publish_time_ns, np.int64)) * 1e-9
+    if periods.size == 0:
+        return {'periods': periods, 'nominal_period_s': nominal_period, 'late_ticks': 0, 'jitter_std_s': None,
+                'period_p50_s': None, 'period_p99_s': None, 'period_max_s': None}
+    nominal = float(np.median(periods)) if nominal_period is None else float(nominal_period)
+    jitter = periods - nominal
+    return {'periods': periods, 'nominal_period_s': nominal, 'late_ticks': int(np.sum(periods > late_factor * nominal)),
+            'jitter_std_s': float(np.std(jitter)), 'period_p50_s': float(np.percentile(periods, 50)),
+            'period_p99_s': float(np.percentile(periods, 99)), 'period_max_s': float(periods.max())}
+
+
+def latest_before(times_ns, query_ns) -> np.ndarray:
+    """For each query time, the index of the last entry of the sorted `times_ns` at or before it (-1 if none)."""
+    return np.searchsorted(np.asarray(times_ns, np.int64), np.asarray(query_ns, np.int64), side='right') - 1
+
+
+# ------------------------------------------------------------------------------------------------ session pairing
+@dataclasses.dataclass(frozen=True)
+class SessionRecord:
+    """A session's closed loop as aligned arrays.
+
+    Measurements (M rows, distinct stamps in order): stamp_ns, t (s), q, v, effort (force applied during the step that
+    ended in this state), measurement_publish_ns (first publication), plus every publication of every stamp
+    (all_stamp_ns, all_publish_ns) for latency pairing.
+    Commands (K rows, in order): forces, command_publish_ns, command_log_ns.
+    Controller diagnostics (one row per computed tick): x2, storage, tick_time, state_publish_ns.
+    mode: 'lockstep' or 'realtime' (from the session metadata, else inferred from the effort pairing); h: the
+    controller step (s); chain: the recorded plant description.
+    """
+
+    path: Path
+    mode: str
+    h: float
+    z: object
+    chain: object
+    stamp_ns: np.ndarray
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    effort: np.ndarray
+    measurement_publish_ns: np.ndarray
+    all_stamp_ns: np.ndarray
+    all_publish_ns: np.ndarray
+    forces: np.ndarray
+    command_publish_ns: np.ndarray
+    command_log_ns: np.ndarray
+    x2: np.ndarray | None
+    storage: np.ndarray | None
+    tick_time: np.ndarray | None
+    state_publish_ns: np.ndarray | None
+    messages: int
+    wall_duration_s: float
+    duplicate_measurements: int
+    metadata: object
+
+    @property
+    def transitions_valid(self) -> np.ndarray:
+        """(M-1,) True where measurements k and k+1 are one plant step apart (no dropped state in between)."""
+        return np.rint(np.diff(self.stamp_ns) * 1e-9 / self.chain.timestep).astype(np.int64) == 1
+
+    def lockstep_pairs(self) -> int:
+        """Lockstep: the number of (measurement k, command k) pairs, checked against the plant's efforts.
+        Raises AnalysisError if the commands do not answer the measurements one to one."""
+        if self.mode != 'lockstep':
+            raise AnalysisError(f'{self.path}: a {self.mode} session has no one-to-one measurement/command pairing')
+        pairs = min(len(self.forces), len(self.q))
+        if len(self.forces) > len(self.q) or len(self.q) - pairs > 1:
+            raise AnalysisError(f'{self.path}: lockstep session with {len(self.q)} distinct measurements but '
+                                f'{len(self.forces)} commands: messages were lost in the recording')
+        applied = self.effort[1:pairs + 1]
+        mismatch = np.flatnonzero(np.any(applied != self.forces[:len(applied)], axis=1))
+        if mismatch.size:
+            raise AnalysisError(f'{self.path}: command {int(mismatch[0])} is not the force the plant applied in the '
+                                'following step: the recording lost or reordered messages')
+        return pairs
+
+
+def _controller_settings(custom: dict, chain, commands: int, measurements: int, effort, forces):
+    mode = custom.get(KEY_CONTROLLER_MODE)
+    if mode is None:
+        # lockstep: one command per distinct measurement, and state k+1 was produced by command k exactly
+        pairs = min(commands, measurements - 1)
+        lockstep = commands in (measurements - 1, measurements) and pairs > 0 and \
+            bool(np.all(effort[1:pairs + 1] == forces[:pairs]))
+        mode = 'lockstep' if lockstep else 'realtime'
+    h = float(custom[KEY_CONTROLLER_H]) if KEY_CONTROLLER_H in custom else chain.timestep
+    z = json.loads(custom[KEY_CONTROLLER_Z]) if KEY_CONTROLLER_Z in custom else None
+    return mode, h, (None if z is None else np.asarray(z, float))
+
+
+def session_record(session) -> SessionRecord:
+    """Align a session's topics (see the module docstring). AnalysisError names what the session lacks."""
+    from ninode_ros import mcap_schema as ms
+    from ninode_ros.session_reader import SessionFileError
+
+    path = session.path
+    for topic in (ms.JOINT_STATES_TOPIC, ms.COMMANDS_TOPIC):
+        if topic not in session.topics or len(session.topics[topic]) == 0:
+            raise AnalysisError(f'{path}: no {topic} messages recorded')
+    try:
+        chain = session.metadata.plant_chain()
+    except SessionFileError as e:
+        raise AnalysisError(f'{path}: {e}') from None
+    js, cmd = session.joint_states, session.commands
+    if js.positions.shape[1] != chain.n or js.velocities.shape != js.positions.shape:
+        raise AnalysisError(f'{path}: /joint_states carries {js.positions.shape[1]} positions and '
+                            f'{js.velocities.shape[1]} velocities for a {chain.n}-mass plant')
+    if js.efforts.shape != js.positions.shape:
+        raise AnalysisError(f'{path}: /joint_states carries no applied forces (effort) for the {chain.n} joints')
+    _, first = np.unique(js.stamp_ns, return_index=True)
+    first = np.sort(first)
+    if np.any(np.diff(js.stamp_ns[first]) <= 0):
+        raise AnalysisError(f'{path}: /joint_states stamps go backwards (a plant reset or two plants?)')
+    order = np.argsort(js.publish_time, kind='stable')
+    effort, forces = js.efforts[first], cmd.forces
+    if forces.shape[1] != chain.n:
+        raise AnalysisError(f'{path}: commands have {forces.shape[1]} entries for a {chain.n}-mass plant')
+    mode, h, z = _controller_settings(session.metadata.custom_data, chain, len(forces), len(first), effort, forces)
+    diag = {name: session.topics.get(name) for name in ('/ninode_controller/state', '/ninode_controller/storage',
+                                                         '/ninode_controller/tick_time')}
+    state = diag['/ninode_controller/state']
+    log_times = [s.log_time for s in session.topics.values() if len(s)]
+    all_log = np.concatenate(log_times)
+    return SessionRecord(
+        path=path, mode=mode, h=h, z=z, chain=chain, stamp_ns=js.stamp_ns[first], t=js.t[first],
+        q=js.positions[first], v=js.velocities[first], effort=effort, measurement_publish_ns=js.publish_time[first],
+        all_stamp_ns=js.stamp_ns[order], all_publish_ns=js.publish_time[order],
+        forces=forces, command_publish_ns=cmd.publish_time, command_log_ns=cmd.log_time,
+        x2=state.data if state is not None and len(state) else None,
+        storage=diag['/ninode_controller/storage'].data if diag['/ninode_controller/storage'] is not None else None,
+        tick_time=diag['/ninode_controller/tick_time'].data if diag['/ninode_controller/tick_time'] is not None
+        else None,
+        state_publish_ns=state.publish_time if state is not None and len(state) else None,
+        messages=int(sum(len(s) for s in session.topics.values())),
+        wall_duration_s=float((all_log.max() - all_log.min()) * 1e-9),
+        duplicate_measurements=int(len(js) - len(first)), metadata=session.metadata)
+
+
+# ------------------------------------------------------------------------------------------------ the controller
+@dataclasses.dataclass(frozen=True)
+class SessionController:
+    params: object
+    path: Path
+    content_hash: str
+    recorded_hash: str | None
+    hash_matches: bool
+
+    def describe(self) -> str:
+        if self.recorded_hash is None:
+            return f'{self.path} (hash {self.content_hash[:12]}; the session records no controller hash)'
+        if self.hash_matches:
+            return f'{self.path} (hash {self.content_hash[:12]} = recorded)'
+        return (f'{self.path} (hash {self.content_hash[:12]} DIFFERS from the recorded {self.recorded_hash[:12]}: '
+                'not the controller that ran)')
+
+
+def load_session_controller(session, override=None) -> SessionController:
+    """The controller the session ran: `override` if given, else the parameter file named in the session metadata;
+    its content hash compared with the recorded one (param_file.load_controller refuses a corrupted file)."""
+    from ninode_ros.param_file import ControllerFileError, load_controller
+
+    meta = session.metadata
+    path = override if override is not None else meta.controller_params_file
+    if path is None:
+        raise AnalysisError(f'{session.path}: the session names no controller parameter file; pass --controller')
+    path = Path(path)
+    if not path.is_file():
+        raise AnalysisError(f'{session.path}: controller parameter file {path} (named in the session) not found; '
+                            'pass --controller')
+    try:
+        params, info = load_controller(path)
+    except ControllerFileError as e:
+        raise AnalysisError(str(e)) from None
+    recorded = meta.controller_content_hash
+    return SessionController(params=params, path=path, content_hash=info['content_hash'], recorded_hash=recorded,
+                             hash_matches=recorded is None or recorded == info['content_hash'])
+
+
+# ------------------------------------------------------------------------------------------------ per-session analysis
+@dataclasses.dataclass
+class SessionAnalysis:
+    record: SessionRecord
+    summary: dict                 # the report.json entry
+    w: np.ndarray | None          # W at each measurement (None without a controller state)
+    w_t: np.ndarray | None
+    periods: np.ndarray
+    latency: np.ndarray
+    fit: tuple[float, float]
+
+
+def controller_states_at_measurements(record: SessionRecord, x2_initial) -> tuple[np.ndarray, np.ndarray]:
+    """(rows of measurements, x2 at each): the controller state in force when each measurement was taken.
+    Lockstep: x2 before answering measurement k = x2_initial for k = 0, else the state after answering k-1.
+    Realtime: the last state the controller published before the measurement was published."""
+    if record.x2 is None:
+        raise AnalysisError(f'{record.path}: no /ninode_controller/state recorded, W cannot be recomputed')
+    x2_initial = np.asarray(x2_initial, float)
+    if record.mode == 'lockstep':
+        pairs = record.lockstep_pairs()
+        if len(record.x2) != len(record.forces) or np.any(np.all(record.forces == 0.0, axis=1)):
+            raise AnalysisError(f'{record.path}: {len(record.x2)} controller states for {len(record.forces)} '
+                                'commands (zero-force ticks or lost messages): W pairing impossible')
+        rows = np.arange(min(pairs + 1, len(record.q)))
+        x2 = np.vstack([x2_initial[None], record.x2[:len(rows) - 1]])
+        return rows, x2
+    index = latest_before(record.state_publish_ns, record.measurement_publish_ns)
+    x2 = np.vstack([x2_initial[None], record.x2])[index + 1]
+    return np.arange(len(record.q)), x2
+
+
+def analyze_record(record: SessionRecord, controller: SessionController | None) -> SessionAnalysis:
+    """Every metric of one session (see the module docstring). Without a controller W is not computed."""
+    from plant_sim.dynamics import chain_arrays
+    from ninode_ros import controllers
+
+    chain = record.chain
+    valid = record.transitions_valid
+    q_next, v_next, applied = record.q[1:][valid], record.v[1:][valid], record.effort[1:][valid]
+    cost = session_cost(q_next, v_next, applied)
+    q0_norm = float(np.linalg.norm(record.q[0]))
+    q_final_ratio = float(np.linalg.norm(record.q[-1]) / q0_norm) if q0_norm > 0 else None
+    fit = convergence_fit(record.t, record.q)
+
+    w = w_t = None
+    w_increase = None
+    certified = None
+    if controller is not None:
+        cert = controllers.certificate(controller.params, _plant_eta(chain))
+        certified = bool(cert is not None and cert.holds)
+        rows, x2 = controller_states_at_measurements(record, controllers.initial_state(controller.params))
+        w = storage_trace(controller.params, chain_arrays(chain), record.q[rows], record.v[rows], x2)
+        w_t = record.t[rows]
+        w_increase = max_storage_increase(w)
+
+    timing = tick_timing(record.command_publish_ns, record.h if record.mode == 'realtime' else None)
+    if record.mode == 'lockstep':
+        pairs = record.lockstep_pairs()
+        # the publication of stamp k that the controller answered: the last one before the command went out
+        answered = latest_before(record.all_publish_ns, record.command_publish_ns[:pairs])
+        latency = (record.command_publish_ns[:pairs] - record.all_publish_ns[answered]) * 1e-9
+        missing_commands = max(0, len(record.q) - 1 - len(record.forces))
+    else:
+        used = latest_before(record.all_publish_ns, record.command_publish_ns)
+        ok = used >= 0
+        latency = (record.command_publish_ns[ok] - record.all_publish_ns[used[ok]]) * 1e-9
+        missing_commands = 0
+    computed = int(np.sum(~np.all(record.forces == 0.0, axis=1)))
+    diag_missing = 0 if record.x2 is None else max(0, computed - len(record.x2))
+    dropped = stamp_gaps(record.stamp_ns, chain.timestep) + missing_commands + diag_missing
+    summary = {
+        'path': str(record.path), 'mode': record.mode, 'controller': None if controller is None else str(controller.path),
+        'controller_hash_matches': None if controller is None else controller.hash_matches,
+        'certified': certified,
+        'J': cost, 'q_final_ratio': q_final_ratio, 'convergence_rate': fit[0],
+        'W_max_increase': w_increase, 'W_tolerance': W_TOLERANCE,
+        'W_within_tolerance': None if w_increase is None else bool(w_increase <= W_TOLERANCE),
+        'W0': None if w is None else float(w[0]), 'W_final': None if w is None else float(w[-1]),
+        'late_ticks': timing['late_ticks'], 'dropped_messages': int(dropped), 'messages': record.messages,
+        'duration_s': float(record.t[-1] - record.t[0]), 'wall_duration_s': record.wall_duration_s,
+        'measurements': int(len(record.q)), 'commands': int(len(record.forces)),
+        'duplicate_measurements': record.duplicate_measurements,
+        'tick_period_nominal_s': timing['nominal_period_s'], 'tick_period_p50_s': timing['period_p50_s'],
+        'tick_period_p99_s': timing['period_p99_s'], 'tick_period_max_s': timing['period_max_s'],
+        'tick_jitter_std_s': timing['jitter_std_s'],
+        'latency_p50_s': float(np.percentile(latency, 50)) if latency.size else None,
+        'latency_p99_s': float(np.percentile(latency, 99)) if latency.size else None,
+        'latency_max_s': float(latency.max()) if latency.size else None,
+        'compute_p50_s': float(np.percentile(record.tick_time, 50)) if record.tick_time is not None
+        and len(record.tick_time) else None,
+        'compute_max_s': float(np.max(record.tick_time)) if record.tick_time is not None
+        and len(record.tick_time) else None,
+        'plant_content_hash': record.chain.content_hash(),
+    }
+    return SessionAnalysis(record=record, summary=summary, w=w, w_t=w_t, periods=timing['periods'], latency=latency,
+                           fit=fit)
+
+
+def _plant_eta(chain) -> float:
+    from plant_sim.dynamics import plant_eta
+
+    return plant_eta(chain)
+
+
+def analyze_session(path, controller_file=None, use_controller: bool = True) -> SessionAnalysis:
+    """Read, pair and analyse one session file (the controller from its metadata, or `controller_file`)."""
+    from ninode_ros.session_reader import SessionFileError, read_session
+
+    try:
+        session = read_session(path)
+    except SessionFileError as e:
+        raise AnalysisError(str(e)) from None
+    record = session_record(session)
+    controller = load_session_controller(session, controller_file) if use_controller else None
+    return analyze_record(record, controller)
+
+
+# ------------------------------------------------------------------------------------------------ report
+def _label(analysis: SessionAnalysis, index: int) -> str:
+    return f'[{index}] {analysis.record.path.name}'
+
+
+def write_plots(analyses: list[SessionAnalysis], out: Path) -> list[str]:
+    """PNG plots of all sessions side by side (one column per session, or overlaid); returns the file names."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    names = []
+    cols = len(analyses)
+    fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 6), squeeze=False, sharex='col')
+    for j, a in enumerate(analyses):
+        r = a.record
+        for i in range(r.q.shape[1]):
+            axes[0, j].plot(r.t, r.q[:, i], label=f'q{i + 1}')
+            axes[1, j].plot(r.t[1:], r.effort[1:, i], label=f'u{i + 1}')
+        axes[0, j].set_title(_label(a, j), fontsize=9)
+        axes[0, j].set_ylabel('position (m)')
+        axes[1, j].set_ylabel('applied force (N)')
+        axes[1, j].set_xlabel('sim time (s)')
+        axes[0, j].legend(fontsize=7)
+        axes[1, j].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / 'positions_forces.png', dpi=90)
+    plt.close(fig)
+    names.append('positions_forces.png')
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for j, a in enumerate(analyses):
+        r = a.record
+        line, = ax.semilogy(r.t, np.linalg.norm(r.q, axis=1), label=_label(a, j), lw=1)
+        rate, intercept = a.fit
+        ax.semilogy(r.t, np.exp(intercept - rate * r.t), '--', color=line.get_color(),
+                    label=f'fit: rate {rate:.3g} 1/s')
+    ax.set_xlabel('sim time (s)')
+    ax.set_ylabel('|q| (m)')
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / 'convergence.png', dpi=90)
+    plt.close(fig)
+    names.append('convergence.png')
+
+    if any(a.w is not None for a in analyses):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for j, a in enumerate(analyses):
+            if a.w is not None:
+                ax.plot(a.w_t, a.w / a.w[0], label=f'{_label(a, j)} (max rise {a.summary["W_max_increase"]:.2%})',
+                        lw=1)
+        ax.axhline(1.0 + W_TOLERANCE, color='red', ls=':', label=f'W0 (1 + {W_TOLERANCE:.0%}) tolerance')
+        ax.set_xlabel('sim time (s)')
+        ax.set_ylabel('W / W0')
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / 'storage.png', dpi=90)
+        plt.close(fig)
+        names.append('storage.png')
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for j, a in enumerate(analyses):
+        if a.periods.size:
+            nominal = a.summary['tick_period_nominal_s']
+            axes[0].hist((a.periods - nominal) * 1e3, bins=50, histtype='step', label=_label(a, j))
+        if a.latency.size:
+            axes[1].hist(a.latency * 1e3, bins=50, histtype='step', label=_label(a, j))
+    axes[0].set_xlabel('tick period - nominal (ms)')
+    axes[0].set_ylabel('ticks')
+    axes[0].set_yscale('log')
+    axes[1].set_xlabel('measurement-to-command latency (ms)')
+    axes[1].set_yscale('log')
+    for ax in axes:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / 'timing.png', dpi=90)
+    plt.close(fig)
+    names.append('timing.png')
+    return names
+
+
+def _fmt(value, spec='.4g') -> str:
+    if value is None:
+        return '-'
+    if isinstance(value, bool):
+        return 'yes' if value else 'no'
+    if isinstance(value, float):
+        return format(value, spec)
+    return str(value)
+
+
+REPORT_ROWS = [('mode', None), ('controller hash matches recording', 'controller_hash_matches'),
+               ('certified', 'certified'), ('J (Q = I, R = 0.1 I)', 'J'), ('|q_final| / |q_0|', 'q_final_ratio'),
+               ('convergence rate (1/s)', 'convergence_rate'), ('W0', 'W0'), ('W final', 'W_final'),
+               ('W max rise / W0', 'W_max_increase'), (f'W rise <= {W_TOLERANCE:.0%}', 'W_within_tolerance'),
+               ('duration (sim s)', 'duration_s'), ('wall duration (s)', 'wall_duration_s'),
+               ('messages', 'messages'), ('measurements', 'measurements'), ('commands', 'commands'),
+               ('dropped messages', 'dropped_messages'), ('republished measurements', 'duplicate_measurements'),
+               ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
+               ('tick period p99 (s)', 'tick_period_p99_s'), ('tick period max (s)', 'tick_period_max_s'),
+               ('tick jitter std (s)', 'tick_jitter_std_s'), ('latency p50 (s)', 'latency_p50_s'),
+               ('latency p99 (s)', 'latency_p99_s'), ('latency max (s)', 'latency_max_s'),
+               ('compute p50 (s)', 'compute_p50_s'), ('compute max (s)', 'compute_max_s')]
+
+
+def report_markdown(analyses: list[SessionAnalysis], plots: list[str]) -> str:
+    lines = ['# Session report', '']
+    lines.append('| | ' + ' | '.join(_label(a, j) for j, a in enumerate(analyses)) + ' |')
+    lines.append('|---|' + '---|' * len(analyses))
+    for title, key in REPORT_ROWS:
+        key = key or title
+        lines.append(f'| {title} | ' + ' | '.join(_fmt(a.summary.get(key)) for a in analyses) + ' |')
+    lines += ['', '## Notes', '',
+              '* J is the training cost on the recorded plant states and the forces the plant applied '
+              '(x = (q, qdot), Q = I, R = 0.1 I).',
+              '* W = H1 + H2 - q^T C2 is recomputed from the recorded plant and controller states with the controller '
+              'file. "W max rise" is max_j (W_j - min_{i<=j} W_i) / W0. For a certified controller W cannot grow in '
+              f'continuous time; MuJoCo\'s semi-implicit Euler makes the sampled W oscillate by a few % of W0 '
+              f'(ninode-math §5.2), so a rise above {W_TOLERANCE:.0%} of W0 is flagged as growth beyond integration '
+              'error.',
+              f'* Late tick: a tick period longer than {LATE_FACTOR} x nominal (the controller step in realtime mode, '
+              'the median period in lockstep mode). Latency: controller publish time - publish time of the measurement '
+              'it answered (source timestamps). Dropped: measurement stamp gaps + missing commands + missing '
+              'controller diagnostics.', '']
+    for j, a in enumerate(analyses):
+        s = a.summary
+        lines.append(f'* {_label(a, j)}: {s["path"]}; controller {s["controller"] or "-"}; plant hash '
+                     f'{s["plant_content_hash"][:12]}')
+        if s['certified'] and s['W_within_tolerance'] is False:
+            lines.append(f'  * **W grew by {s["W_max_increase"]:.2%} of W0 under a certified controller: beyond '
+                         'integration error.**')
+    lines.append('')
+    for name in plots:
+        lines.append(f'![{name}]({name})')
+    return '\n'.join(lines) + '\n'
+
+
+def write_report(analyses: list[SessionAnalysis], out) -> dict:
+    """Write report.md, report.json and the plots into `out`; returns the JSON document."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(analyses, out)
+    document = {'w_tolerance': W_TOLERANCE, 'late_factor': LATE_FACTOR, 'q_weight': Q_WEIGHT, 'r_weight': R_WEIGHT,
+                'sessions': [a.summary for a in analyses], 'plots': plots}
+    (out / 'report.json').write_text(json.dumps(document, indent=2, allow_nan=True) + '\n')
+    (out / 'report.md').write_text(report_markdown(analyses, plots))
+    return document
+
+
+# ------------------------------------------------------------------------------------------------ command line
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('sessions', nargs='+', type=Path, help='recorded sessions (.mcap)')
+    parser.add_argument('--out', type=Path, required=True, help='folder for report.md, report.json and the plots')
+    parser.add_argument('--controller', type=Path,
+                        help='controller parameter file for W (default: the one each session names)')
+    parser.add_argument('--no-storage', action='store_true', help='skip W (no controller file needed)')
+
+
+def run(args) -> int:
+    from ninode_ros.jax_config import configure_jax
+
+    configure_jax()
+    analyses = []
+    for path in args.sessions:
+        try:
+            analyses.append(analyze_session(path, args.controller, use_controller=not args.no_storage))
+        except AnalysisError as e:
+            print(f'ninode analyze: {e}', file=sys.stderr)
+            return 2
+    document = write_report(analyses, args.out)
+    for s in document['sessions']:
+        print(f'{s["path"]}: J = {s["J"]:.6g}, |q_f|/|q_0| = {_fmt(s["q_final_ratio"])}, rate = '
+              f'{s["convergence_rate"]:.4g} 1/s, W rise = {_fmt(s["W_max_increase"])}, late = {s["late_ticks"]}, '
+              f'dropped = {s["dropped_messages"]}')
+    print(f'wrote {args.out / "report.md"}, {args.out / "report.json"} and {len(document["plots"])} plots')
+    return 0

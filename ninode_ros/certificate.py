@@ -1,0 +1,99 @@
+"""The stability certificate of a controller against a plant with constant eta (math §1.4, §3.2, §3.3).
+
+Every certified family reports (gamma, mu_hi) from its configuration and weights; against a plant with
+V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V (plant_sim.dynamics.plant_eta), the closed loop is globally asymptotically
+stable when
+
+    margin = 1 - mu_hi / (sqrt(eta) gamma) > 0.
+
+* ninode: gamma = inverse-Lipschitz bound of G, mu_hi = Lipschitz bound of C_bar2 (certified bounds times the
+  learned scale) — Theorem 2.
+* linear_ni, ppf: gamma = 1 and mu_hi = sqrt(lambda_max(Gs(0))), Gs(0) the controller's DC gain, so the test is the
+  DC-gain condition lambda_max(Gs(0)) < eta (linear_ni: condition (b) of §3.2; ppf: Gamma < eta I).
+* lstm: no guarantee, `certificate` returns None.
+
+These functions read concrete weight values (numpy); they are not meant to be traced.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+
+from ninode_ros import linear_ni, ninode, ppf
+
+CERTIFIED_FAMILIES = {'ninode': ninode, 'linear_ni': linear_ni, 'ppf': ppf}
+UNCERTIFIED_KINDS = ('lstm',)
+
+
+class CertificateError(ValueError):
+    """The certificate does not hold; the message names eta, gamma, mu_hi and the margin (or the bad weight)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Certificate:
+    """eta: the plant constant checked against; (gamma, mu_hi): the controller's certified bounds;
+    margin = 1 - mu_hi / (sqrt(eta) gamma); holds: margin > 0 and every weight finite; kind: the controller family."""
+
+    eta: float
+    gamma: float
+    mu_hi: float
+    margin: float
+    holds: bool
+    kind: str
+
+
+def _check_eta(eta) -> float:
+    if isinstance(eta, bool) or not isinstance(eta, (int, float, np.floating, np.integer)):
+        raise ValueError(f'certificate: eta must be a number, got {eta!r}')
+    eta = float(eta)
+    if not (math.isfinite(eta) and eta > 0):
+        raise ValueError(f'certificate: plant eta = {eta} must be positive and finite')
+    return eta
+
+
+def nonfinite_weight(params) -> str | None:
+    """The path of the first weight with a NaN or inf entry, or None if all are finite."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params.weights)[0]:
+        if not np.all(np.isfinite(np.asarray(leaf))):
+            return jax.tree_util.keystr(path)
+    return None
+
+
+def certificate(params, eta) -> Certificate | None:
+    """The certificate of `params` (a ControllerParams) against a plant with constant `eta`; None for lstm."""
+    eta = _check_eta(eta)
+    if params.kind in UNCERTIFIED_KINDS:
+        return None
+    if params.kind not in CERTIFIED_FAMILIES:
+        raise ValueError(f'certificate: unknown controller kind {params.kind!r}')
+    finite = nonfinite_weight(params) is None
+    if finite:
+        gamma, mu_hi = CERTIFIED_FAMILIES[params.kind].certified_bounds(params.config, params.weights)
+    else:
+        gamma, mu_hi = math.nan, math.nan
+    margin = 1.0 - mu_hi / (math.sqrt(eta) * gamma)
+    holds = bool(finite and math.isfinite(margin) and margin > 0.0)
+    return Certificate(eta=eta, gamma=float(gamma), mu_hi=float(mu_hi), margin=float(margin), holds=holds,
+                       kind=params.kind)
+
+
+def describe(cert: Certificate) -> str:
+    return (f'{cert.kind}: eta = {cert.eta:.6g}, gamma = {cert.gamma:.6g}, mu_hi = {cert.mu_hi:.6g}, '
+            f'mu_hi / (sqrt(eta) gamma) = {1.0 - cert.margin:.6g}, margin = {cert.margin:.6g}')
+
+
+def check_certificate(params, eta) -> Certificate:
+    """The certificate, or CertificateError naming the numbers (or the non-finite weight) when it does not hold."""
+    eta = _check_eta(eta)
+    cert = certificate(params, eta)
+    if cert is None:
+        raise CertificateError(f'{params.kind}: this controller family has no stability certificate')
+    bad = nonfinite_weight(params)
+    if bad is not None:
+        raise CertificateError(f'{params.kind}: weight {bad} is not finite, no certificate')
+    if not cert.holds:
+        raise CertificateError(f'certificate violated: mu_hi >= sqrt(eta) gamma; {describe(cert)}')
+    return cert

@@ -1,0 +1,93 @@
+"""Fixed-step integrators for the controllers (math §5.1) and the energy-consistent chain step of §5.2.
+
+* `rk4_step`: classic RK4 for x' = f(x) (the controllers hold q inside f over the step). Explicit, 4 evaluations.
+* `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R) grad Phi(x) with J, R held over the
+  step: Phi(x') - Phi(x) = -h g^T R g <= 0 with g the discrete gradient, exact up to the fixed-point solver's residual.
+  Fixed iteration count, so it jits and differentiates like a loop.
+* `implicit_midpoint_linear_step`: x' = x + h (A (x + x')/2 + b), solved exactly; for a quadratic storage it IS the
+  discrete gradient step.
+* `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly (§5.2).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from plant_sim.dynamics import ChainArrays, spring_stretch
+
+# Below this squared step length the discrete gradient is the midpoint gradient (the correction term is 0/0).
+_TINY_STEP_SQUARED = 1e-300
+
+
+def rk4_step(field: Callable, x: jnp.ndarray, h) -> jnp.ndarray:
+    """One RK4 step of x' = field(x) over h."""
+    k1 = field(x)
+    k2 = field(x + 0.5 * h * k1)
+    k3 = field(x + 0.5 * h * k2)
+    k4 = field(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def discrete_gradient(potential: Callable, x: jnp.ndarray, x_next: jnp.ndarray) -> jnp.ndarray:
+    """Gonzalez's discrete gradient: grad Phi(mid) + [(Phi(x') - Phi(x) - grad Phi(mid).d) / |d|^2] d, d = x' - x.
+
+    Guarantee: discrete_gradient(x, x') . (x' - x) = Phi(x') - Phi(x) (to rounding), and it equals grad Phi(mid)
+    when x' = x.
+    """
+    step = x_next - x
+    grad_mid = jax.grad(potential)(0.5 * (x + x_next))
+    squared = jnp.sum(step * step)
+    degenerate = squared < _TINY_STEP_SQUARED
+    safe_squared = jnp.where(degenerate, 1.0, squared)
+    mismatch = potential(x_next) - potential(x) - grad_mid @ step
+    return grad_mid + jnp.where(degenerate, 0.0, mismatch / safe_squared) * step
+
+
+def discrete_gradient_step(potential: Callable, matrix: jnp.ndarray, x: jnp.ndarray, h, iterations: int) -> jnp.ndarray:
+    """x' = x + h * matrix @ discrete_gradient(x, x'), by `iterations` fixed-point sweeps from an explicit Euler guess.
+
+    With matrix = J - R (J skew, R >= 0): Phi(x') - Phi(x) = -h g^T R g <= 0 for g = discrete_gradient(x, x'), exact
+    up to the fixed-point residual (the sweep contracts when h |matrix| Lip(grad Phi) / 2 < 1).
+    """
+    guess = x + h * matrix @ jax.grad(potential)(x)
+
+    def sweep(_, x_next):
+        return x + h * matrix @ discrete_gradient(potential, x, x_next)
+
+    return jax.lax.fori_loop(0, iterations, sweep, guess)
+
+
+def implicit_midpoint_linear_step(a: jnp.ndarray, b: jnp.ndarray, x: jnp.ndarray, h) -> jnp.ndarray:
+    """x' solving x' = x + h (A (x + x')/2 + b), i.e. (I - hA/2) x' = (I + hA/2) x + h b."""
+    eye = jnp.eye(x.shape[0], dtype=a.dtype)
+    return jnp.linalg.solve(eye - 0.5 * h * a, (eye + 0.5 * h * a) @ x + h * b)
+
+
+def spring_tension_discrete_gradient(k_linear, k_cubic, delta, delta_next):
+    """f_bar with V(Delta') - V(Delta) = f_bar . (Delta' - Delta) exactly, for V = sum k_l D^2/2 + k_n D^4/4."""
+    total = delta + delta_next
+    return 0.5 * k_linear * total + 0.25 * k_cubic * total * (delta * delta + delta_next * delta_next)
+
+
+def chain_discrete_gradient_step(chain: ChainArrays, q, v, force, h, iterations: int = 8):
+    """The chain with force held, stepped energy-consistently (math §5.2), in (q, v) coordinates (p = M v):
+
+        q' = q + h (v + v')/2,   M v' = M v + h ( -D^T f_bar(Delta, Delta') - c (v + v')/2 + force )
+
+    Guarantee (to the fixed-point residual): H1(q', v') - H1(q, v) = force.(q' - q) - h c.|(v + v')/2|^2.
+    """
+    def generalised_force(v_next):
+        q_next = q + 0.5 * h * (v + v_next)
+        tension = spring_tension_discrete_gradient(chain.k_linear, chain.k_cubic, spring_stretch(q),
+                                                   spring_stretch(q_next))
+        # -D^T tension: mass i is pulled back by spring i and forward by spring i+1 (as plant_sim.dynamics).
+        next_tension = jnp.concatenate([tension[1:], jnp.zeros_like(tension[:1])])
+        return -tension + next_tension - chain.damping * 0.5 * (v + v_next) + force
+
+    def sweep(_, v_next):
+        return v + h * generalised_force(v_next) / chain.masses
+
+    v_next = jax.lax.fori_loop(0, iterations, sweep, v + h * generalised_force(v) / chain.masses)
+    return q + 0.5 * h * (v + v_next), v_next

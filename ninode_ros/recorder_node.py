@@ -1,0 +1,296 @@
+"""ROS 2 node `recorder`: records the session topics into ONE rosbag2-compatible MCAP file.
+
+Parameters
+  output                  path of the .mcap file (default sessions/session_<UTC timestamp>.mcap); never overwritten
+  topics                  string array of "name:type" (default mcap_schema.DEFAULT_SESSION_TOPICS)
+  plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
+  controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
+  flush_period            s between forced chunk boundaries (default 0.5, at most 1.0)
+  queue_depth             subscription history depth (default 1000)
+
+The file (docs/ros2-conventions.md §2): profile `ros2`; one `ros2msg` schema per type with the full dependency text
+(mcap_schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles` (the QoS the
+publishers offered when the recorder subscribed, v9 YAML) and `topic_type_hash`; messages are the raw wire bytes
+(encapsulation header included) with log_time = receive time (ns since the epoch), publish_time = the publisher's
+source timestamp, sequence = 0, 1, 2, ... per channel (the index of the message on its topic). A metadata record
+`ninode_session` holding the session description (custom_data) is written first, so that a killed recording keeps it;
+on close the `rosbag2` record (BagMetadata v9 with the same custom_data) and the summary (statistics, indexes) follow.
+
+Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
+paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that
+finishes the chunk, writes it and its message indexes and flushes the stream -- and the file is fsync'ed. After
+`kill -9` every chunk flushed before the kill is on disk and readable (session_reader.read_session recovers them);
+SIGINT/SIGTERM close a valid file with summary and statistics.
+
+QoS, as rosbag2 adapts it: a topic is subscribed once a publisher of the configured type appears (polled every
+0.1 s); the subscription is reliable if every publisher offers reliable, otherwise best effort (which matches both),
+and transient_local only if every publisher offers it. A best-effort publisher appearing later on a reliable
+subscription makes the recorder resubscribe best effort.
+"""
+from __future__ import annotations
+
+import datetime
+import functools
+import importlib
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from mcap.writer import CompressionType, Writer
+
+from ninode_ros import mcap_schema as ms
+
+DEFAULT_FLUSH_PERIOD = 0.5
+MAX_FLUSH_PERIOD = 1.0
+DEFAULT_QUEUE_DEPTH = 1000
+DISCOVERY_PERIOD = 0.1
+CHUNK_SIZE = 1024 * 1024
+LIBRARY = 'ninode_ros recorder'
+
+
+class RecorderError(ValueError):
+    """A recorder configuration that cannot work; the message names the parameter and the problem."""
+
+
+def default_output(now: datetime.datetime | None = None) -> Path:
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    return Path('sessions') / f'session_{now.strftime("%Y%m%d_%H%M%S")}.mcap'
+
+
+def adapted_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
+    """The subscription QoS that receives from every offering publisher (rosbag2's adapt_request_to_offers):
+    reliable only if all offer reliable, transient_local only if all offer it; keep_last `depth`."""
+    reliable = bool(offered) and all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    transient = bool(offered) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
+
+
+def message_class(type_name: str):
+    """The Python message class of 'pkg/msg/Type' (RecorderError naming the type if it is not installed)."""
+    name = ms.TypeName.parse(type_name)
+    try:
+        return getattr(importlib.import_module(f'{name.package}.{name.namespace}'), name.name)
+    except (ImportError, AttributeError) as e:
+        raise RecorderError(f'message type {type_name} is not installed ({e})') from None
+
+
+class SessionWriter:
+    """One rosbag2-compatible MCAP file (no ROS needed): schemas, channels, messages, timed chunk flushes, close.
+
+    The file is created exclusively (an existing file is never overwritten). close() is idempotent and writes the
+    rosbag2 metadata record, the summary and the footer.
+    """
+
+    def __init__(self, path, custom_data: dict[str, str], chunk_size: int = CHUNK_SIZE):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._file = open(self.path, 'xb')
+        except FileExistsError:
+            raise RecorderError(f'output {self.path} exists; the recorder never overwrites a session') from None
+        except OSError as e:
+            raise RecorderError(f'output {self.path}: cannot create ({e.strerror})') from None
+        self.custom_data = dict(custom_data)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=ms.PROFILE, library=LIBRARY)
+        self._writer.add_metadata(ms.SESSION_METADATA_RECORD, self.custom_data)
+        self._schemas: dict[str, int] = {}
+        self.topics: dict[int, ms.TopicRecord] = {}
+        self._offered: dict[int, list[dict]] = {}
+        self._counts: dict[int, int] = {}
+        self._first_log_time: int | None = None
+        self._last_log_time: int | None = None
+        self.closed = False
+        self.flush()
+
+    def add_topic(self, name: str, type_name: str, offered_qos: list[dict]) -> int:
+        """Register the channel of a topic (and its type's schema once); returns the channel id."""
+        if type_name not in self._schemas:
+            self._schemas[type_name] = self._writer.register_schema(
+                name=type_name, encoding=ms.SCHEMA_ENCODING, data=ms.message_definition(type_name).encode())
+        type_hash = ms.type_hash(type_name)
+        channel_id = self._writer.register_channel(
+            topic=name, message_encoding=ms.MESSAGE_ENCODING, schema_id=self._schemas[type_name],
+            metadata={'offered_qos_profiles': ms.qos_dicts_yaml(offered_qos),
+                      'topic_type_hash': type_hash})
+        self.topics[channel_id] = ms.TopicRecord(name=name, type=type_name, type_description_hash=type_hash)
+        self._offered[channel_id] = []
+        self._counts[channel_id] = 0
+        self.note_offered_qos(channel_id, offered_qos)
+        return channel_id
+
+    def note_offered_qos(self, channel_id: int, offered_qos: list[dict]) -> None:
+        """Remember publishers' QoS seen after the channel was written (they go into the rosbag2 record)."""
+        for profile in offered_qos:
+            if profile not in self._offered[channel_id]:
+                self._offered[channel_id].append(profile)
+
+    def write(self, channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
+        sequence = self._counts[channel_id]
+        self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
+                                 sequence=sequence)
+        self._counts[channel_id] = sequence + 1
+        if self._first_log_time is None or log_time < self._first_log_time:
+            self._first_log_time = log_time
+        if self._last_log_time is None or log_time > self._last_log_time:
+            self._last_log_time = log_time
+
+    def message_count(self, channel_id: int) -> int:
+        return self._counts[channel_id]
+
+    def flush(self) -> None:
+        """Close the chunk in progress (if it holds messages), write it, flush and fsync the file."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+
+    def bag_metadata(self, end_ns: int) -> dict:
+        start = self._first_log_time if self._first_log_time is not None else int(self.custom_data[ms.KEY_START_NS])
+        duration = (self._last_log_time - start) if self._last_log_time is not None else 0
+        custom = dict(self.custom_data, **{ms.KEY_END_NS: str(int(end_ns))})
+        topics = [ms.TopicRecord(name=t.name, type=t.type, offered_qos_profiles=tuple(self._offered[cid]),
+                                 type_description_hash=t.type_description_hash, message_count=self._counts[cid])
+                  for cid, t in self.topics.items()]
+        return ms.bag_metadata(file_name=self.path.name, starting_time_ns=start, duration_ns=duration, topics=topics,
+                               custom_data=custom, ros_distro=os.environ.get('ROS_DISTRO', 'jazzy'))
+
+    def close(self, end_ns: int | None = None) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        end_ns = time.time_ns() if end_ns is None else end_ns
+        self._writer.add_metadata(ms.ROSBAG2_METADATA_RECORD,
+                                  {'serialized_metadata': ms.bag_metadata_yaml(self.bag_metadata(end_ns))})
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+
+class Recorder(Node):
+
+    def __init__(self):
+        super().__init__('recorder')
+        output = self.declare_parameter('output', '').value
+        entries = self.declare_parameter('topics', list(ms.DEFAULT_SESSION_TOPICS)).value
+        plant_file = self.declare_parameter('plant_params_file', '').value
+        controller_file = self.declare_parameter('controller_params_file', '').value
+        flush_period = self.declare_parameter('flush_period', DEFAULT_FLUSH_PERIOD).value
+        self.queue_depth = self.declare_parameter('queue_depth', DEFAULT_QUEUE_DEPTH).value
+        if not 0 < flush_period <= MAX_FLUSH_PERIOD:
+            raise RecorderError(f'flush_period = {flush_period} s: must be in (0, {MAX_FLUSH_PERIOD}]')
+        if self.queue_depth < 1:
+            raise RecorderError(f'queue_depth = {self.queue_depth}: must be >= 1')
+        self.wanted: dict[str, str] = {}
+        for entry in entries:
+            try:
+                name, type_name = ms.parse_topic_entry(entry)
+            except ValueError as e:
+                raise RecorderError(f'topics: {e}') from None
+            message_class(type_name)
+            try:
+                ms.message_definition(type_name)
+                ms.type_hash(type_name)
+            except ms.MessageDefinitionError as e:
+                raise RecorderError(f'topics: {entry!r}: {e}') from None
+            self.wanted[name] = type_name
+        try:
+            custom_data = ms.session_custom_data(start_ns=time.time_ns(), topics=entries,
+                                                 plant_params_file=plant_file or None,
+                                                 controller_params_file=controller_file or None)
+        except ms.SessionDescriptionError as e:
+            raise RecorderError(str(e)) from None
+        self.session = SessionWriter(output or self._free_default_output(), custom_data)
+        self.subscribed: dict[str, tuple] = {}      # name -> (subscription, channel id, reliability)
+        self._warned_types: set[tuple[str, str]] = set()
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(flush_period, self.session.flush, clock=steady)
+        self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
+        self.get_logger().info(f'recording {sorted(self.wanted)} to {self.session.path}')
+        self.discover()
+
+    @staticmethod
+    def _free_default_output() -> Path:
+        path = default_output()
+        k = 1
+        while path.exists():
+            path = path.with_name(f'{default_output().stem}_{k}.mcap')
+            k += 1
+        return path
+
+    def discover(self) -> None:
+        """Subscribe to wanted topics whose publishers have appeared; widen reliable subscriptions if needed."""
+        for name, type_name in self.wanted.items():
+            infos = self.get_publishers_info_by_topic(name)
+            matching = [i for i in infos if i.topic_type == type_name]
+            for other in {i.topic_type for i in infos} - {type_name}:
+                if (name, other) not in self._warned_types:
+                    self._warned_types.add((name, other))
+                    self.get_logger().error(f'{name}: a publisher offers type {other}, recording only {type_name}')
+            if not matching:
+                continue
+            offered = [ms.qos_profile_dict(i.qos_profile) for i in matching]
+            qos = adapted_qos([i.qos_profile for i in matching], self.queue_depth)
+            if name not in self.subscribed:
+                channel_id = self.session.add_topic(name, type_name, offered)
+                self._subscribe(name, type_name, channel_id, qos)
+            else:
+                subscription, channel_id, reliability = self.subscribed[name]
+                self.session.note_offered_qos(channel_id, offered)
+                if reliability == ReliabilityPolicy.RELIABLE and qos.reliability != ReliabilityPolicy.RELIABLE:
+                    self.get_logger().info(f'{name}: a best-effort publisher appeared, resubscribing best effort')
+                    self.destroy_subscription(subscription)
+                    self._subscribe(name, type_name, channel_id, qos)
+
+    def _subscribe(self, name: str, type_name: str, channel_id: int, qos: QoSProfile) -> None:
+        subscription = self.create_subscription(message_class(type_name), name,
+                                                functools.partial(self.on_message, channel_id), qos, raw=True)
+        self.subscribed[name] = (subscription, channel_id, qos.reliability)
+        self.get_logger().info(f'{name} ({type_name}): subscribed {qos.reliability.short_key}')
+
+    def on_message(self, channel_id: int, data: bytes, info: dict) -> None:
+        received = info.get('received_timestamp') or time.time_ns()
+        published = info.get('source_timestamp') or received
+        self.session.write(channel_id, received, published, data)
+
+    def close(self) -> None:
+        counts = {t.name: self.session.message_count(cid) for cid, t in self.session.topics.items()}
+        self.session.close()
+        # printed, not logged: after SIGINT/SIGTERM the context that publishes /rosout is already shut down
+        print(f'recorder: closed {self.session.path}: messages {counts}', file=sys.stderr, flush=True)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = Recorder()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (RecorderError, LookupError, InvalidParameterTypeException) as e:
+        print(f'recorder: {e}', file=sys.stderr)
+        return 1
+    finally:
+        # A second Ctrl-C or SIGTERM must not interrupt writing the summary.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""ROS 2 process plumbing shared by the nodes, `ninode session`, the benchmarks and the tests.
+
+* `ros_environment(...)`: the environment of a process that starts rclpy -- loopback-only discovery
+  (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless the caller's environment sets a range), a ROS_DOMAIN_ID (the
+  caller's if set, otherwise the one given), the venv as ament prefix, logs in a folder of the caller's choosing.
+* `node_executable(name)`: `<prefix>/lib/ninode_ros/<name>` resolved exactly as `ros2 run ninode_ros <name>` does
+  (ament index -> package prefix -> executable file in lib/<package>).
+* `stop_process(proc)`: SIGINT, wait, then SIGTERM, wait, then SIGKILL -- the clean way to end a node process.
+* `spin_until_done(executor, done)`: the spin loop of every ninode_ros node (see its docstring for why not spin()).
+
+Nothing here imports JAX; plant_sim.plant_node uses it too.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+PACKAGE = 'ninode_ros'
+NODE_EXECUTABLES = ('plant', 'controller', 'recorder')
+# Fast DDS on Linux with the default port mapping accepts domain ids 0..101 (docs/ros2-conventions.md §5).
+MAX_DOMAIN_ID = 101
+
+
+class ExecutableNotFound(FileNotFoundError):
+    """A node executable that `ros2 run` would not find; the message says where it looked."""
+
+
+def default_domain_id(pid: int | None = None) -> int:
+    """A domain id in 1..100 derived from the process id, so concurrent sessions rarely share a domain."""
+    return 1 + (os.getpid() if pid is None else pid) % 100
+
+
+def ros_environment(base: dict | None = None, domain_id: int | None = None, log_dir=None,
+                    ament_prefix=None) -> dict:
+    """Environment for a child process that starts rclpy.
+
+    base: environment to start from (default os.environ). A ROS_DOMAIN_ID or ROS_AUTOMATIC_DISCOVERY_RANGE already
+    in `base` is kept (the user chose it); otherwise the range is LOCALHOST (nothing leaves the host) and the domain
+    is `domain_id` (default: default_domain_id()). log_dir: ROS_LOG_DIR and ROS_HOME go below it (created).
+    ament_prefix: prepended to AMENT_PREFIX_PATH (default: this interpreter's prefix, i.e. the venv) unless present.
+    """
+    env = dict(os.environ if base is None else base)
+    if not env.get('ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if not env.get('ROS_DOMAIN_ID'):
+        chosen = default_domain_id() if domain_id is None else int(domain_id)
+        if not 0 <= chosen <= MAX_DOMAIN_ID:
+            raise ValueError(f'ROS_DOMAIN_ID {chosen} out of range 0..{MAX_DOMAIN_ID}')
+        env['ROS_DOMAIN_ID'] = str(chosen)
+    prefix = str(sys.prefix if ament_prefix is None else ament_prefix)
+    paths = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    if prefix not in paths:
+        paths.insert(0, prefix)
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(paths)
+    if log_dir is not None:
+        log_dir = Path(log_dir)
+        (log_dir / 'ros_log').mkdir(parents=True, exist_ok=True)
+        (log_dir / 'ros_home').mkdir(parents=True, exist_ok=True)
+        env['ROS_LOG_DIR'] = str(log_dir / 'ros_log')
+        env['ROS_HOME'] = str(log_dir / 'ros_home')
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def node_executable(name: str, package: str = PACKAGE, env: dict | None = None) -> Path:
+    """`<prefix>/lib/<package>/<name>` as `ros2 run <package> <name>` resolves it; ExecutableNotFound otherwise.
+
+    env: the environment whose AMENT_PREFIX_PATH is searched (default os.environ).
+    """
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    saved = os.environ.get('AMENT_PREFIX_PATH')
+    if env is not None:
+        os.environ['AMENT_PREFIX_PATH'] = env.get('AMENT_PREFIX_PATH', '')
+    try:
+        prefix = Path(get_package_prefix(package))
+    except (PackageNotFoundError, EnvironmentError) as e:
+        raise ExecutableNotFound(f'package {package!r} not found on AMENT_PREFIX_PATH='
+                                 f'{os.environ.get("AMENT_PREFIX_PATH", "")!r} ({e}); run `make install`') from None
+    finally:
+        if env is not None:
+            if saved is None:
+                os.environ.pop('AMENT_PREFIX_PATH', None)
+            else:
+                os.environ['AMENT_PREFIX_PATH'] = saved
+    path = prefix / 'lib' / package / name
+    if not path.is_file() or not os.access(path, os.X_OK):
+        raise ExecutableNotFound(f'{path}: no executable {name!r} of package {package!r} (run `make install`)')
+    return path
+
+
+def stop_process(proc: subprocess.Popen, interrupt_timeout: float = 10.0, terminate_timeout: float = 5.0) -> int:
+    """End a node process cleanly: SIGINT (what Ctrl-C sends), then SIGTERM, then SIGKILL. Returns its exit code."""
+    for sig, timeout in ((signal.SIGINT, interrupt_timeout), (signal.SIGTERM, terminate_timeout)):
+        if proc.poll() is not None:
+            return proc.returncode
+        proc.send_signal(sig)
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+    proc.kill()
+    return proc.wait()
+
+
+def spin_until_done(executor, done=None, poll_period: float = 0.5) -> None:
+    """Spin `executor` until rclpy shuts down (Ctrl-C, SIGTERM) or the future `done` completes.
+
+    rclpy 7.1.6's experimental EventsExecutor never fires timers and ignores SIGINT inside a bare spin() (measured);
+    spinning with a timeout does both correctly, so every node spins through this loop.
+    """
+    import rclpy
+    from rclpy.task import Future
+    done = Future() if done is None else done
+    while rclpy.ok() and not done.done():
+        executor.spin_until_future_complete(done, timeout_sec=poll_period)
+
+
+class Participant:
+    """An rclpy node in a context of its own, on the domain and discovery range of a child-process environment.
+
+    For programs that talk to node processes they started (`ninode session`, tests, benchmarks):
+        with Participant('probe', env) as p:
+            p.wait_for(lambda: p.node.count_subscribers('/joint_states') > 0, timeout=10)
+    The context is shut down on exit. Spinning is explicit (`spin_for`, `wait_for`), single-threaded, in the caller.
+    """
+
+    def __init__(self, name: str, env: dict):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        # rcl reads the discovery range (and log settings) from the process environment during init
+        saved = {k: os.environ.get(k) for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_STATIC_PEERS')}
+        for k in saved:
+            if env.get(k):
+                os.environ[k] = env[k]
+            else:
+                os.environ.pop(k, None)
+        try:
+            self.context = Context()
+            rclpy.init(context=self.context, domain_id=int(env['ROS_DOMAIN_ID']),
+                       signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        self.node = Node(name, context=self.context, start_parameter_services=False)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        if self.context.ok():
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+            self.context.try_shutdown()
+
+    def spin_for(self, seconds: float) -> None:
+        import time
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.executor.spin_once(timeout_sec=min(left, 0.05))
+
+    def wait_for(self, condition, timeout: float, what: str = 'condition') -> None:
+        """Spin until condition() is true; TimeoutError naming `what` after `timeout` seconds."""
+        import time
+        end = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > end:
+                raise TimeoutError(f'timed out after {timeout} s waiting for {what}')
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def call(self, srv_type, name: str, request, timeout: float = 10.0):
+        """Call a service and return its response (TimeoutError if it is not available or does not answer)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            self.wait_for(client.service_is_ready, timeout, f'service {name}')
+            future = client.call_async(request)
+            self.wait_for(future.done, timeout, f'the answer of {name}')
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def endpoint_nodes(self, topic: str) -> tuple[set[str], set[str]]:
+        """(names of nodes publishing `topic`, names of nodes subscribed to it), as this participant sees the graph."""
+        pubs = {i.node_name for i in self.node.get_publishers_info_by_topic(topic)}
+        subs = {i.node_name for i in self.node.get_subscriptions_info_by_topic(topic)}
+        return pubs, subs

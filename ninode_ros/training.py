@@ -1,0 +1,303 @@
+"""Training controllers on the closed-loop cost by backpropagation through the whole 5000-step rollout.
+
+    loss(params) = mean_i J_i(params) / J_norm,i,   J_i = closed_loop.cost(closed_loop.rollout(params, chain, q0_i, v0_i))
+
+over a set of initial states (the experiment uses one state per controller), normalised by the zero-control cost
+J_open (default), by r^2 = |q0|^2/|(1,2,3)|^2, or not at all; the history records the raw J. Optimiser: Adam with a
+linear-warmup + cosine-decay learning rate and global-norm gradient clipping (optax), updates skipped when the loss
+or gradient is not finite. The returned params are the best seen (lowest loss at an evaluated step).
+
+Every certified family (ninode, linear_ni, ppf) is certified for every weight value, so training is unconstrained
+in the weights and every iterate is certified; `train` re-checks the certificate of what it returns.
+
+`train_population` trains P independent controllers (same kind and config, each with its own initial states,
+optimiser state and clipping) in one vmapped computation: on a CPU the per-step work of one small controller is
+overhead-bound, so P of them cost far less than P times one. `train` is the population of one.
+
+Reproducibility: the computation is deterministic (no sampling), so a run is fixed by the initial params (seeded),
+the initial states and the TrainConfig. Checkpoints (npz: params, optimiser state, best params, step, history) are
+written every `checkpoint_every` steps and at the end; resuming from one gives the same result as an uninterrupted
+run (test_training checks it bit for bit).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ninode_ros import closed_loop
+from plant_sim.dynamics import ChainArrays, stiffness_matrix
+
+NORMALISERS = ('open_loop', 'r2', 'none')
+PAPER_DIRECTION = np.array([1.0, 2.0, 3.0])
+CHECKPOINT_NAME = 'checkpoint.npz'
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """steps: gradient steps; learning_rate: peak Adam rate, reached after warmup_steps, then cosine decay to
+    learning_rate * end_lr_fraction at `steps`; clip_norm: global gradient-norm clip; horizon: rollout length (5000
+    = 10 s at h = 2 ms); normaliser: 'open_loop' | 'r2' | 'none'; q_weight, r_weight, reading: the cost (closed_loop.cost);
+    remat_block: rematerialise the rollout in blocks of this many steps (0: store everything); checkpoint_every:
+    gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given)."""
+
+    steps: int = 500
+    learning_rate: float = 1e-2
+    warmup_steps: int = 20
+    end_lr_fraction: float = 0.02
+    clip_norm: float = 1.0
+    horizon: int = 5000
+    normaliser: str = 'open_loop'
+    q_weight: float = 1.0
+    r_weight: float = 0.1
+    reading: str = 'qv'
+    remat_block: int = 0
+    checkpoint_every: int = 0
+
+    def __post_init__(self):
+        if self.steps < 0 or self.horizon < 1 or self.warmup_steps < 0:
+            raise ValueError(f'train config: need steps >= 0, horizon >= 1, warmup_steps >= 0, got {self}')
+        if not (self.learning_rate > 0 and self.clip_norm > 0 and 0 < self.end_lr_fraction <= 1):
+            raise ValueError('train config: learning_rate, clip_norm > 0 and 0 < end_lr_fraction <= 1 required')
+        if self.normaliser not in NORMALISERS:
+            raise ValueError(f'train config: normaliser = {self.normaliser!r}; allowed {list(NORMALISERS)}')
+        if self.reading not in closed_loop.READINGS:
+            raise ValueError(f'train config: reading = {self.reading!r}; allowed {list(closed_loop.READINGS)}')
+
+    @classmethod
+    def from_dict(cls, values: dict) -> 'TrainConfig':
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f'train config: unknown field(s) {unknown}; known: {sorted(known)}')
+        return cls(**values)
+
+
+def learning_rate_schedule(config: TrainConfig):
+    """Linear warmup from 0 to learning_rate over warmup_steps, cosine decay to end_lr_fraction * learning_rate."""
+    total = max(config.steps, config.warmup_steps + 1)
+    return optax.warmup_cosine_decay_schedule(0.0, config.learning_rate, config.warmup_steps, total,
+                                              config.learning_rate * config.end_lr_fraction)
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """clip_by_global_norm -> Adam(schedule); an update with a non-finite loss or gradient is skipped."""
+    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(config.clip_norm),
+                                             optax.adam(learning_rate_schedule(config))), max_consecutive_errors=10**9)
+
+
+def initial_state_arrays(initial_states, n: int):
+    """(q0s, v0s) of shape (B, n) from q0s (B, n) / (n,) or a pair (q0s, v0s); v0 defaults to 0."""
+    if isinstance(initial_states, tuple):
+        q0s, v0s = initial_states
+    else:
+        q0s, v0s = initial_states, None
+    q0s = np.atleast_2d(np.asarray(q0s, float))
+    v0s = np.zeros_like(q0s) if v0s is None else np.atleast_2d(np.asarray(v0s, float))
+    if q0s.shape[1] != n or v0s.shape != q0s.shape:
+        raise ValueError(f'initial states must have shape (B, {n}), got q0 {q0s.shape}, v0 {v0s.shape}')
+    return q0s, v0s
+
+
+def zero_control_cost(chain: ChainArrays, q0, v0, horizon: int, q_weight=1.0, r_weight=0.1, reading='qv') -> float:
+    """J of the uncontrolled chain (all forces 0): the 'zero' row and the default normaliser."""
+    traj = closed_loop.open_loop_trajectory(chain, q0, v0, jnp.zeros((horizon, np.shape(q0)[-1])))
+    return float(closed_loop.cost(traj, jnp.asarray(chain.masses), q_weight, r_weight, reading))
+
+
+def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray:
+    """The per-initial-state loss normaliser J_norm,i (see TrainConfig.normaliser)."""
+    if config.normaliser == 'none':
+        return np.ones(len(q0s))
+    if config.normaliser == 'r2':
+        return np.array([(q0 @ q0 + v0 @ v0) / (PAPER_DIRECTION @ PAPER_DIRECTION) for q0, v0 in zip(q0s, v0s)])
+    return np.array([zero_control_cost(chain, q0, v0, config.horizon, config.q_weight, config.r_weight,
+                                       config.reading) for q0, v0 in zip(q0s, v0s)])
+
+
+def rollout_costs(params, chain: ChainArrays, q0s, v0s, config: TrainConfig):
+    """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost."""
+    traj = jax.vmap(lambda q0, v0: closed_loop.rollout(params, chain, q0, v0, config.horizon,
+                                                       checkpoint_every=config.remat_block))(q0s, v0s)
+    return closed_loop.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+
+
+def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
+    costs = rollout_costs(params, chain, q0s, v0s, config)
+    return jnp.mean(costs / norms), costs
+
+
+def _update_fn(chain: ChainArrays, config: TrainConfig, optimizer):
+    """One member's update: (params, opt_state, q0s, v0s, norms) -> (params', opt_state', loss, costs, grad_norm)."""
+    def update(params, opt_state, q0s, v0s, norms):
+        (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(params, chain, q0s, v0s, norms,
+                                                                               config)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, costs, optax.global_norm(grads)
+
+    return update
+
+
+def stack(trees):
+    """A list of pytrees with equal structure -> one pytree with a leading population axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def unstack(tree, size: int):
+    return [jax.tree.map(lambda leaf, i=i: leaf[i], tree) for i in range(size)]
+
+
+def _save_checkpoint(path: Path, step: int, state, histories) -> None:
+    """npz of every leaf of `state` (params, opt_state, best params, best loss), the step and the histories (json)."""
+    leaves = jax.tree.leaves(state)
+    arrays = {f'leaf_{i}': np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    tmp = path.with_suffix('.tmp.npz')
+    np.savez(tmp, step=np.asarray(step), n_leaves=np.asarray(len(leaves)),
+             histories=np.asarray(json.dumps(histories)), **arrays)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, template):
+    """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure and shapes."""
+    with np.load(path) as data:
+        leaves_t, treedef = jax.tree.flatten(template)
+        if int(data['n_leaves']) != len(leaves_t):
+            raise ValueError(f'{path}: checkpoint has {int(data["n_leaves"])} arrays, this run needs {len(leaves_t)} '
+                             '(different controller kind, config or population?)')
+        leaves = []
+        for i, leaf_t in enumerate(leaves_t):
+            leaf = data[f'leaf_{i}']
+            if leaf.shape != np.shape(leaf_t):
+                raise ValueError(f'{path}: array {i} has shape {leaf.shape}, this run needs {np.shape(leaf_t)}')
+            leaves.append(jnp.asarray(leaf, dtype=jnp.asarray(leaf_t).dtype))
+        return int(data['step']), jax.tree.unflatten(treedef, leaves), json.loads(str(data['histories']))
+
+
+def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
+                     checkpoint_dir=None, resume: bool = False, progress: bool = True, description: str = 'train'):
+    """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
+
+    Returns (params_list, histories): each member's best params and its history, a dict of lists 'step', 'loss'
+    (normalised), 'J' (raw J per initial state), 'grad_norm', 'learning_rate', 'seconds' (wall time since the start,
+    across resumes), plus 'best_loss', 'best_step', 'normalisers'.
+    """
+    from tqdm import tqdm
+
+    size = len(params_list)
+    if size == 0 or len(initial_states_list) != size:
+        raise ValueError('train_population: need one set of initial states per controller')
+    n = params_list[0].config.n
+    states = [initial_state_arrays(s, n) for s in initial_states_list]
+    if len({s[0].shape for s in states}) != 1:
+        raise ValueError('train_population: every member needs the same number of initial states')
+    q0s = jnp.asarray(np.stack([s[0] for s in states]))
+    v0s = jnp.asarray(np.stack([s[1] for s in states]))
+    norms = jnp.asarray(np.stack([normalisers(chain, s[0], s[1], config) for s in states]))
+
+    optimizer = make_optimizer(config)
+    params = stack(params_list)
+    opt_state = jax.vmap(optimizer.init)(params)
+    best_loss = jnp.full(size, jnp.inf)
+    state = (params, opt_state, params, best_loss)
+    histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'learning_rate': [], 'seconds': []}
+                 for _ in range(size)]
+    start_step, seconds_before = 0, 0.0
+    checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    if checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        if resume and checkpoint.exists():
+            start_step, state, histories = _load_checkpoint(checkpoint, state)
+            seconds_before = histories[0]['seconds'][-1] if histories[0]['seconds'] else 0.0
+
+    update = jax.jit(jax.vmap(_update_fn(chain, config, optimizer)))
+
+    @jax.jit
+    def train_step(state):
+        params, opt_state, best_params, best_loss = state
+        new_params, new_opt_state, loss, costs, grad_norm = update(params, opt_state, q0s, v0s, norms)
+        # `loss` is that of `params` (before the update): keep them if they are the best so far.
+        better = jnp.isfinite(loss) & (loss < best_loss)
+        best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+                                   best_params, params)
+        return (new_params, new_opt_state, best_params, jnp.where(better, loss, best_loss)), loss, costs, grad_norm
+
+    schedule = learning_rate_schedule(config)
+    started = time.perf_counter()
+    bar = tqdm(range(start_step, config.steps), desc=description, disable=not progress, dynamic_ncols=True,
+               initial=start_step, total=config.steps)
+    for step in bar:
+        state, loss, costs, grad_norm = train_step(state)
+        loss, costs, grad_norm = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm)
+        elapsed = seconds_before + time.perf_counter() - started
+        for i, history in enumerate(histories):
+            history['step'].append(step)
+            history['loss'].append(float(loss[i]))
+            history['J'].append([float(c) for c in costs[i]])
+            history['grad_norm'].append(float(grad_norm[i]))
+            history['learning_rate'].append(float(schedule(step)))
+            history['seconds'].append(elapsed)
+        bar.set_postfix_str('J=' + ','.join(f'{np.mean(c):.4g}' for c in costs))
+        if checkpoint is not None and config.checkpoint_every and (step + 1) % config.checkpoint_every == 0:
+            _save_checkpoint(checkpoint, step + 1, state, histories)
+    bar.close()
+
+    # The final params have not been evaluated yet: one more evaluation decides between them and the best so far.
+    params, opt_state, best_params, best_loss = state
+    final_loss, final_costs = jax.jit(jax.vmap(lambda p, q, v, w: loss_and_costs(p, chain, q, v, w, config)))(
+        params, q0s, v0s, norms)
+    better = jnp.isfinite(final_loss) & (final_loss < best_loss)
+    best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+                               best_params, params)
+    best_loss = jnp.where(better, final_loss, best_loss)
+    if checkpoint is not None:
+        _save_checkpoint(checkpoint, config.steps, state, histories)
+
+    members = unstack(best_params, size)
+    check_certificates(members, chain)
+    for i, history in enumerate(histories):
+        losses = np.asarray(history['loss'] + [float(final_loss[i])])
+        finite = np.where(np.isfinite(losses), losses, np.inf)
+        history['best_loss'] = float(best_loss[i])
+        history['best_step'] = int(np.argmin(finite)) if np.isfinite(finite).any() else -1
+        history['final_J'] = [float(c) for c in np.asarray(final_costs[i])]
+        history['normalisers'] = [float(x) for x in np.asarray(norms[i])]
+    return members, histories
+
+
+def chain_eta(chain: ChainArrays) -> float:
+    """The plant constant eta = lambda_min(K) of plant_sim.dynamics.plant_eta, from the chain's arrays."""
+    return float(np.linalg.eigvalsh(stiffness_matrix(np.asarray(chain.k_linear)))[0])
+
+
+def check_certificates(members, chain: ChainArrays) -> None:
+    """Raise certificate.CertificateError if a trained controller of a certified kind is not certified."""
+    from ninode_ros import certificate
+
+    eta = chain_eta(chain)
+    for params in members:
+        if params.kind not in certificate.UNCERTIFIED_KINDS:
+            certificate.check_certificate(params, eta)
+
+
+def train(params, chain: ChainArrays, initial_states, config: TrainConfig = TrainConfig(), checkpoint_dir=None,
+          resume: bool = False, progress: bool = True, description: str = 'train'):
+    """Train one controller on the mean normalised cost over `initial_states`; returns (best params, history)."""
+    members, histories = train_population([params], chain, [initial_states], config, checkpoint_dir, resume,
+                                          progress, description)
+    return members[0], histories[0]
+
+
+def evaluate(params, chain: ChainArrays, q0, v0=None, config: TrainConfig = TrainConfig()):
+    """(J, q_final_ratio, trajectory) of one controller from one initial state (no gradient)."""
+    q0 = jnp.asarray(q0, float)
+    v0 = jnp.zeros_like(q0) if v0 is None else jnp.asarray(v0, float)
+    traj = closed_loop.rollout_jit(params, chain, q0, v0, n_steps=config.horizon)
+    j = closed_loop.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+    return float(j), float(closed_loop.q_final_ratio(traj, q0)), traj

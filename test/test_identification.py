@@ -1,0 +1,99 @@
+"""Identification of the chain from recorded (q, v, u): exact on MuJoCo Euler data, clear errors on unusable data."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from plant_sim.chain import paper_chain
+from plant_sim.dynamics import chain_arrays, plant_step
+from plant_sim.mujoco_plant import MujocoPlant
+from ninode_ros.identification import (IdentificationError, format_identification, identify_chain,
+                                       regression_matrix)
+
+
+def perturbed_chain(seed, spread=0.3, damping=(0.0, 0.0, 0.0)):
+    """The paper chain with every mass and spring constant scaled by a factor in [1 - spread, 1 + spread]."""
+    base = paper_chain(1.0)
+    rng = np.random.default_rng(seed)
+
+    def scale(values):
+        return tuple(float(x) * (1.0 + rng.uniform(-spread, spread)) for x in values)
+
+    return dataclasses.replace(base, masses=scale(base.masses), k_linear=scale(base.k_linear),
+                               k_cubic=scale(base.k_cubic), damping=tuple(damping))
+
+
+def excited_trajectory(chain, n_steps=1500, seed=0):
+    """MuJoCo C run of the chain under a feedback-plus-noise force: states (N+1, n) and the forces (N, n)."""
+    plant = MujocoPlant(chain)
+    rng = np.random.default_rng(seed)
+    q, v, u = [plant.q], [plant.v], []
+    for _ in range(n_steps):
+        force = -2.0 * plant.q + rng.normal(0.0, 1.0, chain.n)
+        plant.step(force)
+        q.append(plant.q)
+        v.append(plant.v)
+        u.append(force)
+    return np.array(q), np.array(v), np.array(u)
+
+
+@pytest.mark.parametrize('seed', [1, 2])
+def test_recovers_a_perturbed_chain_from_mujoco_data_to_round_off(seed):
+    true = perturbed_chain(seed, damping=(0.01, 0.0, 0.03))
+    q, v, u = excited_trajectory(true, seed=seed)
+    result = identify_chain(q, v, u, true.timestep, reference=true)
+    assert result.max_relative_error() < 1e-8, format_identification(result, true)
+    assert result.residual_rms < 1e-9
+    assert result.n_transitions == len(u)
+    assert result.chain.initial_positions == tuple(q[0])
+    # against the nominal plant the differences are the perturbation (up to 30 %)
+    against_nominal = identify_chain(q, v, u, true.timestep, reference=paper_chain(1.0))
+    assert 0.05 < against_nominal.max_relative_error(['masses', 'k_linear', 'k_cubic']) <= 0.3 + 1e-9
+
+
+def test_regression_matrix_is_the_euler_step():
+    """A @ theta reproduces the applied forces for the true theta (the model is the plant step, not an approximation)."""
+    true = perturbed_chain(3, damping=(0.02, 0.01, 0.0))
+    ca = chain_arrays(true)
+    rng = np.random.default_rng(3)
+    q, v = np.array(true.initial_positions), np.zeros(3)
+    qs, vs, us = [q], [v], []
+    for _ in range(50):
+        u = rng.normal(0.0, 2.0, 3)
+        q, v = plant_step(ca, q, v, u)
+        qs.append(q), vs.append(v), us.append(u)
+    a = regression_matrix(np.array(qs), np.array(vs), true.timestep, with_damping=True)
+    theta = np.concatenate([true.masses, true.k_linear, true.k_cubic, true.damping])
+    np.testing.assert_allclose(a @ theta, np.array(us).reshape(-1), atol=1e-9)
+
+
+def test_fixed_damping_and_masked_transitions():
+    true = perturbed_chain(4)
+    q, v, u = excited_trajectory(true, n_steps=600, seed=4)
+    # corrupt one transition (as a dropped sample would) and mask it out
+    q_bad = q.copy()
+    q_bad[300] += 0.1
+    with pytest.raises(IdentificationError, match='not consecutive plant steps'):
+        identify_chain(q_bad, v, u, true.timestep)
+    mask = np.ones(len(u), bool)
+    mask[299:301] = False
+    result = identify_chain(q_bad, v, u, true.timestep, with_damping=False, reference=true,
+                            valid_transitions=mask)
+    assert result.max_relative_error() < 1e-8
+    assert result.chain.damping == (0.0, 0.0, 0.0)
+    assert 'fixed, not fitted' in format_identification(result, true)
+
+
+def test_unusable_data_is_refused_with_the_reason():
+    chain = paper_chain(1.0)
+    q, v, u = excited_trajectory(chain, n_steps=200)
+    with pytest.raises(IdentificationError, match='forces: expected shape'):
+        identify_chain(q, v, u[:-1], chain.timestep)
+    with pytest.raises(IdentificationError, match='wrong timestep'):
+        identify_chain(q, v, u, 2 * chain.timestep)
+    with pytest.raises(IdentificationError, match='all zero'):
+        identify_chain(q, v, np.zeros_like(u), chain.timestep)
+    # a chain held at rest (no motion, no stretch) under a force: nothing identifies masses or stiffness
+    at_rest = np.zeros((51, 3))
+    with pytest.raises(IdentificationError, match='never excite'):
+        identify_chain(at_rest, at_rest, np.tile([1.0, 0.0, 0.0], (50, 1)), chain.timestep)

@@ -18,8 +18,10 @@ Per session (report.json `sessions[i]`):
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
   histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
   late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in
-  lockstep where no schedule exists); dropped messages (measurement stamp gaps, commands missing for answered
+  lockstep where no schedule exists); in realtime the measurement a tick used is the one `replay.verify_commands`
+  matches to it; dropped messages (measurement stamp gaps, commands missing for answered
   measurements, controller diagnostics missing for computed ticks).
+* command_deviation: max |recomputed - recorded command| (`replay.verify_commands`, the node's own tick function).
 * messages (all topics), duration_s (sim time spanned by the measurements), wall_duration_s.
 
 Session pairing (`session_record`): measurements are the /joint_states messages with distinct stamps, in order (a
@@ -36,6 +38,7 @@ import math
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 
 Q_WEIGHT = 1.0
@@ -87,9 +90,8 @@ def max_storage_increase(w) -> float:
     return float(np.max(w - np.minimum.accumulate(w)) / w[0])
 
 
+@jax.jit
 def _storage_trace(params, chain_arrays, q, v, x2):
-    import jax
-
     from ninode_ros.certified_loop import lyapunov
 
     return jax.vmap(lambda qk, vk, xk: lyapunov(params, chain_arrays, qk, vk, xk))(q, v, x2)
@@ -98,13 +100,10 @@ def _storage_trace(params, chain_arrays, q, v, x2):
 def storage_trace(params, chain_arrays, q, v, x2) -> np.ndarray:
     """W_k = H1(q_k, v_k) + H2(x2_k) - q_k^T C2(x2_k) for every row (`certified_loop.lyapunov`, float64).
     q, v: (K, n) plant states; x2: (K, m) the controller state paired with each."""
-    import jax
-    import jax.numpy as jnp
-
-    q, v, x2 = (jnp.asarray(np.asarray(a, float)) for a in (q, v, x2))
+    q, v, x2 = (np.asarray(a, float) for a in (q, v, x2))
     if q.shape != v.shape or q.shape[0] != x2.shape[0]:
         raise AnalysisError(f'storage_trace: q {q.shape}, v {v.shape} and x2 {x2.shape} do not pair row by row')
-    return np.asarray(jax.jit(_storage_trace)(params, chain_arrays, q, v, x2))
+    return np.asarray(_storage_trace(params, chain_arrays, q, v, x2))
 
 
 def stamp_gaps(stamp_ns, timestep: float) -> int:
@@ -342,7 +341,11 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
     w = w_t = None
     w_increase = None
     certified = None
+    verification = None
     if controller is not None:
+        from ninode_ros.replay import verify_commands
+
+        verification = verify_commands(record, controller.params)
         cert = controllers.certificate(controller.params, _plant_eta(chain))
         certified = bool(cert is not None and cert.holds)
         rows, x2 = controller_states_at_measurements(record, controllers.initial_state(controller.params))
@@ -350,6 +353,7 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         w_t = record.t[rows]
         w_increase = max_storage_increase(w)
 
+    computed = int(np.sum(~np.all(record.forces == 0.0, axis=1)))
     timing = tick_timing(record.command_publish_ns, record.h if record.mode == 'realtime' else None)
     if record.mode == 'lockstep':
         pairs = record.lockstep_pairs()
@@ -357,12 +361,18 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         answered = latest_before(record.all_publish_ns, record.command_publish_ns[:pairs])
         latency = (record.command_publish_ns[:pairs] - record.all_publish_ns[answered]) * 1e-9
         missing_commands = max(0, len(record.q) - 1 - len(record.forces))
+    elif verification is not None:
+        # realtime: the measurement each computed tick used, as found by the verification
+        ok = verification.measurement_rows >= 0
+        latency = (record.command_publish_ns[verification.command_rows[ok]]
+                   - record.measurement_publish_ns[verification.measurement_rows[ok]]) * 1e-9
+        missing_commands = 0
     else:
+        # realtime without the controller: assume each tick used the newest measurement published before it
         used = latest_before(record.all_publish_ns, record.command_publish_ns)
         ok = used >= 0
         latency = (record.command_publish_ns[ok] - record.all_publish_ns[used[ok]]) * 1e-9
         missing_commands = 0
-    computed = int(np.sum(~np.all(record.forces == 0.0, axis=1)))
     diag_missing = 0 if record.x2 is None else max(0, computed - len(record.x2))
     dropped = stamp_gaps(record.stamp_ns, chain.timestep) + missing_commands + diag_missing
     summary = {
@@ -370,6 +380,9 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         'controller_hash_matches': None if controller is None else controller.hash_matches,
         'certified': certified,
         'J': cost, 'q_final_ratio': q_final_ratio, 'convergence_rate': fit[0],
+        'command_deviation': None if verification is None else verification.force_deviation,
+        'commands_reproduced': None if verification is None else verification.passed(),
+        'zero_force_ticks': int(len(record.forces) - computed),
         'W_max_increase': w_increase, 'W_tolerance': W_TOLERANCE,
         'W_within_tolerance': None if w_increase is None else bool(w_increase <= W_TOLERANCE),
         'W0': None if w is None else float(w[0]), 'W_final': None if w is None else float(w[-1]),
@@ -504,13 +517,14 @@ def _fmt(value, spec='.4g') -> str:
 
 
 REPORT_ROWS = [('mode', None), ('controller hash matches recording', 'controller_hash_matches'),
-               ('certified', 'certified'), ('J (Q = I, R = 0.1 I)', 'J'), ('|q_final| / |q_0|', 'q_final_ratio'),
+               ('certified', 'certified'), ('max |recomputed - recorded command|', 'command_deviation'),
+               ('commands reproduced (<= 1e-9)', 'commands_reproduced'), ('J (Q = I, R = 0.1 I)', 'J'), ('|q_final| / |q_0|', 'q_final_ratio'),
                ('convergence rate (1/s)', 'convergence_rate'), ('W0', 'W0'), ('W final', 'W_final'),
                ('W max rise / W0', 'W_max_increase'), (f'W rise <= {W_TOLERANCE:.0%}', 'W_within_tolerance'),
                ('duration (sim s)', 'duration_s'), ('wall duration (s)', 'wall_duration_s'),
                ('messages', 'messages'), ('measurements', 'measurements'), ('commands', 'commands'),
                ('dropped messages', 'dropped_messages'), ('republished measurements', 'duplicate_measurements'),
-               ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
+               ('zero-force ticks', 'zero_force_ticks'), ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
                ('tick period p99 (s)', 'tick_period_p99_s'), ('tick period max (s)', 'tick_period_max_s'),
                ('tick jitter std (s)', 'tick_jitter_std_s'), ('latency p50 (s)', 'latency_p50_s'),
                ('latency p99 (s)', 'latency_p99_s'), ('latency max (s)', 'latency_max_s'),

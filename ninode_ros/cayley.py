@@ -26,23 +26,8 @@ def cayley(w: jnp.ndarray) -> jnp.ndarray:
     u, v = w[:q], w[q:]
     z = u - u.T + v.T @ v
     eye = jnp.eye(q, dtype=w.dtype)
-    inverse = inverse_positive_real(eye + z)
+    inverse = jnp.linalg.inv(eye + z)
     return jnp.concatenate([inverse @ (eye - z), -2.0 * v @ inverse], axis=0)
-
-
-def inverse_positive_real(a: jnp.ndarray) -> jnp.ndarray:
-    """a^-1 for a square a whose symmetric part is >= I, by Gauss-Jordan elimination without pivoting.
-
-    No pivoting is needed: every Schur complement of such an a again has symmetric part >= I, so every pivot is >= 1.
-    Unrolled over the (small) dimension, it compiles to fused elementwise updates, much cheaper on CPU than a
-    LAPACK solve at these sizes, and differentiates the same way.
-    """
-    q = a.shape[0]
-    tableau = jnp.concatenate([a, jnp.eye(q, dtype=a.dtype)], axis=1)
-    for k in range(q):
-        pivot_row = tableau[k] / tableau[k, k]
-        tableau = (tableau - jnp.outer(tableau[:, k], pivot_row)).at[k].set(pivot_row)
-    return tableau[:, q:]
 
 
 def frobenius_norm(w: jnp.ndarray) -> jnp.ndarray:

@@ -18,10 +18,12 @@ Parameters
                         in the controller file (`controller.plant.eta`) is used, with a warning
   strict                refuse a plant whose content hash differs from the recorded one (default false: warn)
   require_certificate   refuse a controller without a certificate, i.e. lstm (default true)
-  mode                  'realtime' (default): tick at rate_hz from the latest measurement held over the step;
+  mode                  'realtime' (default): tick at rate_hz from the latest measurement held over the step, on
+                        the steady clock, or with use_sim_time on sim time: one tick per period boundary crossed by
+                        /clock (subscribed reliably; rclpy's own sim-time timers skip ticks);
                         'lockstep': exactly one step per new measurement (a repeated stamp is ignored)
   rate_hz               ticks per second (default 500); the step h = 1 / rate_hz (in lockstep with a plant file,
-                        h = the plant timestep, which rate_hz must match)
+                        h = the plant timestep)
   measurement_timeout   s after which the last measurement is stale (default 0.05; sim time when use_sim_time)
   z                     constant extra input for controllers with z_dim > 0 (default zeros)
   state_topic           measurement topic (default /joint_states)
@@ -57,6 +59,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
@@ -135,7 +138,7 @@ class ControllerNode(Node):
         configure_jax()
         import jax
         from ninode_ros import controllers
-        from ninode_ros.certificate import CertificateError, check_certificate, describe
+        from ninode_ros.certificate import describe
         from ninode_ros.param_file import ControllerFileError, load_controller
         from plant_sim.chain import ChainDescriptionError, load_chain, load_yaml, ros_parameters
         from plant_sim.dynamics import plant_eta
@@ -202,13 +205,12 @@ class ControllerNode(Node):
         if strict and chain is None:
             raise ControllerStartError('strict needs plant_params_file (to compare the plant hash)')
         if params.kind in ('ninode', 'linear_ni', 'ppf'):
-            try:
-                cert = check_certificate(params, eta)
-            except CertificateError as e:
-                raise ControllerStartError(f'{controller_file}: certificate against eta = {eta} ({eta_source}) '
-                                           f'fails: {e}') from None
-            log.info(f'certificate holds: {describe(cert)} ({eta_source})')
+            if chain is not None:      # load_controller checked it against plant_eta(chain) already
+                log.info(f'certificate holds: {describe(cert)} ({eta_source})')
+            else:
+                cert = self._check_certificate(params, eta, eta_source)
         elif require_certificate:
+
             raise ControllerStartError(f'{controller_file}: a {params.kind} controller has no stability certificate; '
                                        'set require_certificate:=false to run it anyway')
         else:
@@ -221,8 +223,7 @@ class ControllerNode(Node):
         self.joint_names = chain.joint_names if chain is not None else [f'mass_{i + 1}' for i in range(n)]
         if self.mode == 'lockstep' and chain is not None:
             if abs(1.0 / rate_hz - chain.timestep) > 1e-9 * chain.timestep:
-                raise ControllerStartError(f'lockstep: rate_hz = {rate_hz} gives h = {1.0 / rate_hz} s but the plant '
-                                           f'timestep is {chain.timestep} s (set rate_hz:={1.0 / chain.timestep})')
+                log.warn(f'lockstep: rate_hz = {rate_hz} ignored, h = the plant timestep {chain.timestep} s')
             self.h = chain.timestep
         else:
             self.h = 1.0 / rate_hz
@@ -268,19 +269,37 @@ class ControllerNode(Node):
         self.zero_force = [0.0] * n
         self.latest_q = None          # last valid positions (np array)
         self.latest_stamp_ns = None   # its header stamp
-        self.latest_received = None   # steady time (s) or node clock ns when it arrived
+        self.latest_received = None   # steady time (s) when it arrived
         self.last_answered_stamp = None
         self.last_problem = None
         self.stats = {'ticks': 0, 'zero_force_ticks': 0, 'invalid_measurements': 0, 'stale_ticks': 0,
                       'nonfinite_outputs': 0, 'repeated_stamps': 0, 'late_ticks': 0, 'missed_releases': 0}
         self.compute_times: list[float] = []
+        self.zero_kind = None         # why the last ticks published zero force (None: they did not)
+        self.zero_run = 0
         self.prev_release_ns = None
-        if self.mode == 'realtime':
-            clock = None if self.use_sim_time else Clock(clock_type=ClockType.STEADY_TIME)
-            self.period_ns = round(1e9 / rate_hz)
-            self.timer = self.create_timer(1.0 / rate_hz, self.on_timer, clock=clock)
+        self.period_ns = round(1e9 / rate_hz)
+        self.next_release_ns = None
+        self.sim_now_ns = None
+        if self.mode == 'realtime' and self.use_sim_time:
+            # rclpy's sim-time timers skip ticks (its /clock subscription is best effort, depth 1; measured 5-60 %
+            # lost): tick on a reliable /clock subscription instead, once per period boundary the clock crosses
+            self.create_subscription(ClockMsg, '/clock', self.on_clock, qos)
+        elif self.mode == 'realtime':
+            self.timer = self.create_timer(1.0 / rate_hz, self.on_timer,
+                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # -- parameters ------------------------------------------------------------------------------------------------
+    def _check_certificate(self, params, eta, eta_source):
+        from ninode_ros.certificate import CertificateError, check_certificate, describe
+        try:
+            cert = check_certificate(params, eta)
+        except CertificateError as e:
+            raise ControllerStartError(f'{self.controller_file}: certificate against eta = {eta} ({eta_source}) '
+                                       f'fails: {e}') from None
+        self.get_logger().info(f'certificate holds: {describe(cert)} ({eta_source})')
+        return cert
+
     def _declare(self, name, default):
         return self.declare_parameter(name, default, ParameterDescriptor(read_only=True)).value
 
@@ -329,12 +348,31 @@ class ControllerNode(Node):
             return
         self.latest_q = q
         self.latest_stamp_ns = stamp_ns
-        self.latest_received = self.get_clock().now().nanoseconds if self.use_sim_time else time.monotonic()
+        self.latest_received = time.monotonic()
         self.last_problem = None
 
+    def on_clock(self, msg: ClockMsg) -> None:
+        """use_sim_time: tick when sim time reaches the next release (period boundaries skipped are counted)."""
+        now = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+        self.sim_now_ns = now
+        if self.next_release_ns is None:
+            self.next_release_ns = now
+        if now < self.next_release_ns - self.period_ns:     # the clock went back: start over
+            self.next_release_ns = now
+        if now < self.next_release_ns:
+            return
+        due = (now - self.next_release_ns) // self.period_ns + 1
+        self.stats['missed_releases'] += due - 1
+        self.next_release_ns += due * self.period_ns
+        self.tick()
+
     def on_timer(self) -> None:
-        started = time.monotonic()
-        release_ns = self.timer_release_ns()
+        release_ns = time.monotonic_ns() + self.timer.time_until_next_call() - self.period_ns
+        self.tick()
+        self.account_deadline(release_ns)
+
+    def tick(self) -> None:
+        """One realtime tick from the latest measurement held (zero force if there is none, or it is stale)."""
         if self.latest_q is None:
             self.publish_zero(f'invalid measurement: {self.last_problem}' if self.last_problem
                               else 'no measurement yet')
@@ -344,23 +382,15 @@ class ControllerNode(Node):
                               f'{self.measurement_timeout} s)')
         else:
             self.compute_and_publish(self.latest_q)
-        self.account_deadline(release_ns, started)
 
     def measurement_age(self) -> float:
+        """Seconds since the measurement: sim time minus its stamp (use_sim_time), else wall time since arrival."""
         if self.use_sim_time:
-            return (self.get_clock().now().nanoseconds - self.latest_stamp_ns) * 1e-9
+            return (self.sim_now_ns - self.latest_stamp_ns) * 1e-9
         return time.monotonic() - self.latest_received
 
-    def timer_release_ns(self):
-        """The scheduled time of the current tick on the timer's clock: next call minus one period."""
-        if self.use_sim_time:
-            return None
-        return time.monotonic_ns() + self.timer.time_until_next_call() - self.period_ns
-
-    def account_deadline(self, release_ns, started: float) -> None:
+    def account_deadline(self, release_ns: int) -> None:
         """A tick is late if its commands were published after the next release (or its release was skipped)."""
-        if release_ns is None:
-            return
         if self.prev_release_ns is not None:
             skipped = round((release_ns - self.prev_release_ns) / self.period_ns) - 1
             if skipped > 0:
@@ -381,6 +411,9 @@ class ControllerNode(Node):
             return
         self.x2 = x2_next
         self.command_pub.publish(Float64MultiArray(data=force.tolist()))
+        if self.zero_kind is not None:
+            self.get_logger().info(f'control resumed after {self.zero_run} zero-force ticks')
+            self.zero_kind, self.zero_run = None, 0
         self.stats['ticks'] += 1
         self.compute_times.append(compute)
         self.state_pub.publish(Float64MultiArray(data=x2_next.tolist()))
@@ -388,10 +421,18 @@ class ControllerNode(Node):
         self.tick_time_pub.publish(Float64(data=compute))
 
     def publish_zero(self, reason: str) -> None:
+        """Publish zero force; warn at once when the reason changes, then at most once per WARN_PERIOD."""
         self.command_pub.publish(Float64MultiArray(data=self.zero_force))
         self.stats['ticks'] += 1
         self.stats['zero_force_ticks'] += 1
-        self.get_logger().warn(f'zero force: {reason}', throttle_duration_sec=WARN_PERIOD)
+        self.zero_run += 1
+        kind = reason.split(':')[0].split('(')[0].strip()
+        if kind != self.zero_kind:
+            self.zero_kind = kind
+            self.get_logger().warn(f'zero force: {reason}')
+        else:
+            self.get_logger().warn(f'zero force: {reason} ({self.zero_run} ticks so far)',
+                                   throttle_duration_sec=WARN_PERIOD)
 
     def on_reset(self, request, response):
         self.x2 = self.x2_initial.copy()

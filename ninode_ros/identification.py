@@ -103,7 +103,7 @@ def regression_matrix(positions, velocities, timestep: float, with_damping: bool
 def identify_chain(positions, velocities, forces, timestep: float, *, with_damping: bool = True,
                    damping=None, reference: ChainDescription | None = None,
                    valid_transitions=None) -> Identification:
-    """Least-squares identification of the chain from a recorded trajectory.
+    """Least-squares identification of the chain from one recorded trajectory.
 
     positions, velocities: (N+1, n) plant states q_k, v_k (recorded measurements, in order);
     forces: (N, n), forces[k] = the force applied during the step from state k to state k+1;
@@ -113,42 +113,70 @@ def identify_chain(positions, velocities, forces, timestep: float, *, with_dampi
     Guarantee: on data produced by plant_step / MuJoCo Euler with the given forces, the identified parameters equal the
     true ones up to round-off whenever the check on conditioning passes.
     """
+    return identify_trajectories([(positions, velocities, forces, valid_transitions)], timestep,
+                                 with_damping=with_damping, damping=damping, reference=reference)
+
+
+def _checked_trajectory(index: int, positions, velocities, forces, valid_transitions, timestep: float):
+    where = f'trajectory {index}: ' if index else ''
     q = np.asarray(positions, float)
     v = np.asarray(velocities, float)
     u = np.asarray(forces, float)
     if q.ndim != 2 or q.shape[0] < 2:
-        raise IdentificationError(f'positions: expected shape (N+1, n) with N >= 1, got {q.shape}')
+        raise IdentificationError(f'{where}positions: expected shape (N+1, n) with N >= 1, got {q.shape}')
     n = q.shape[1]
     if v.shape != q.shape:
-        raise IdentificationError(f'velocities: shape {v.shape} differs from positions {q.shape}')
+        raise IdentificationError(f'{where}velocities: shape {v.shape} differs from positions {q.shape}')
     if u.shape != (q.shape[0] - 1, n):
-        raise IdentificationError(f'forces: expected shape {(q.shape[0] - 1, n)} (one per transition), got {u.shape}')
+        raise IdentificationError(f'{where}forces: expected shape {(q.shape[0] - 1, n)} (one per transition), '
+                                  f'got {u.shape}')
     for name, a in (('positions', q), ('velocities', v), ('forces', u)):
         if not np.all(np.isfinite(a)):
-            raise IdentificationError(f'{name}: contains non-finite values')
-    if not (np.isfinite(timestep) and timestep > 0):
-        raise IdentificationError(f'timestep = {timestep!r} must be positive')
+            raise IdentificationError(f'{where}{name}: contains non-finite values')
     mask = np.ones(q.shape[0] - 1, bool) if valid_transitions is None else np.asarray(valid_transitions, bool)
     if mask.shape != (q.shape[0] - 1,):
-        raise IdentificationError(f'valid_transitions: expected shape {(q.shape[0] - 1,)}, got {mask.shape}')
-    if mask.sum() < 4:
-        raise IdentificationError(f'only {int(mask.sum())} usable transitions; need at least 4')
-
-    step_size = np.abs(timestep * v[1:][mask]).max()
-    kinematic = np.abs(q[1:] - q[:-1] - timestep * v[1:])[mask].max() / max(step_size, 1e-300)
+        raise IdentificationError(f'{where}valid_transitions: expected shape {(q.shape[0] - 1,)}, got {mask.shape}')
+    if mask.any():
+        step_size = np.abs(timestep * v[1:][mask]).max()
+        kinematic = np.abs(q[1:] - q[:-1] - timestep * v[1:])[mask].max() / max(step_size, 1e-300)
+    else:
+        kinematic = 0.0
     if kinematic > KINEMATIC_TOLERANCE:
         raise IdentificationError(
-            f'the samples do not follow q_(k+1) = q_k + h v_(k+1) with h = {timestep} (relative violation '
+            f'{where}the samples do not follow q_(k+1) = q_k + h v_(k+1) with h = {timestep} (relative violation '
             f'{kinematic:.3g}): wrong timestep, or samples that are not consecutive plant steps (dropped messages?)')
+    return q, v, u, mask, kinematic
 
-    a_all = regression_matrix(q, v, timestep, with_damping)
-    a_full = a_all.reshape(q.shape[0] - 1, n, -1)[mask].reshape(-1, a_all.shape[1])
-    target = u[mask].reshape(-1)
+
+def identify_trajectories(trajectories, timestep: float, *, with_damping: bool = True, damping=None,
+                          reference: ChainDescription | None = None) -> Identification:
+    """`identify_chain` over several recordings of the same chain at once: `trajectories` is a list of
+    (positions (N_i+1, n), velocities (N_i+1, n), forces (N_i, n), valid_transitions (N_i,) or None); the equations of
+    all their transitions form one least-squares problem. The identified initial state is that of the first."""
+    if not (np.isfinite(timestep) and timestep > 0):
+        raise IdentificationError(f'timestep = {timestep!r} must be positive')
+    if not trajectories:
+        raise IdentificationError('no trajectories to identify from')
+    checked = [_checked_trajectory(i, *t, timestep) for i, t in enumerate(trajectories)]
+    n = checked[0][0].shape[1]
+    if any(c[0].shape[1] != n for c in checked):
+        raise IdentificationError(f'trajectories have different numbers of masses: {[c[0].shape[1] for c in checked]}')
+    used = sum(int(c[3].sum()) for c in checked)
+    if used < 4:
+        raise IdentificationError(f'only {used} usable transitions; need at least 4')
     if not with_damping:
         fixed_d = np.zeros(n) if damping is None else np.asarray(damping, float)
         if fixed_d.shape != (n,):
             raise IdentificationError(f'damping: expected {n} values, got shape {fixed_d.shape}')
-        target = target - (v[1:][mask] * fixed_d).reshape(-1)
+    blocks, targets = [], []
+    for q, v, u, mask, _ in checked:
+        a_all = regression_matrix(q, v, timestep, with_damping)
+        blocks.append(a_all.reshape(q.shape[0] - 1, n, -1)[mask].reshape(-1, a_all.shape[1]))
+        target = u[mask].reshape(-1)
+        if not with_damping:
+            target = target - (v[1:][mask] * fixed_d).reshape(-1)
+        targets.append(target)
+    a_full, target = np.concatenate(blocks), np.concatenate(targets)
     if not np.any(target):
         raise IdentificationError('the recorded forces are all zero: nothing sets the scale of the parameters '
                                   '(identification needs a controlled or excited session)')
@@ -169,16 +197,34 @@ def identify_chain(positions, velocities, forces, timestep: float, *, with_dampi
     values = dict(zip(PARAMETER_NAMES, theta.reshape(-1, n)))
     if not with_damping:
         values['damping'] = fixed_d
+    q0, v0 = checked[0][0][0], checked[0][1][0]
     try:
         chain = ChainDescription(masses=values['masses'], k_linear=values['k_linear'], k_cubic=values['k_cubic'],
                                  damping=values['damping'], timestep=float(timestep),
-                                 initial_positions=q[0], initial_velocities=v[0])
+                                 initial_positions=q0, initial_velocities=v0)
     except ChainDescriptionError as e:
         raise IdentificationError(f'the identified parameters are not a physical chain ({e})') from None
     errors = relative_errors(chain, reference) if reference is not None else None
     return Identification(chain=chain, eta=plant_eta(chain), residual_rms=float(np.sqrt(np.mean(residual ** 2))),
-                          kinematic_residual=float(kinematic), condition_number=condition,
-                          n_transitions=int(mask.sum()), with_damping=with_damping, relative_errors=errors)
+                          kinematic_residual=float(max(c[4] for c in checked)), condition_number=condition,
+                          n_transitions=used, with_damping=with_damping, relative_errors=errors)
+
+
+def identify_sessions(records, *, with_damping: bool = True, reference: ChainDescription | None = None
+                      ) -> Identification:
+    """Identify the chain from recorded sessions (analysis.SessionRecord, e.g. `analysis.session_record(read_session(
+    path))`): every transition between consecutive plant steps, with the force the plant reports it applied
+    (JointState.effort of the state the step ended in) -- so lockstep and realtime sessions both work.
+    reference defaults to the first session's recorded plant description. All sessions must share one timestep."""
+    records = list(records)
+    if not records:
+        raise IdentificationError('no sessions to identify from')
+    timesteps = {r.chain.timestep for r in records}
+    if len(timesteps) != 1:
+        raise IdentificationError(f'sessions recorded at different timesteps {sorted(timesteps)}')
+    trajectories = [(r.q, r.v, r.effort[1:], r.transitions_valid) for r in records]
+    reference = records[0].chain if reference is None else reference
+    return identify_trajectories(trajectories, timesteps.pop(), with_damping=with_damping, reference=reference)
 
 
 def relative_errors(identified: ChainDescription, reference: ChainDescription) -> dict:

@@ -1,8 +1,8 @@
 """Fixed-step integrators for the controllers (math §5.1) and the energy-consistent chain step of §5.2.
 
 * `rk4_step`: classic RK4 for x' = f(x) (the controllers hold q inside f over the step). Explicit, 4 evaluations.
-* `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R) grad Phi(x) with J, R held over the
-  step: Phi(x') - Phi(x) = -h g^T R g <= 0 with g the discrete gradient, exact up to the fixed-point solver's residual.
+* `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R)(x) grad Phi(x), J and R taken at the
+  midpoint: Phi(x') - Phi(x) = -h g^T R g <= 0 with g the discrete gradient, exact up to the fixed-point residual.
   Fixed iteration count, so it jits and differentiates like a loop.
 * `implicit_midpoint_linear_step`: x' = x + h (A (x + x')/2 + b), solved exactly; for a quadratic storage it IS the
   discrete gradient step.
@@ -45,16 +45,17 @@ def discrete_gradient(potential: Callable, x: jnp.ndarray, x_next: jnp.ndarray) 
     return grad_mid + jnp.where(degenerate, 0.0, mismatch / safe_squared) * step
 
 
-def discrete_gradient_step(potential: Callable, matrix: jnp.ndarray, x: jnp.ndarray, h, iterations: int) -> jnp.ndarray:
-    """x' = x + h * matrix @ discrete_gradient(x, x'), by `iterations` fixed-point sweeps from an explicit Euler guess.
+def discrete_gradient_step(potential: Callable, structure: Callable, x: jnp.ndarray, h, iterations: int) -> jnp.ndarray:
+    """x' = x + h M(mid) discrete_gradient(x, x'), mid = (x + x')/2, M = structure(mid) = J - R (J skew, R >= 0),
+    by `iterations` fixed-point sweeps from an explicit Euler guess. Second order (symmetric in x, x').
 
-    With matrix = J - R (J skew, R >= 0): Phi(x') - Phi(x) = -h g^T R g <= 0 for g = discrete_gradient(x, x'), exact
-    up to the fixed-point residual (the sweep contracts when h |matrix| Lip(grad Phi) / 2 < 1).
+    Guarantee: Phi(x') - Phi(x) = -h g^T R(mid) g <= 0 for g = discrete_gradient(x, x'), exact up to the fixed-point
+    residual (the sweep contracts when h |M| Lip(grad Phi) / 2 < 1).
     """
-    guess = x + h * matrix @ jax.grad(potential)(x)
+    guess = x + h * structure(x) @ jax.grad(potential)(x)
 
     def sweep(_, x_next):
-        return x + h * matrix @ discrete_gradient(potential, x, x_next)
+        return x + h * structure(0.5 * (x + x_next)) @ discrete_gradient(potential, x, x_next)
 
     return jax.lax.fori_loop(0, iterations, sweep, guess)
 

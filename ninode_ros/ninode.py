@@ -66,8 +66,8 @@ class NinodeConfig:
     depth: int = 1
     activation: str = 'tanh'
     gamma0: float = 1.0
-    tau_g: float = 10.0
-    tau_c: float = 10.0
+    tau_g: float = 4.0
+    tau_c: float = 4.0
     jr_hidden: tuple[int, ...] = (32, 32)
     eps: float = 1e-2
     j_bound: float = 1.0
@@ -177,13 +177,16 @@ def vector_field(config: NinodeConfig, explicit: dict, x2, q, z=None):
 def step(config: NinodeConfig, explicit: dict, x2, q, z, h):
     """Advance x2 over h with q (and z) held, by the configured integrator; returns (x2_next, C2(x2_next)).
 
-    'discrete_gradient': J2, R2 frozen at x2_k; Phi(x2_next, q) - Phi(x2, q) = -h g^T R2 g <= 0 to solver tolerance.
+    'discrete_gradient': J2, R2 at the midpoint; Phi(x2_next, q) - Phi(x2, q) = -h g^T R2 g <= 0 to solver tolerance.
     """
     if config.integrator == 'rk4':
         x2_next = rk4_step(lambda x: vector_field(config, explicit, x, q, z), x2, h)
     else:
-        j2, r2 = structure_matrices(config, explicit, x2, z)
-        x2_next = discrete_gradient_step(lambda x: potential(config, explicit, x, q), j2 - r2, x2, h,
+        def structure(x):
+            j2, r2 = structure_matrices(config, explicit, x, z)
+            return j2 - r2
+
+        x2_next = discrete_gradient_step(lambda x: potential(config, explicit, x, q), structure, x2, h,
                                          config.dg_iterations)
     return x2_next, output(config, explicit, x2_next)
 

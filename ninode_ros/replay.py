@@ -26,6 +26,7 @@ import numpy as np
 
 VERIFY_TOLERANCE = 1e-9
 DEFAULT_PLAYBACK_DEPTH = 10
+ACK_TIMEOUT = 5.0       # s a finished playback waits for reliable subscribers to acknowledge
 
 
 class ReplayError(ValueError):
@@ -127,6 +128,7 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, wait_for_s
          log=print) -> dict[str, int]:
     """Publish the recording on ROS 2 (rclpy must be initialised). Returns the number of messages published per
     topic. wait_for_subscribers > 0: first wait up to that many seconds until every topic has a subscriber."""
+    from rclpy.duration import Duration
     from rclpy.node import Node
 
     from ninode_ros.recorder_node import message_class
@@ -156,13 +158,16 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, wait_for_s
                 publishers[topic].publish(data)
                 counts[topic] += 1
             if not loop:
+                # reliable subscribers get everything before the publishers go away
+                for publisher in publishers.values():
+                    publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
                 return counts
     finally:
         node.destroy_node()
 
 
 # ------------------------------------------------------------------------------------------------ verification
-REALTIME_CANDIDATES = 8
+MAX_CANDIDATES = 200     # realtime: most measurements tried per tick (a held measurement is at most this old)
 
 
 def node_tick(params, h, z):
@@ -195,6 +200,8 @@ class Verification:
     state_deviation: float | None
     first_bad_tick: int | None
     note: str = ''
+    measurement_rows: np.ndarray | None = None   # the measurement (distinct-stamp row) each compared tick used
+    command_rows: np.ndarray | None = None       # the recorded command each compared tick produced
 
     def passed(self, tolerance: float = VERIFY_TOLERANCE) -> bool:
         return self.ticks > 0 and self.force_deviation <= tolerance
@@ -214,11 +221,11 @@ def verify_commands(record, params, tolerance: float = VERIFY_TOLERANCE) -> Veri
     Lockstep: one tick per distinct measurement, in order, from x2 = 0 (command k answers measurement k; the pairing
     is checked against the plant's applied forces). Realtime: the controller ticked on a timer with the latest
     measurement it had, which the recording does not name; each computed tick (one /ninode_controller/state
-    message) is matched to the recent measurement (the last REALTIME_CANDIDATES published before its command) whose
-    recomputed force is closest, and x2 is carried along the recomputed chain.
+    message) is matched to the measurement that reproduces its force, searched newest first among those published
+    before its command and not older than the previous tick's, and x2 is carried along the recomputed chain.
     """
     tick, x2 = node_tick(params, record.h, controller_z(params, record))
-    force_dev, state_dev, first_bad = [], [], None
+    force_dev, state_dev, first_bad, rows, command_rows = [], [], None, [], []
     if record.mode == 'lockstep':
         pairs = record.lockstep_pairs()
         have_state = record.x2 is not None and len(record.x2) >= pairs
@@ -230,35 +237,44 @@ def verify_commands(record, params, tolerance: float = VERIFY_TOLERANCE) -> Veri
                 state_dev.append(float(np.max(np.abs(x2 - record.x2[k]))))
             if first_bad is None and force_dev[-1] > tolerance:
                 first_bad = k
+        rows = command_rows = list(range(pairs))
         note = f'{pairs} measurements answered one to one'
     else:
         if record.x2 is None:
             raise ReplayError(f'{record.path}: a realtime session needs /ninode_controller/state to pair ticks')
         command_index = np.searchsorted(record.command_publish_ns, record.state_publish_ns, side='right') - 1
-        for j, c in enumerate(command_index):
-            newest = np.searchsorted(record.all_publish_ns, record.command_publish_ns[c], side='right')
-            stamps = record.all_stamp_ns[max(0, newest - 4 * REALTIME_CANDIDATES):newest][::-1]
-            candidates = [s for i, s in enumerate(stamps) if s not in stamps[:i]][:REALTIME_CANDIDATES]
+        newest_rows = np.searchsorted(record.measurement_publish_ns, record.command_publish_ns[command_index],
+                                      side='right') - 1
+        oldest = 0
+        for j, (c, newest) in enumerate(zip(command_index, newest_rows)):
+            # the controller uses its latest measurement, so the stamps it uses never go back: try the one the
+            # previous tick used (held), then from the newest published before the command back towards it
             best = None
-            for stamp in candidates:
-                row = int(np.searchsorted(record.stamp_ns, stamp))
+            newer = range(int(newest), max(oldest, int(newest) - MAX_CANDIDATES), -1)
+            for row in ([oldest] if oldest <= newest else []) + list(newer):
                 x2_next, force, _ = tick(x2, record.q[row])
                 deviation = float(np.max(np.abs(np.asarray(force) - record.forces[c])))
                 if best is None or deviation < best[0]:
-                    best = (deviation, np.asarray(x2_next))
+                    best = (deviation, np.asarray(x2_next), row)
+                if deviation <= tolerance:
+                    break
+            command_rows.append(int(c))
             if best is None:
                 force_dev.append(math.inf)
+                rows.append(-1)
             else:
                 force_dev.append(best[0])
-                x2 = best[1]
+                x2, oldest = best[1], best[2]
+                rows.append(best[2])
                 state_dev.append(float(np.max(np.abs(x2 - record.x2[j]))))
             if first_bad is None and force_dev[-1] > tolerance:
                 first_bad = j
-        note = (f'{len(command_index)} computed ticks, each matched to the closest of the '
-                f'{REALTIME_CANDIDATES} latest measurements (the recording does not name the measurement a tick used)')
+        note = (f'{len(command_index)} computed ticks, each matched to the measurement it used (the previous '
+                "tick's, or a newer one published before its command; the recording does not name it)")
     return Verification(mode=record.mode, ticks=len(force_dev),
                         force_deviation=max(force_dev) if force_dev else math.inf,
-                        state_deviation=max(state_dev) if state_dev else None, first_bad_tick=first_bad, note=note)
+                        state_deviation=max(state_dev) if state_dev else None, first_bad_tick=first_bad, note=note,
+                        measurement_rows=np.asarray(rows, np.int64), command_rows=np.asarray(command_rows, np.int64))
 
 
 def run_verify(args) -> int:

@@ -139,6 +139,7 @@ class PlantNode(Node):
         self.resends = 0
         self.slipped_steps = 0
         self.paused = True
+        self.first_resume_wall = None
         self.finished = Future()
         # lockstep handshake state
         self.awaiting_answer = False
@@ -227,13 +228,17 @@ class PlantNode(Node):
         if self.mode == 'realtime':
             self.step_timer.cancel()
         if not self.finished.done():
-            self.get_logger().info(f'done: {self.steps_taken} steps, sim time {self.sim_time_ticks * self.chain.timestep:.6g} s')
+            wall = time.monotonic() - self.first_resume_wall if self.first_resume_wall else 0.0
+            self.get_logger().info(f'done: {self.steps_taken} steps, sim time '
+                                   f'{self.sim_time_ticks * self.chain.timestep:.6g} s, {wall:.3f} s wall since start'
+                                   + (f' ({self.steps_taken / wall:.0f} steps/s)' if wall else ''))
             self.finished.set_result(self.steps_taken)
 
     def resume(self) -> None:
         if self.finished.done() or not self.paused:
             return
         self.paused = False
+        self.first_resume_wall = self.first_resume_wall or time.monotonic()
         if self.mode == 'realtime':
             self.publish_state()
             self.schedule_start = time.monotonic()
@@ -359,7 +364,7 @@ class PlantNode(Node):
         return (f'plant: {self.steps_taken} steps, {self.rejected_commands} rejected commands, '
                 f'{self.unexpected_commands} unexpected, {self.resends} resends, {self.slipped_steps} slipped')
 
-    def flush(self, timeout: float = 2.0) -> None:
+    def flush(self, timeout: float = 0.5) -> None:
         """Wait (bounded) until every reliable subscriber acknowledged the last published messages."""
         for pub in (self.joint_state_pub, self.clock_pub):
             pub.wait_for_all_acked(Duration(seconds=timeout))

@@ -69,6 +69,7 @@ def test_rollout_batch_and_remat_blocks_give_the_same_values_and_gradients():
     def total(p, block):
         return closed_loop.cost(closed_loop.rollout(p, ARRAYS, Q0, V0, 200, checkpoint_every=block))
 
+    params = make_controller('linear_ni', seed=3)   # (a cheap compile; the remat logic does not depend on the kind)
     j_plain, g_plain = jax.jit(jax.value_and_grad(lambda p: total(p, 0)))(params)
     j_remat, g_remat = jax.jit(jax.value_and_grad(lambda p: total(p, 40)))(params)
     assert float(j_plain) == pytest.approx(float(j_remat), rel=1e-14)

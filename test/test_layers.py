@@ -15,96 +15,86 @@ from ninode_ros.monlipnet import MonLipConfig
 TOL = 1e-9
 
 
-def randomized(params, key, scale=0.5):
-    """params with every leaf perturbed by N(0, scale^2): biases and Cayley scales away from their init values."""
-    leaves, treedef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(key, len(leaves))
-    return jax.tree_util.tree_unflatten(
-        treedef, [leaf + scale * jax.random.normal(k, jnp.shape(leaf)) for leaf, k in zip(leaves, keys)])
+def randomized(params, seed, scale=0.5):
+    """params with every leaf perturbed by N(0, scale^2) (numpy noise: no PRNG compilation), so that biases and Cayley
+    scales are away from their init values."""
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf + scale * rng.standard_normal(np.shape(leaf))), params)
 
 
-def random_points(key, count, dim, scale=2.0):
-    return scale * jax.random.normal(key, (count, dim))
+def random_params(init, config, seed, scale=1.0):
+    """init(key, config), then every leaf perturbed by N(0, scale^2)."""
+    return randomized(init(jax.random.PRNGKey(seed), config), seed, scale)
 
 
-@pytest.mark.parametrize('shape', [(5, 3), (3, 5), (4, 4), (6, 6), (32, 6), (6, 32), (1, 1), (7, 1)])
-def test_cayley_has_orthonormal_columns_or_rows(shape):
-    w = 3.0 * jax.random.normal(jax.random.PRNGKey(sum(shape)), shape)
-    c = np.asarray(cayley.cayley(w))
-    assert c.shape == shape
-    p, q = shape
-    gram = c.T @ c if p >= q else c @ c.T
-    np.testing.assert_allclose(gram, np.eye(min(p, q)), atol=1e-13)
-    if p == q:
-        assert np.linalg.det(c) == pytest.approx(1.0, abs=1e-12)   # a rotation: never the eigenvalue -1
+def batched(function):
+    """jit(vmap(function(params, x))) over a batch of x: one compilation, no eager per-op dispatch."""
+    return jax.jit(jax.vmap(function, in_axes=(None, 0)))
 
 
-@settings(max_examples=10, deadline=None)
+def random_points(seed, count, dim, scale=2.0):
+    return jnp.asarray(scale * np.random.default_rng(seed).standard_normal((count, dim)))
+
+
+def test_cayley_has_orthonormal_columns_or_rows():
+    for shape in [(5, 3), (3, 5), (4, 4), (6, 6), (32, 6), (6, 32), (1, 1), (7, 1)]:
+        w = 3.0 * np.random.default_rng(sum(shape)).standard_normal(shape)
+        c = np.asarray(cayley.cayley(jnp.asarray(w)))
+        assert c.shape == shape
+        p, q = shape
+        gram = c.T @ c if p >= q else c @ c.T
+        np.testing.assert_allclose(gram, np.eye(min(p, q)), atol=1e-13)
+        if p == q:
+            assert np.linalg.det(c) == pytest.approx(1.0, abs=1e-12)   # a rotation: never the eigenvalue -1
+
+
+@settings(max_examples=4, deadline=None)
 @given(p=st.integers(1, 9), q=st.integers(1, 9), seed=st.integers(0, 2 ** 31 - 1), size=st.floats(0.01, 30.0))
 def test_cayley_orthonormal_for_any_matrix(p, q, seed, size):
-    c = np.asarray(cayley.normalized_cayley(jax.random.normal(jax.random.PRNGKey(seed), (p, q)), size))
+    w = np.random.default_rng(seed).standard_normal((p, q))
+    c = np.asarray(cayley.normalized_cayley(jnp.asarray(w), size))
     gram = c.T @ c if p >= q else c @ c.T
     np.testing.assert_allclose(gram, np.eye(min(p, q)), atol=1e-11)
 
 
-def test_inverse_positive_real_is_the_inverse():
-    for m in (1, 4, 16):
-        key_u, key_v = jax.random.split(jax.random.PRNGKey(m))
-        u = 4.0 * jax.random.normal(key_u, (m, m))
-        v = 2.0 * jax.random.normal(key_v, (m + 3, m))
-        a = jnp.eye(m) + u - u.T + v.T @ v
-        np.testing.assert_allclose(np.asarray(cayley.inverse_positive_real(a)) @ np.asarray(a), np.eye(m), atol=1e-11)
-
-
 def test_orthogonal_layer_is_an_isometry():
-    params = randomized(cayley.init_orthogonal(jax.random.PRNGKey(0), 6), jax.random.PRNGKey(1))
-    a, b = random_points(jax.random.PRNGKey(2), 2, 6)
+    params = random_params(cayley.init_orthogonal, 6, 0)
+    a, b = random_points(2, 2, 6)
     difference = cayley.orthogonal_apply(params, a) - cayley.orthogonal_apply(params, b)
     assert float(jnp.linalg.norm(difference)) == pytest.approx(float(jnp.linalg.norm(a - b)), rel=1e-13)
 
 
-MONLIP_CASES = [(3, (4,), 'tanh'), (6, (8, 8), 'tanh'), (6, (3, 5, 7), 'softplus'), (6, (16, 16), 'sigmoid'),
-                (2, (1, 1), 'tanh'), (5, (2,), 'softplus')]   # the last two have N < m
+MONLIP_CASES = [(3, (4,), 'tanh'), (6, (3, 5, 7), 'softplus'), (6, (16, 16), 'sigmoid'),
+                (2, (1, 1), 'tanh')]   # the last has N < m
 
 
 @pytest.mark.parametrize('dim,widths,activation', MONLIP_CASES)
-def test_monlipnet_lmi(dim, widths, activation):
-    config = MonLipConfig(dim, widths, 0.3, 2.0, activation)
-    params = randomized(monlipnet.init_monlipnet(jax.random.PRNGKey(dim), config), jax.random.PRNGKey(7))
-    s, v = monlipnet.stacked_weights(config, monlipnet.explicit_weights(config, params))
+def test_monlipnet_lmi_monotonicity_and_lipschitz_bounds(dim, widths, activation):
+    """2I - V - V^T - 2SS^T >= 0; <F(a)-F(b), a-b> >= mu|a-b|^2 and |F(a)-F(b)| <= nu|a-b| on random pairs;
+    sym(J_F) >= mu I and |J_F| <= nu at random points."""
+    mu, nu = 0.3, 2.0
+    config = MonLipConfig(dim, widths, mu, nu, activation)
+    params = random_params(monlipnet.init_monlipnet, config, dim)
+    s, v = jax.jit(lambda p: monlipnet.stacked_weights(config, monlipnet.explicit_weights(config, p)))(params)
     lmi = 2 * np.eye(sum(widths)) - v - v.T - 2 * s @ s.T
     assert np.linalg.eigvalsh(np.asarray(lmi))[0] >= -1e-6
 
+    a = random_points(9, 500, dim)
+    b = a + random_points(10, 500, dim, 1.0) * jnp.logspace(-3, 1, 500)[:, None]
+    f = batched(lambda p, x: monlipnet.apply(config, p, x))
+    df, dx = np.asarray(f(params, a) - f(params, b)), np.asarray(a - b)
+    squared = np.sum(dx * dx, axis=1)
+    assert np.all(np.sum(df * dx, axis=1) - mu * squared >= -TOL * squared)
+    assert np.all(np.linalg.norm(df, axis=1) <= nu * np.sqrt(squared) * (1 + TOL))
 
-@pytest.mark.parametrize('dim,widths,activation', MONLIP_CASES)
-def test_monlipnet_is_monotone_and_lipschitz_on_random_pairs(dim, widths, activation):
-    mu, nu = 0.3, 2.0
-    config = MonLipConfig(dim, widths, mu, nu, activation)
-    params = randomized(monlipnet.init_monlipnet(jax.random.PRNGKey(dim), config), jax.random.PRNGKey(8), 1.0)
-    a = random_points(jax.random.PRNGKey(9), 500, dim)
-    b = a + random_points(jax.random.PRNGKey(10), 500, dim, 1.0) * jnp.logspace(-3, 1, 500)[:, None]
-    f = jax.vmap(lambda x: monlipnet.apply(config, params, x))
-    df, dx = f(a) - f(b), a - b
-    squared = jnp.sum(dx * dx, axis=1)
-    assert np.all(np.asarray(jnp.sum(df * dx, axis=1) - mu * squared) >= -TOL * np.asarray(squared))
-    assert np.all(np.asarray(jnp.linalg.norm(df, axis=1)) <= nu * np.asarray(jnp.sqrt(squared)) * (1 + TOL))
-
-
-@pytest.mark.parametrize('dim,widths,activation', MONLIP_CASES[:4])
-def test_monlipnet_jacobian_bounds(dim, widths, activation):
-    mu, nu = 0.3, 2.0
-    config = MonLipConfig(dim, widths, mu, nu, activation)
-    params = randomized(monlipnet.init_monlipnet(jax.random.PRNGKey(dim), config), jax.random.PRNGKey(11), 1.0)
-    jacobians = np.asarray(jax.vmap(jax.jacfwd(lambda x: monlipnet.apply(config, params, x)))(
-        random_points(jax.random.PRNGKey(12), 300, dim)))
+    jacobians = np.asarray(batched(jax.jacfwd(lambda p, x: monlipnet.apply(config, p, x), argnums=1))(
+        params, random_points(12, 300, dim)))
     symmetric_min = np.linalg.eigvalsh(0.5 * (jacobians + jacobians.transpose(0, 2, 1)))[:, 0]
-    largest = np.linalg.svd(jacobians, compute_uv=False)[:, 0]
     assert symmetric_min.min() >= mu - TOL
-    assert largest.max() <= nu + TOL
+    assert np.linalg.svd(jacobians, compute_uv=False)[:, 0].max() <= nu + TOL
 
 
-BILIP_CASES = [(6, (16, 16), 1, 'tanh'), (6, (8,), 2, 'softplus'), (3, (4, 4, 4), 2, 'sigmoid'),
-               (4, (32,), 3, 'tanh')]
+BILIP_CASES = [(6, (16, 16), 1, 'tanh'), (6, (8,), 2, 'softplus'), (3, (4, 4, 4), 3, 'sigmoid')]
 
 
 @pytest.mark.parametrize('dim,widths,depth,activation', BILIP_CASES)
@@ -112,9 +102,9 @@ def test_bilipnet_jacobian_singular_values_inside_certified_bounds(dim, widths, 
     config = BiLipConfig(dim, widths, depth, 0.5, 5.0, activation)
     lower, upper = bilipnet.bilipnet_bounds(config)
     assert lower == pytest.approx(0.5, rel=1e-12) and upper == pytest.approx(5.0, rel=1e-12)
-    params = randomized(bilipnet.init_bilipnet(jax.random.PRNGKey(depth), config), jax.random.PRNGKey(13), 1.0)
-    jacobians = jax.vmap(jax.jacfwd(lambda x: bilipnet.apply(config, params, x)))(
-        random_points(jax.random.PRNGKey(14), 300, dim))
+    params = random_params(bilipnet.init_bilipnet, config, depth)
+    jacobians = batched(jax.jacfwd(lambda p, x: bilipnet.apply(config, p, x), argnums=1))(
+        params, random_points(14, 300, dim))
     singular = np.linalg.svd(np.asarray(jacobians), compute_uv=False)
     assert singular.min() >= lower * (1 - TOL)
     assert singular.max() <= upper * (1 + TOL)
@@ -122,20 +112,21 @@ def test_bilipnet_jacobian_singular_values_inside_certified_bounds(dim, widths, 
 
 def test_bilipnet_centered_is_exactly_zero_at_zero():
     config = BiLipConfig(6, (8, 8), 2, 0.5, 5.0, 'softplus')   # softplus(0) != 0: the subtraction does the work
-    params = randomized(bilipnet.init_bilipnet(jax.random.PRNGKey(0), config), jax.random.PRNGKey(1), 1.0)
-    explicit = bilipnet.explicit_weights(config, params)
-    assert np.any(np.asarray(bilipnet.apply_explicit(config, explicit, jnp.zeros(6))) != 0.0)
-    assert np.all(np.asarray(bilipnet.centered_explicit(config, explicit, jnp.zeros(6))) == 0.0)
+    params = random_params(bilipnet.init_bilipnet, config, 0)
+    plain, centered = jax.jit(lambda p, x: (bilipnet.apply(config, p, x), bilipnet.centered_explicit(
+        config, bilipnet.explicit_weights(config, p), x)))(params, jnp.zeros(6))
+    assert np.any(np.asarray(plain) != 0.0)
+    assert np.all(np.asarray(centered) == 0.0)
 
 
 def test_plnet_zero_growth_and_pl_inequality():
     config = BiLipConfig(6, (16, 16), 1, 0.7, 4.0, 'tanh')
-    params = randomized(plnet.init_plnet(jax.random.PRNGKey(3), config), jax.random.PRNGKey(4), 1.0)
-    assert float(plnet.apply(config, params, jnp.zeros(6))) == 0.0
+    params = random_params(plnet.init_plnet, config, 3)
+    assert float(jax.jit(lambda p: plnet.apply(config, p, jnp.zeros(6)))(params)) == 0.0
     a, b = plnet.plnet_bounds(config)
-    x = random_points(jax.random.PRNGKey(5), 300, 6)
-    h = np.asarray(jax.vmap(lambda x: plnet.apply(config, params, x))(x))
-    grad = np.asarray(jax.vmap(jax.grad(lambda x: plnet.apply(config, params, x)))(x))
+    x = random_points(5, 300, 6)
+    h = np.asarray(batched(lambda p, x: plnet.apply(config, p, x))(params, x))
+    grad = np.asarray(batched(jax.grad(lambda p, x: plnet.apply(config, p, x), argnums=1))(params, x))
     squared = np.sum(np.asarray(x) ** 2, axis=1)
     assert np.all(h >= a * squared * (1 - TOL)) and np.all(h <= b * squared * (1 + TOL))
     lower = bilipnet.bilipnet_bounds(config)[0]

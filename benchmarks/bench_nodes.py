@@ -1,0 +1,116 @@
+"""Benchmarks of the ROS nodes as processes (prints figures; asserts nothing).
+
+    .venv/bin/python benchmarks/bench_nodes.py [--controller params/<trained>.yaml] [--steps 5000] [--seconds 10]
+
+1. lockstep steps/s: plant + controller, and plant + controller + recorder (the `ninode session` set-up), N steps;
+   wall time from unpausing the plant until it exits.
+2. controller tick compute time p50/p99: measured inside the node around the compiled step (the controller's exit
+   summary), from the lockstep run.
+3. realtime on-time rate at 500 Hz and 1 kHz (plant timestep = controller period, real_time_factor 1) for --seconds
+   each, at normal priority and, where allowed, with the plant and the controller under `chrt -f 50`. A tick is on
+   time if its command was published before the next release of the controller's steady-clock timer (a skipped
+   release counts as late).
+Targets (issue 5): tick p99 <= 200 us; >= 99 % on time at 500 Hz; >= 99.9 % at 1 kHz with chrt; lockstep >= 1500/s.
+Without --controller a certified NINODE (random initialisation, default config) is generated for the paper's plant.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from ninode_ros.ros_env import node_executable, ros_environment  # noqa: E402
+from ninode_ros.session import Session, node_commands, plant_controller_topics  # noqa: E402
+
+
+def generated_controller(folder: Path, plant_file: Path) -> Path:
+    from ninode_ros.jax_config import configure_jax
+    configure_jax()
+    from ninode_ros import controllers, param_file
+    from plant_sim.chain import load_chain
+    from plant_sim.dynamics import plant_eta
+    chain = load_chain(plant_file)
+    path = folder / 'ninode_random.yaml'
+    param_file.save_controller(path, controllers.init_controller('ninode', {'n': chain.n}, 0, plant_eta(chain)),
+                               plant=chain)
+    return path
+
+
+def plant_with_timestep(folder: Path, plant_file: Path, timestep: float) -> Path:
+    import dataclasses
+    from plant_sim.chain import load_chain, save_chain
+    path = folder / f'plant_h{timestep:g}.yaml'
+    save_chain(dataclasses.replace(load_chain(plant_file), timestep=timestep), path)
+    return path
+
+
+def run(label, folder, plant_file, controller_file, mode, steps, timestep, record=False, prefix=None):
+    """One session; returns (steps per wall second, the controller's summary dict)."""
+    log_dir = folder / label
+    run.count = getattr(run, 'count', 0) + 1
+    env = ros_environment(domain_id=1 + (os.getpid() + run.count) % 100, log_dir=log_dir)
+    exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
+    mcap = log_dir / 'session.mcap' if record else None
+    commands = node_commands(exes, plant_file, controller_file, mcap, mode, steps * timestep, rate_hz=1.0 / timestep,
+                             prefix=prefix)
+    session = Session(commands, env, log_dir, topics=None if record else plant_controller_topics())
+    try:
+        session.start()
+        session.wait_until_connected(300)
+        wall = session.run_plant(steps / 20 + 120)
+    finally:
+        codes = session.stop()
+    if any(code not in (0, None) for code in codes.values()):
+        raise RuntimeError(f'{label}: exit codes {codes}; logs in {log_dir}')
+    return steps / wall, session.controller_summary()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--plant', type=Path, default=REPO / 'params' / 'plant_3mass.yaml')
+    parser.add_argument('--controller', type=Path)
+    parser.add_argument('--steps', type=int, default=5000, help='lockstep steps (default 5000)')
+    parser.add_argument('--seconds', type=float, default=10.0, help='realtime seconds per run (default 10)')
+    parser.add_argument('--no-chrt', action='store_true')
+    args = parser.parse_args()
+    os.environ.pop('ROS_DOMAIN_ID', None)
+    chrt_ok = not args.no_chrt and subprocess.run(['chrt', '-f', '50', 'true'], capture_output=True).returncode == 0
+    with tempfile.TemporaryDirectory(prefix='bench_nodes_') as tmp:
+        folder = Path(tmp)
+        controller = args.controller or generated_controller(folder, args.plant)
+        from plant_sim.chain import load_chain
+        h = load_chain(args.plant).timestep
+        print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}')
+        rate, summary = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h)
+        print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]')
+        print(f'controller tick compute (lockstep):  p50 {1e6 * summary["compute_p50_s"]:5.0f} us, '
+              f'p99 {1e6 * summary["compute_p99_s"]:5.0f} us, max {1e6 * summary["compute_max_s"]:5.0f} us '
+              f'[target p99 <= 200 us]')
+        rate, _ = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, record=True)
+        print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s')
+        for hz, target in ((500, '>= 99 %'), (1000, '>= 99.9 % with chrt')):
+            timestep = 1.0 / hz
+            plant_file = args.plant if abs(timestep - h) < 1e-12 else plant_with_timestep(folder, args.plant, timestep)
+            steps = round(args.seconds * hz)
+            for priority in (['normal', 'chrt -f 50'] if chrt_ok else ['normal']):
+                prefix = {'plant': ['chrt', '-f', '50'], 'controller': ['chrt', '-f', '50']} \
+                    if priority != 'normal' else None
+                _, s = run(f'rt{hz}_{priority[:4]}', folder, plant_file, controller, 'realtime', steps, timestep,
+                           prefix=prefix)
+                late = s['late_ticks'] + s['missed_releases']
+                print(f'realtime {hz:4d} Hz, {priority:10s}:   on time {100 * s["on_time_fraction"]:7.3f} % '
+                      f'({late} late of {s["ticks"] + s["missed_releases"]}), compute p99 '
+                      f'{1e6 * s["compute_p99_s"]:.0f} us   [target {target}]')
+        if not chrt_ok:
+            print('chrt -f 50 not permitted here: realtime runs at normal priority only')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""`ninode train --from-mcap SESSION.mcap [...]`: identify the plant from recordings, fine-tune on it, certify on it.
+
+1. Identify the chain from every recorded plant step of the sessions (`identification.identify_sessions`: exact
+   linear least squares on MuJoCo's Euler step with the forces the plant applied).
+2. Start from the controller the (first) session ran -- the parameter file its metadata names -- or a given file.
+   For the certified kinds the design constant is re-targeted to the identified plant: the same weights with
+   config.eta_design = eta_identified (every certified family bounds its gain by rho * eta_design, so the controller
+   is certified, with margin 1 - rho, for the identified plant whatever the recorded one was).
+3. Train (`training.train`, the training cost and optimiser) on the identified chain from the initial states found
+   in the recordings (the first measurement of each session).
+4. Write the parameter file with the identified plant (`param_file.save_controller(plant=identified)`): its
+   certificate is computed against the identified eta, and it records where it came from in its metadata.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ninode_ros.identification import Identification, IdentificationError, format_identification, identify_sessions
+
+
+class OfflineTrainingError(ValueError):
+    """Recordings that cannot be trained from as asked; the message names the file and the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FineTuneResult:
+    """params: the trained controller (certified against identification.eta for certified kinds);
+    start_params: what training started from (after re-targeting); identification; initial_states (q0s, v0s);
+    history: training.train's history; cost_before/cost_after: mean training cost of start_params / params on the
+    identified plant over the initial states; recorded_plant: the first session's recorded plant description."""
+
+    params: object
+    start_params: object
+    original_params: object
+    identification: Identification
+    initial_states: tuple
+    history: dict
+    cost_before: float
+    cost_after: float
+    sources: tuple
+    recorded_plant: object
+
+
+def retarget(params, eta: float):
+    """The same weights designed for a plant constant `eta` (config.eta_design = eta) for the certified kinds;
+    unchanged for kinds without a design constant (lstm)."""
+    from ninode_ros.controllers import ControllerParams
+
+    if not hasattr(params.config, 'eta_design'):
+        return params
+    return ControllerParams(params.kind, dataclasses.replace(params.config, eta_design=float(eta)), params.weights)
+
+
+def recorded_initial_states(records) -> tuple[np.ndarray, np.ndarray]:
+    """(q0s, v0s): the first measurement of each session, duplicates removed (order kept)."""
+    rows = []
+    for r in records:
+        row = np.concatenate([r.q[0], r.v[0]])
+        if not any(np.array_equal(row, other) for other in rows):
+            rows.append(row)
+    states = np.array(rows)
+    n = records[0].q.shape[1]
+    return states[:, :n], states[:, n:]
+
+
+def fine_tune_from_sessions(sessions, config, start_controller=None, with_damping: bool = True,
+                            progress: bool = True) -> FineTuneResult:
+    """Steps 1-3 of the module docstring on the session files `sessions` with the training.TrainConfig `config`."""
+    from plant_sim.dynamics import chain_arrays
+    from ninode_ros import training
+    from ninode_ros.analysis import AnalysisError, load_session_controller, session_record
+    from ninode_ros.session_reader import SessionFileError, read_session
+
+    paths = [Path(p) for p in sessions]
+    if not paths:
+        raise OfflineTrainingError('--from-mcap: no session files given')
+    try:
+        loaded = [read_session(p) for p in paths]
+        records = [session_record(s) for s in loaded]
+        controller = load_session_controller(loaded[0], start_controller)
+    except (SessionFileError, AnalysisError) as e:
+        raise OfflineTrainingError(str(e)) from None
+    if start_controller is None:
+        others = {s.metadata.controller_content_hash for s in loaded}
+        if len(others) > 1:
+            raise OfflineTrainingError(f'the sessions ran different controllers ({sorted(h[:12] for h in others if h)});'
+                                       ' pass the controller to start from')
+    plants = {r.chain.content_hash() for r in records}
+    if len(plants) > 1:
+        raise OfflineTrainingError(f'the sessions were recorded on {len(plants)} different plants; identify one plant '
+                                   'at a time')
+    try:
+        identification = identify_sessions(records, with_damping=with_damping)
+    except IdentificationError as e:
+        raise OfflineTrainingError(f'identification from {[str(p) for p in paths]}: {e}') from None
+    if controller.params.config.n != identification.chain.n:
+        raise OfflineTrainingError(f'{controller.path}: controller for n = {controller.params.config.n}, the recorded '
+                                   f'plant has {identification.chain.n} masses')
+    identified = chain_arrays(identification.chain)
+    start = retarget(controller.params, identification.eta)
+    q0s, v0s = recorded_initial_states(records)
+    params, history = training.train(start, identified, (q0s, v0s), config, progress=progress,
+                                     description='fine-tune')
+    cost_before = float(np.mean(training.rollout_costs(start, identified, q0s, v0s, config)))
+    cost_after = float(np.mean(training.rollout_costs(params, identified, q0s, v0s, config)))
+    return FineTuneResult(params=params, start_params=start, original_params=controller.params,
+                          identification=identification, initial_states=(q0s, v0s), history=history,
+                          cost_before=cost_before, cost_after=cost_after, sources=tuple(str(p) for p in paths),
+                          recorded_plant=records[0].chain)
+
+
+def save_result(result: FineTuneResult, out, plant_out=None) -> None:
+    """Write the trained controller (certificate against the identified eta) and, if asked, the identified plant."""
+    from plant_sim.chain import save_chain
+    from ninode_ros.param_file import content_hash, save_controller
+
+    metadata = {'created_by': 'ninode train --from-mcap', 'identified_from': list(result.sources),
+                'identified_eta': result.identification.eta,
+                'identification_residual_rms': result.identification.residual_rms,
+                'fine_tuned_from': content_hash(result.original_params),
+                'train_steps': len(result.history['step']), 'cost_before': result.cost_before,
+                'cost_after': result.cost_after}
+    save_controller(out, result.params, plant=result.identification.chain, metadata=metadata)
+    if plant_out is not None:
+        save_chain(result.identification.chain, plant_out)
+
+
+# ------------------------------------------------------------------------------------------------ command line
+def add_from_mcap_arguments(parser) -> None:
+    """The options `ninode train` adds for training from recordings: --from-mcap, --fixed-damping, --identified-plant."""
+    parser.add_argument('--from-mcap', nargs='+', type=Path, metavar='SESSION.mcap',
+                        help='identify the plant from these recorded sessions and fine-tune the controller they ran '
+                             '(or the --init controller) on it; the certificate uses the identified eta')
+    parser.add_argument('--fixed-damping', action='store_true',
+                        help='with --from-mcap: fix the damping at 0 instead of identifying it')
+    parser.add_argument('--identified-plant', type=Path, metavar='PLANT.yaml',
+                        help='with --from-mcap: also write the identified plant as a plant parameter file')
+
+
+def run_from_mcap(sessions, out, config, start_controller=None, with_damping: bool = True, plant_out=None,
+                  progress: bool = True) -> int:
+    """The `ninode train --from-mcap` command: fine-tune, print identification and costs, write `out`. Returns the
+    exit status (2 with a message naming the problem when the recordings cannot be used)."""
+    from ninode_ros.jax_config import configure_jax
+
+    configure_jax()
+    from ninode_ros.certificate import describe
+
+    try:
+        result = fine_tune_from_sessions(sessions, config, start_controller, with_damping, progress)
+    except OfflineTrainingError as e:
+        print(f'ninode train --from-mcap: {e}', file=sys.stderr)
+        return 2
+    ident = result.identification
+    print(format_identification(ident, result.recorded_plant))
+    if ident.relative_errors is not None:
+        print(f'largest relative error against the recorded plant description: {ident.max_relative_error():.3e}')
+    print(f'training cost on the identified plant: {result.cost_before:.6g} (start) -> {result.cost_after:.6g}')
+    save_result(result, out, plant_out)
+    from ninode_ros import controllers
+    cert = controllers.certificate(result.params, ident.eta)
+    print(f'wrote {out}' + (f': certificate {describe(cert)}' if cert is not None else ' (no certificate: lstm)'))
+    if plant_out is not None:
+        print(f'wrote {plant_out} (identified plant)')
+    return 0
+

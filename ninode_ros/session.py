@@ -1,0 +1,307 @@
+"""`ninode session`: plant, controller and recorder as three ROS 2 processes, one MCAP recording, one summary.
+
+    ninode session --duration 10 --mode lockstep --plant params/plant_3mass.yaml \\
+                   --controller params/<trained>.yaml --out sessions/
+
+What it does, in order:
+1. Checks the plant file (plant_sim.chain.load_chain) and resolves the three executables exactly as `ros2 run`
+   does (ament index -> <prefix>/lib/ninode_ros/<exe>; ninode_ros.ros_env.node_executable).
+2. Starts recorder, controller and plant (paused) with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID
+   (the user's if set, else one derived from this process id), logs of each process in <out>/<name>.logs/.
+3. Waits until they see each other: the graph, as seen from this process, must show every publisher and subscriber
+   of the session topics (recorder subscribed to all six, controller and plant to each other), then lets matching
+   settle (0.5 s) and unpauses the plant through `/plant/set_pause`.
+4. The plant stops by itself after --duration sim seconds (its `duration` parameter); then the controller and the
+   recorder get SIGINT (SIGTERM and SIGKILL if they do not end), and the recorder closes the file.
+5. Reads the file with ninode_ros.session_reader and prints one paragraph: messages per topic, the cost J of the run
+   (closed_loop.cost over the recorded states and applied forces), |q| at the start and the end, controller ticks,
+   late ticks and compute time (from the controller's summary line), rejected commands.
+
+Exit status: 0 if every process ran and ended cleanly, 1 if one failed (its log tail is printed), 2 for bad
+arguments, 130 after Ctrl-C (children are stopped; a partial recording is still summarised).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ninode_ros.ros_env import ExecutableNotFound, node_executable, ros_environment, stop_process
+
+TOPICS = {  # topic -> (publisher node, subscriber nodes)
+    '/joint_states': ('plant', {'ninode_controller', 'recorder'}),
+    '/clock': ('plant', {'recorder'}),
+    '/ninode_controller/commands': ('ninode_controller', {'plant', 'recorder'}),
+    '/ninode_controller/state': ('ninode_controller', {'recorder'}),
+    '/ninode_controller/storage': ('ninode_controller', {'recorder'}),
+    '/ninode_controller/tick_time': ('ninode_controller', {'recorder'}),
+}
+SETTLE_S = 0.5
+LOG_TAIL = 2000
+
+
+class SessionError(RuntimeError):
+    """The session could not run; the message says which process or step failed."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--plant', required=True, type=Path, help='plant parameter file (params/plant_3mass.yaml)')
+    parser.add_argument('--controller', required=True, type=Path, help='controller parameter file')
+    parser.add_argument('--duration', type=float, default=10.0, help='sim seconds to run (default 10)')
+    parser.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
+    parser.add_argument('--out', type=Path, default=Path('sessions'), help='output folder (default sessions/)')
+    parser.add_argument('--name', help='session name (default session_<UTC time>); the file is <out>/<name>.mcap')
+    parser.add_argument('--rate-hz', type=float, default=None,
+                        help='controller rate (default 1 / plant timestep; lockstep always uses the timestep)')
+    parser.add_argument('--real-time-factor', type=float, default=1.0,
+                        help='realtime: sim seconds per wall second (<= 0: as fast as possible)')
+    parser.add_argument('--use-sim-time', action='store_true', help='realtime: the controller ticks on /clock')
+    parser.add_argument('--strict', action='store_true', help='refuse a plant other than the one the controller '
+                        'was made for (content hash)')
+    parser.add_argument('--allow-uncertified', action='store_true', help='run a controller without a certificate')
+    parser.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (if the environment has none)')
+    parser.add_argument('--startup-timeout', type=float, default=180.0, help='s to wait for the nodes to connect')
+
+
+def run(args) -> int:
+    from plant_sim.chain import ChainDescriptionError, load_chain
+    try:
+        chain = load_chain(args.plant)
+    except ChainDescriptionError as e:
+        print(f'ninode session: --plant: {e}', file=sys.stderr)
+        return 2
+    if not args.controller.is_file():
+        print(f'ninode session: --controller: {args.controller} does not exist', file=sys.stderr)
+        return 2
+    if not (args.duration > 0):
+        print(f'ninode session: --duration {args.duration}: must be positive', file=sys.stderr)
+        return 2
+    name = args.name or 'session_' + datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%d_%H%M%S')
+    args.out.mkdir(parents=True, exist_ok=True)
+    mcap_path = args.out / f'{name}.mcap'
+    if mcap_path.exists():
+        print(f'ninode session: {mcap_path} exists (choose another --name)', file=sys.stderr)
+        return 2
+    log_dir = args.out / f'{name}.logs'
+    env = ros_environment(domain_id=args.domain_id, log_dir=log_dir)
+    try:
+        exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
+    except ExecutableNotFound as e:
+        print(f'ninode session: {e}', file=sys.stderr)
+        return 2
+    commands = node_commands(exes, args.plant, args.controller, mcap_path, args.mode, args.duration,
+                             rate_hz=args.rate_hz or 1.0 / chain.timestep, real_time_factor=args.real_time_factor,
+                             use_sim_time=args.use_sim_time, strict=args.strict,
+                             allow_uncertified=args.allow_uncertified)
+    print(f'ninode session {name}: {args.mode}, {args.duration} s, ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
+          f'logs in {log_dir}', flush=True)
+    session = Session(commands, env, log_dir)
+    status = 0
+    wall = None
+    try:
+        session.start()
+        session.wait_until_connected(args.startup_timeout)
+        steps = round(args.duration / chain.timestep)
+        if args.mode == 'realtime' and args.real_time_factor > 0:
+            run_timeout = args.duration / args.real_time_factor + 60.0
+        else:
+            run_timeout = steps / 50.0 + 60.0        # lockstep / as fast as possible: >= 50 steps/s
+        wall = session.run_plant(run_timeout)
+    except SessionError as e:
+        print(f'ninode session: {e}', file=sys.stderr)
+        status = 1
+    except KeyboardInterrupt:
+        print('ninode session: interrupted, stopping the nodes', file=sys.stderr)
+        status = 130
+    finally:
+        codes = session.stop()
+    for node, code in codes.items():
+        if code not in (0, None) and status == 0:
+            print(f'ninode session: {node} exited with {code}:\n{session.log_tail(node)}', file=sys.stderr)
+            status = 1
+    if mcap_path.exists():
+        try:
+            print(summarize(mcap_path, chain, args.mode, wall, session.controller_summary(), session.plant_summary()))
+        except Exception as e:   # noqa: BLE001 -- the recording is kept whatever the reader says
+            print(f'ninode session: could not summarise {mcap_path}: {e}', file=sys.stderr)
+            status = status or 1
+    else:
+        print(f'ninode session: no recording was written ({mcap_path})', file=sys.stderr)
+        status = status or 1
+    return status
+
+
+def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str, duration: float, rate_hz: float,
+                  real_time_factor: float = 1.0, use_sim_time: bool = False, strict: bool = False,
+                  allow_uncertified: bool = False, prefix: dict | None = None) -> dict:
+    """The command lines of a session's nodes, in start order (recorder, controller, plant; no recorder when
+    mcap_path is None). The plant starts paused and stops after `duration` sim seconds. prefix: node -> argv to put
+    in front (e.g. ['chrt', '-f', '50'])."""
+    prefix = prefix or {}
+    commands = {}
+    if mcap_path is not None:
+        commands['recorder'] = [str(exes['recorder']), '--ros-args', '-p', f'output:={mcap_path}',
+                                '-p', f'plant_params_file:={plant_file}',
+                                '-p', f'controller_params_file:={controller_file}']
+    commands['controller'] = [
+        str(exes['controller']), '--ros-args', '--params-file', str(controller_file),
+        '-p', f'plant_params_file:={plant_file}', '-p', f'mode:={mode}', '-p', f'rate_hz:={float(rate_hz)!r}',
+        '-p', f'strict:={str(strict).lower()}', '-p', f'require_certificate:={str(not allow_uncertified).lower()}',
+        '-p', f'use_sim_time:={str(use_sim_time and mode == "realtime").lower()}']
+    commands['plant'] = [str(exes['plant']), '--ros-args', '--params-file', str(plant_file), '-p', f'mode:={mode}',
+                         '-p', f'duration:={float(duration)!r}', '-p', 'start_paused:=true',
+                         '-p', f'real_time_factor:={float(real_time_factor)!r}']
+    return {node: list(prefix.get(node, [])) + argv for node, argv in commands.items()}
+
+
+def plant_controller_topics() -> dict:
+    """The endpoints of a session without recorder."""
+    return {'/joint_states': ('plant', {'ninode_controller'}), '/ninode_controller/commands': ('ninode_controller',
+                                                                                                {'plant'})}
+
+
+class Session:
+    """The three node processes of a session and this process's view of their graph."""
+
+    def __init__(self, commands: dict, env: dict, log_dir: Path, topics: dict | None = None):
+        """commands: node -> command line (started in this order); topics: the endpoints to wait for (TOPICS)."""
+        self.commands = commands
+        self.topics = TOPICS if topics is None else topics
+        self.env = env
+        self.log_dir = Path(log_dir)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.participant = None
+
+    def start(self) -> None:
+        from ninode_ros.ros_env import Participant
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.participant = Participant('ninode_session', self.env)
+        for node in self.commands:
+            log = open(self.log_dir / f'{node}.log', 'w')
+            self.procs[node] = subprocess.Popen(self.commands[node], env=self.env, stdout=log,
+                                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            log.close()
+
+    def check_alive(self, except_plant: bool = False) -> None:
+        for node, proc in self.procs.items():
+            if except_plant and node == 'plant':
+                continue
+            if proc.poll() is not None:
+                raise SessionError(f'{node} exited with {proc.returncode}:\n{self.log_tail(node)}')
+
+    def missing_endpoints(self) -> list[str]:
+        missing = []
+        for topic, (publisher, subscribers) in self.topics.items():
+            pubs, subs = self.participant.endpoint_nodes(topic)
+            if publisher not in pubs:
+                missing.append(f'{publisher} -> {topic}')
+            missing += [f'{topic} -> {s}' for s in sorted(subscribers - subs)]
+        return missing
+
+    def wait_until_connected(self, timeout: float) -> None:
+        """Until every session endpoint is in the graph (SessionError naming the missing ones, or a dead node)."""
+        end = time.monotonic() + timeout
+        while True:
+            self.check_alive()
+            missing = self.missing_endpoints()
+            if not missing:
+                break
+            if time.monotonic() > end:
+                raise SessionError(f'the nodes did not connect within {timeout} s; missing: {missing}')
+            self.participant.spin_for(0.1)
+        self.participant.spin_for(SETTLE_S)
+
+    def run_plant(self, timeout: float) -> float:
+        """Unpause the plant and wait for it to finish; returns the wall seconds it ran."""
+        from std_srvs.srv import SetBool
+        try:
+            response = self.participant.call(SetBool, '/plant/set_pause', SetBool.Request(data=False), timeout=30)
+        except TimeoutError as e:
+            raise SessionError(f'could not start the plant: {e}') from None
+        if not response.success:
+            raise SessionError(f'the plant refused to start: {response.message}')
+        started = time.monotonic()
+        plant = self.procs['plant']
+        while plant.poll() is None:
+            self.check_alive(except_plant=True)
+            if time.monotonic() - started > timeout:
+                raise SessionError(f'the plant did not finish within {timeout:.0f} s')
+            self.participant.spin_for(0.1)
+        wall = time.monotonic() - started
+        if plant.returncode != 0:
+            raise SessionError(f'plant exited with {plant.returncode}:\n{self.log_tail("plant")}')
+        self.participant.spin_for(SETTLE_S)    # the last state's answer and diagnostics reach the recorder
+        return wall
+
+    def stop(self) -> dict:
+        """Stop every process (controller and plant before the recorder); returns their exit codes."""
+        codes = {}
+        for node in sorted(self.procs, key=lambda node: node == 'recorder'):
+            proc = self.procs.get(node)
+            if proc is not None:
+                codes[node] = stop_process(proc)
+        if self.participant is not None:
+            self.participant.close()
+        return codes
+
+    def log_tail(self, node: str) -> str:
+        try:
+            text = (self.log_dir / f'{node}.log').read_text(errors='replace')
+        except OSError:
+            return ''
+        return text[-LOG_TAIL:]
+
+    def controller_summary(self) -> dict | None:
+        match = re.search(r'controller: summary (\{.*\})', self.log_tail('controller'))
+        return json.loads(match.group(1)) if match else None
+
+    def plant_summary(self) -> str | None:
+        match = re.search(r'plant: \d+ steps.*', self.log_tail('plant'))
+        return match.group(0) if match else None
+
+
+def recorded_trajectory(session):
+    """The run as a closed_loop.Trajectory from the recorded joint states (first message of each stamp): row k is
+    the state after step k and the force the plant applied during it (JointState.effort); plus the initial q."""
+    import numpy as np
+    from ninode_ros.closed_loop import Trajectory
+    js = session.joint_states
+    _, first = np.unique(js.stamp_ns, return_index=True)
+    first = np.sort(first)
+    q, v, effort = js.positions[first], js.velocities[first], js.efforts[first]
+    return Trajectory(q[1:], v[1:], effort[1:], np.zeros((len(q) - 1, 0))), q[0]
+
+
+def summarize(path, chain, mode: str, wall: float | None, controller: dict | None, plant: str | None) -> str:
+    """One paragraph about a recorded session."""
+    import numpy as np
+    from ninode_ros.closed_loop import cost
+    from ninode_ros.session_reader import read_session
+    session = read_session(path)
+    counts = ', '.join(f'{len(series)} {topic}' for topic, series in sorted(session.topics.items()))
+    traj, q0 = recorded_trajectory(session)
+    steps = len(traj.q)
+    parts = [f'Session {path} ({mode}): {steps} steps = {steps * chain.timestep:.6g} s of sim time']
+    if wall:
+        parts[0] += f' in {wall:.2f} s wall ({steps / wall:.0f} steps/s)'
+    parts.append(f'recorded {counts}')
+    if steps:
+        j = float(cost(traj))
+        q_start, q_end = float(np.linalg.norm(q0)), float(np.linalg.norm(traj.q[-1]))
+        parts.append(f'cost J = {j:.8g}; |q| {q_start:.4g} -> {q_end:.4g} (x{q_end / q_start:.3g})'
+                     if q_start else f'cost J = {j:.8g}; final |q| = {q_end:.4g}')
+    if controller:
+        late = controller['late_ticks'] + controller['missed_releases']
+        parts.append(f'controller: {controller["ticks"]} ticks, {late} late'
+                     + (f' ({100 * (1 - controller["on_time_fraction"]):.2f} %)'
+                        if controller.get('on_time_fraction') is not None else '')
+                     + f', {controller["zero_force_ticks"]} zero-force, compute p50 '
+                     f'{1e6 * controller["compute_p50_s"]:.0f} us / p99 {1e6 * controller["compute_p99_s"]:.0f} us')
+    if plant:
+        parts.append(plant)
+    return '; '.join(parts) + '.'

@@ -1,0 +1,97 @@
+"""`ninode train`: train one controller on the closed-loop cost and write it as a ROS 2 parameter file.
+
+    ninode train --plant params/plant_3mass.yaml --kind ninode --r 1.0 --steps 400 --seed 0 \
+        --out params/ninode_3mass_r1.yaml --checkpoint-dir /tmp/ckpt [--resume] [--config CONFIG.yaml]
+
+Initial states: q0 = r (1, 2, ..., n), v0 = 0 for each --r (several --r train one controller on all of them), or the
+plant file's initial state when --r is not given. CONFIG.yaml may hold `controller:` (the family's config fields,
+merged over the defaults of training.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
+training.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
+weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import yaml
+
+from ninode_ros.jax_config import configure_jax
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--plant', required=True, help='plant parameter file (node plant, namespace chain)')
+    parser.add_argument('--kind', required=True, choices=['ninode', 'linear_ni', 'ppf', 'lstm'])
+    parser.add_argument('--r', type=float, nargs='+', default=None,
+                        help='initial-state scale(s): q0 = r (1, 2, ..., n); default: the plant file\'s initial state')
+    parser.add_argument('--config', default=None, help='YAML with optional `controller:` and `training:` mappings')
+    parser.add_argument('--steps', type=int, default=None, help='gradient steps (overrides the config)')
+    parser.add_argument('--lr', type=float, default=None, help='peak learning rate (overrides the config)')
+    parser.add_argument('--horizon', type=int, default=None, help='rollout length in steps (default 5000 = 10 s)')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the initial weights')
+    parser.add_argument('--out', required=True, help='output controller parameter file')
+    parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')
+    parser.add_argument('--resume', action='store_true', help='continue from the checkpoint in --checkpoint-dir')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+
+
+def load_train_config_file(path) -> tuple[dict, dict]:
+    """(controller config overrides, training config overrides) from a YAML file (both optional mappings)."""
+    if path is None:
+        return {}, {}
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    if not isinstance(doc, dict) or set(doc) - {'controller', 'training'}:
+        raise ValueError(f'{path}: expected a mapping with optional keys controller and training')
+    controller, training = doc.get('controller') or {}, doc.get('training') or {}
+    if not isinstance(controller, dict) or not isinstance(training, dict):
+        raise ValueError(f'{path}: controller and training must be mappings')
+    return controller, training
+
+
+def run(args) -> int:
+    configure_jax()
+    from ninode_ros import controllers, param_file, training
+    from ninode_ros.certificate import describe
+    from plant_sim.chain import load_chain
+    from plant_sim.dynamics import chain_arrays, plant_eta
+
+    chain = load_chain(args.plant)
+    controller_overrides, training_overrides = load_train_config_file(args.config)
+    controller_config = training.controller_config(args.kind, chain.n, controller_overrides)
+    train_values = {**training.train_config_values(args.kind), **training_overrides}
+    for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):
+        if value is not None:
+            train_values[name] = value
+    config = training.TrainConfig.from_dict(train_values)
+
+    if args.r is None:
+        q0s = np.array([chain.initial_positions])
+        v0s = np.array([chain.initial_velocities])
+    else:
+        q0s = np.array([r * training.paper_direction(chain.n) for r in args.r])
+        v0s = np.zeros_like(q0s)
+    arrays = chain_arrays(chain)
+    params = controllers.init_controller(args.kind, controller_config, args.seed, plant_eta(chain))
+    start = time.perf_counter()
+    params, history = training.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
+                                     resume=args.resume, progress=not args.quiet,
+                                     description=f'train {args.kind}')
+    seconds = time.perf_counter() - start
+    results = [training.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(q0s, v0s)]
+    metadata = {'trained_by': 'ninode train', 'seed': args.seed, 'steps': config.steps,
+                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'reading': config.reading,
+                'normaliser': config.normaliser, 'train_seconds': round(seconds, 3),
+                'initial_positions': [float(x) for x in q0s.ravel()],
+                'initial_velocities': [float(x) for x in v0s.ravel()],
+                'J': [j for j, _, _ in results], 'q_final_ratio': [ratio for _, ratio, _ in results]}
+    if args.r is not None:
+        metadata['r'] = [float(r) for r in args.r]
+    param_file.save_controller(args.out, params, plant=chain, metadata=metadata)
+    cert = controllers.certificate(params, plant_eta(chain))
+    for q0, (j, ratio, _) in zip(q0s, results):
+        print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
+    print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')
+    print(f'wrote {args.out} ({seconds:.1f} s of training, best step {history["best_step"]})')
+    return 0

@@ -1,0 +1,155 @@
+"""`ninode replay`: offline verification of recorded commands, and republishing a session on ROS 2.
+
+The sessions are real: `ninode session` runs plant, controller and recorder as ROS 2 processes (lockstep and
+realtime), and the tests check the recorded commands against the controller file the session names.
+"""
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ninode_ros import cli
+from ninode_ros.analysis import load_session_controller, session_record
+from ninode_ros.replay import (ReplayError, load_recording, playback_offsets, playback_qos, verify_commands)
+from ninode_ros.ros_env import node_executable, ros_environment, stop_process
+from ninode_ros.session_reader import read_session
+
+REPO = Path(__file__).resolve().parents[1]
+PLANT = REPO / 'params' / 'plant_3mass.yaml'
+PROCESS_TIMEOUT = 300   # generous limits for a loaded machine; nothing is asserted about time
+
+
+def run_cli(*args, env=None, timeout=PROCESS_TIMEOUT):
+    return subprocess.run([sys.executable, '-m', 'ninode_ros.cli', *map(str, args)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def session_env(folder: Path, offset: int) -> dict:
+    """A private ROS environment for the processes of one recorded session (domain from the pid and an offset)."""
+    base = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
+    return ros_environment(base, domain_id=1 + (os.getpid() * 7 + offset) % 100, log_dir=folder)
+
+
+def record_session(folder: Path, name: str, controller: Path, mode: str, duration: float, offset: int,
+                   plant: Path = PLANT) -> Path:
+    """Run `ninode session` (plant, controller, recorder processes) and return the recording."""
+    result = run_cli('session', '--duration', duration, '--mode', mode, '--plant', plant, '--controller', controller,
+                     '--out', folder, '--name', name, env=session_env(folder / f'{name}.env', offset))
+    assert result.returncode == 0, result.stdout + result.stderr
+    return folder / f'{name}.mcap'
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0."""
+    folder = tmp_path_factory.mktemp('replay')
+    controllers = {}
+    for seed in (0, 1):
+        controllers[seed] = folder / f'ninode_seed{seed}.yaml'
+        result = run_cli('init', '--plant', PLANT, '--out', controllers[seed], '--seed', seed)
+        assert result.returncode == 0, result.stderr
+    lockstep = record_session(folder, 'lockstep', controllers[0], 'lockstep', 2.0, offset=11)
+    realtime = record_session(folder, 'realtime', controllers[0], 'realtime', 2.0, offset=12)
+    return {'controllers': controllers, 'lockstep': lockstep, 'realtime': realtime, 'folder': folder}
+
+
+def test_verify_reproduces_a_lockstep_session_and_rejects_another_controller(recorded, capsys):
+    assert cli.main(['replay', str(recorded['lockstep']), '--verify']) == 0
+    out = capsys.readouterr().out
+    assert 'hash' in out and '= recorded' in out
+    deviation = float(out.split('max force deviation: ')[1].split()[0])
+    assert deviation <= 1e-9
+    assert '1001 measurements answered one to one' in out
+
+    # the same session checked against another controller file: different hash, commands not reproduced
+    assert cli.main(['replay', str(recorded['lockstep']), '--verify',
+                     '--controller', str(recorded['controllers'][1])]) == 1
+    out = capsys.readouterr().out
+    assert 'DIFFERS from the recorded' in out
+    assert float(out.split('max force deviation: ')[1].split()[0]) > 1e-6
+
+
+def test_verify_detects_a_changed_command(recorded):
+    """The comparison itself (not only the hash) catches a recorded force that the controller did not compute."""
+    session = read_session(recorded['lockstep'])
+    record = session_record(session)
+    params = load_session_controller(session).params
+    exact = verify_commands(record, params)
+    assert exact.passed() and exact.ticks == len(record.forces) and exact.state_deviation <= 1e-9
+    # as if the controller had sent (and the plant applied) a slightly different force at tick 500
+    forces, effort = record.forces.copy(), record.effort.copy()
+    forces[500, 1] += 1e-7
+    effort[501, 1] = forces[500, 1]
+    altered = dataclasses.replace(record, forces=forces, effort=effort)
+    result = verify_commands(altered, params)
+    assert not result.passed() and result.first_bad_tick == 500
+    assert result.force_deviation == pytest.approx(1e-7, rel=1e-3)
+
+
+def test_verify_matches_realtime_ticks_to_their_measurements(recorded, capsys):
+    record = session_record(read_session(recorded['realtime']))
+    assert record.mode == 'realtime'
+    assert cli.main(['replay', str(recorded['realtime']), '--verify']) == 0
+    out = capsys.readouterr().out
+    assert 'realtime session' in out and 'matched to the measurement it used' in out
+    assert float(out.split('max force deviation: ')[1].split()[0]) <= 1e-9
+
+
+def test_verify_refuses_a_session_without_its_controller_file(recorded, tmp_path, capsys):
+    controller = tmp_path / 'moved.yaml'
+    controller.write_bytes(recorded['controllers'][0].read_bytes())
+    session = tmp_path / 'session.mcap'
+    session.write_bytes(recorded['lockstep'].read_bytes())
+    original = recorded['controllers'][0]
+    hidden = original.with_suffix('.hidden')
+    original.rename(hidden)
+    try:
+        assert cli.main(['replay', str(session), '--verify']) == 2
+        assert 'not found; pass --controller' in capsys.readouterr().err
+        assert cli.main(['replay', str(session), '--verify', '--controller', str(controller)]) == 0
+    finally:
+        hidden.rename(original)
+
+
+def test_playback_schedule_and_qos():
+    np.testing.assert_allclose(playback_offsets([5_000_000_000, 5_500_000_000, 7_000_000_000], 2.0),
+                               [0.0, 0.25, 1.0])
+    with pytest.raises(ReplayError, match='positive factor'):
+        playback_offsets([0], 0.0)
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    reliable = playback_qos('- {history: keep_last, depth: 1000, reliability: reliable, durability: volatile}\n')
+    assert reliable.reliability == ReliabilityPolicy.RELIABLE and reliable.depth == 1000
+    mixed = playback_qos('- {reliability: reliable, durability: transient_local, depth: 5}\n'
+                         '- {reliability: best_effort, durability: transient_local, depth: 5}\n')
+    assert mixed.reliability == ReliabilityPolicy.BEST_EFFORT and mixed.depth == 10
+    assert mixed.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert playback_qos('').reliability == ReliabilityPolicy.RELIABLE
+
+
+def test_replay_republishes_the_recorded_bytes(recorded, ros_env, tmp_path):
+    """Replay two topics into a fresh recorder: every message arrives, byte for byte, in order."""
+    topics = ['/joint_states', '/ninode_controller/commands']
+    with pytest.raises(ReplayError, match='not recorded'):
+        load_recording(recorded['lockstep'], ['/no_such_topic'])
+    output = tmp_path / 'replayed.mcap'
+    log = open(tmp_path / 'recorder.log', 'w')
+    recorder = subprocess.Popen([str(node_executable('recorder', env=ros_env)), '--ros-args', '-p',
+                                 f'output:={output}'], env=ros_env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        result = run_cli('replay', recorded['lockstep'], '--topics', *topics, '--rate', 2.0,
+                         '--wait-for-subscribers', 120, env=ros_env)
+        assert result.returncode == 0, result.stdout + result.stderr
+        assert 'published /joint_states 1001, /ninode_controller/commands 1001' in result.stdout
+    finally:
+        assert stop_process(recorder) == 0, (tmp_path / 'recorder.log').read_text()
+    original = load_recording(recorded['lockstep'], topics)
+    replayed = load_recording(output)
+    assert sorted(replayed.topics) == topics
+    for topic in topics:
+        want = [data for _, t, data in original.messages if t == topic]
+        got = [data for _, t, data in replayed.messages if t == topic]
+        assert got == want, topic

@@ -1,0 +1,93 @@
+"""`ninode session` end to end: plant, controller and recorder processes, the MCAP file, and the offline rollout.
+
+* lockstep, 5000 steps: the recorded positions and forces equal closed_loop.rollout of the same plant and
+  controller step by step (<= 1e-6; in practice ~1e-13).
+* realtime at 500 Hz for 10 s: the chain converges as the offline rollout predicts -- the RMS of |q| over the last
+  second relative to the first second is within 10 % of the offline figure.
+"""
+import subprocess
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ninode_ros import closed_loop, controllers, param_file
+from ninode_ros.session_reader import read_session
+from plant_sim.chain import load_chain
+from plant_sim.dynamics import chain_arrays, plant_eta
+
+NINODE = Path(sys.prefix) / 'bin' / 'ninode'
+TRAINED = sorted(Path(__file__).resolve().parents[1].glob('params/*ninode*.yaml'))
+
+
+@pytest.fixture(scope='module')
+def controller_file(tmp_path_factory):
+    """A trained NINODE from params/ if there is one, else a certified random initialisation (seed 0)."""
+    if TRAINED:
+        return TRAINED[0]
+    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
+    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
+    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
+                               plant=chain)
+    return path
+
+
+def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration=10.0):
+    result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--mode', mode,
+                             '--plant', str(plant_params), '--controller', str(controller_file),
+                             '--out', str(tmp_path / 'sessions'), '--name', mode],
+                            env=ros_env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return read_session(tmp_path / 'sessions' / f'{mode}.mcap'), result.stdout
+
+
+def offline(plant_params, controller_file, n_steps):
+    chain = load_chain(plant_params)
+    params, _ = param_file.load_controller(controller_file, plant=chain)
+    return closed_loop.rollout(params, chain_arrays(chain), jnp.asarray(chain.initial_positions),
+                               jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
+
+
+def test_lockstep_session_reproduces_the_offline_rollout(ros_env, tmp_path, plant_params, controller_file):
+    n_steps = 5000
+    session, stdout = run_session(ros_env, tmp_path, plant_params, controller_file, 'lockstep')
+    traj = offline(plant_params, controller_file, n_steps)
+    js = session.joint_states
+    _, first = np.unique(js.stamp_ns, return_index=True)       # a resent state counts once
+    q = js.positions[np.sort(first)]
+    forces = session.commands.forces
+    assert q.shape == (n_steps + 1, 3) and forces.shape == (n_steps + 1, 3)   # the last state is answered too
+    np.testing.assert_array_equal(q[0], load_chain(plant_params).initial_positions)
+    assert np.abs(q[1:] - np.asarray(traj.q)).max() <= 1e-6
+    assert np.abs(forces[:n_steps] - np.asarray(traj.force)).max() <= 1e-6
+    np.testing.assert_array_equal(js.efforts[np.sort(first)][1:], forces[:n_steps])   # what the plant applied
+    for topic in ('/ninode_controller/state', '/ninode_controller/storage', '/ninode_controller/tick_time', '/clock'):
+        assert len(session[topic]) == n_steps + 1, topic
+    np.testing.assert_allclose(session['/ninode_controller/state'].data[:n_steps], np.asarray(traj.x2), atol=1e-6)
+    assert 'cost J = ' in stdout and '5000 steps' in stdout and ', 0 late' in stdout
+    j_offline = float(closed_loop.cost(traj))
+    j_session = float(stdout.split('cost J = ')[1].split(';')[0])
+    assert j_session == pytest.approx(j_offline, rel=1e-6)
+
+
+def rms_decay(q, steps_per_window):
+    """RMS |q| over the last window relative to the first (a phase-independent measure of convergence)."""
+    norms = np.linalg.norm(q, axis=1)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))   # noqa: E731
+    return rms(norms[-steps_per_window:]) / rms(norms[:steps_per_window])
+
+
+def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params, controller_file):
+    """10 s at 500 Hz, controller on its own steady-clock timer: |q| falls by the offline factor within 10 %."""
+    n_steps = 5000
+    session, stdout = run_session(ros_env, tmp_path, plant_params, controller_file, 'realtime')
+    traj = offline(plant_params, controller_file, n_steps)
+    js = session.joint_states
+    assert len(js) == n_steps + 1
+    predicted = rms_decay(np.asarray(traj.q), 500)
+    measured = rms_decay(js.positions[1:], 500)
+    print(f'RMS |q| last/first second: realtime session {measured:.4f}, offline {predicted:.4f}; {stdout}')
+    assert predicted < 0.9                        # the controller does bring the chain towards rest
+    assert abs(measured - predicted) <= 0.1 * predicted

@@ -21,13 +21,25 @@ from plant_sim.dynamics import ChainArrays, spring_stretch
 _TINY_STEP_SQUARED = 1e-300
 
 
+_RK4_NODES = (0.0, 0.5, 0.5, 1.0)
+_RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
+
+
 def rk4_step(field: Callable, x: jnp.ndarray, h) -> jnp.ndarray:
-    """One RK4 step of x' = field(x) over h."""
-    k1 = field(x)
-    k2 = field(x + 0.5 * h * k1)
-    k3 = field(x + 0.5 * h * k2)
-    k4 = field(x + h * k3)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    """One classic RK4 step of x' = field(x) over h: x + h/6 (k1 + 2 k2 + 2 k3 + k4).
+
+    The four stages run as a 4-iteration loop, so `field` is compiled once, not four times (compile time of a
+    NINODE step and of its gradient drops about 4x; the run time is the same)."""
+    nodes, weights = jnp.asarray(_RK4_NODES), jnp.asarray(_RK4_WEIGHTS)
+
+    def stage(i, carry):
+        k_previous, total = carry
+        k = field(x + nodes[i] * h * k_previous)
+        return k, total + weights[i] * k
+
+    zero = jnp.zeros_like(x)
+    _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+    return x + (h / 6.0) * total
 
 
 def discrete_gradient(potential: Callable, x: jnp.ndarray, x_next: jnp.ndarray) -> jnp.ndarray:

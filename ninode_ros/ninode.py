@@ -70,8 +70,8 @@ class NinodeConfig:
     tau_c: float = 4.0
     jr_hidden: tuple[int, ...] = (32, 32)
     eps: float = 1e-2
-    j_bound: float = 1.0
-    r_bound: float = 1.0
+    j_bound: float = 0.5
+    r_bound: float = 0.5
     z_dim: int = 0
     integrator: str = 'rk4'
     dg_iterations: int = 12
@@ -112,7 +112,8 @@ class NinodeConfig:
         return BiLipConfig(self.m, self.widths, self.depth, self.mu_hi0 / self.tau_c, self.mu_hi0, self.activation)
 
     def jr_config(self) -> MLPConfig:
-        """One MLP for both: m(m-1)/2 outputs fill U (J2 = U - U^T), m(m+1)/2 fill L (R2 = L L^T + eps I)."""
+        """One MLP for both, m^2 outputs as an m x m matrix: its strictly upper part gives U (J2 = U - U^T), the rest
+        L (R2 = L L^T + eps I)."""
         return MLPConfig(self.m + self.z_dim, self.jr_hidden, self.m * self.m, 'tanh')
 
     @property
@@ -161,10 +162,9 @@ def structure_matrices(config: NinodeConfig, explicit: dict, x2, z=None):
     z = extra_input(z, config.z_dim, 'ninode')
     m = config.m
     features = x2 if z is None else jnp.concatenate([x2, z])
-    raw = mlp.apply(config.jr_config(), explicit['jr'], features)
-    n_upper = m * (m - 1) // 2
-    upper = jnp.zeros((m, m)).at[jnp.triu_indices(m, 1)].set(config.j_bound * jnp.tanh(raw[:n_upper]))
-    lower = jnp.zeros((m, m)).at[jnp.tril_indices(m)].set(config.r_bound * jnp.tanh(raw[n_upper:]))
+    raw = mlp.apply(config.jr_config(), explicit['jr'], features).reshape(m, m)
+    upper = jnp.triu(config.j_bound * jnp.tanh(raw), 1)   # the m(m-1)/2 entries above the diagonal
+    lower = jnp.tril(config.r_bound * jnp.tanh(raw))       # the m(m+1)/2 entries on and below it
     return upper - upper.T, lower @ lower.T + config.eps * jnp.eye(m)
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 VERIFY_TOLERANCE = 1e-9
 DEFAULT_PLAYBACK_DEPTH = 10
+MATCH_SETTLE = 0.5      # s after the publishers see their subscribers, for the subscribers to see them too
 ACK_TIMEOUT = 5.0       # s a finished playback waits for reliable subscribers to acknowledge
 
 
@@ -146,6 +147,7 @@ def play(recording: Recording, rate: float = 1.0, loop: bool = False, wait_for_s
                     log(f'replay: no subscriber after {wait_for_subscribers} s on {missing}; playing anyway')
                     break
                 time.sleep(0.02)
+            time.sleep(MATCH_SETTLE)
         counts = dict.fromkeys(publishers, 0)
         log(f'replay: {len(recording.messages)} messages on {sorted(publishers)} over '
             f'{offsets[-1] if len(offsets) else 0.0:.3f} s (rate {rate}{", looping" if loop else ""})')
@@ -215,7 +217,7 @@ def controller_z(params, record):
     return None if z_dim == 0 else np.zeros(z_dim)
 
 
-def verify_commands(record, params, tolerance: float = VERIFY_TOLERANCE) -> Verification:
+def verify_commands(record, params, tolerance: float = VERIFY_TOLERANCE, tick=None) -> Verification:
     """Recompute the session's commands with `params` through `node_tick` and compare with the recorded ones.
 
     Lockstep: one tick per distinct measurement, in order, from x2 = 0 (command k answers measurement k; the pairing
@@ -223,8 +225,9 @@ def verify_commands(record, params, tolerance: float = VERIFY_TOLERANCE) -> Veri
     measurement it had, which the recording does not name; each computed tick (one /ninode_controller/state
     message) is matched to the measurement that reproduces its force, searched newest first among those published
     before its command and not older than the previous tick's, and x2 is carried along the recomputed chain.
+    tick: a `node_tick(params, record.h, z)` result to reuse (compiling it is most of the cost).
     """
-    tick, x2 = node_tick(params, record.h, controller_z(params, record))
+    tick, x2 = node_tick(params, record.h, controller_z(params, record)) if tick is None else tick
     force_dev, state_dev, first_bad, rows, command_rows = [], [], None, [], []
     if record.mode == 'lockstep':
         pairs = record.lockstep_pairs()

@@ -76,7 +76,7 @@ MODES = ('realtime', 'lockstep')
 INVALID_COMMAND_POLICIES = ('hold', 'zero')
 CHAIN_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping', 'timestep', 'initial_positions', 'initial_velocities')
 DEFAULT_COMMAND_TOPIC = '/ninode_controller/commands'
-MAX_CATCH_UP = 5          # realtime: most steps taken in one timer callback to catch up with the schedule
+MAX_CATCH_UP = 25         # realtime: most steps taken in one timer callback to catch up with the schedule
 WARN_PERIOD = 1.0         # s between repeated warnings of one kind
 RCLError = _rclpy.RCLError
 

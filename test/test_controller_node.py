@@ -12,6 +12,7 @@ import re
 import subprocess
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from rcl_interfaces.srv import GetParameters
@@ -161,7 +162,8 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
         finally:
             stop_process(proc)
         out = proc.stdout.read()
-    # the same sequence computed here with controllers.step
+    # the same sequence computed here with controllers.step (jitted: eager NINODE steps take seconds each)
+    step = jax.jit(lambda x2, q: controllers.step(params, x2, q, None, h))
     x2 = controllers.initial_state(params)
     expected = []
     for i, (stamp, q, names) in enumerate(script):
@@ -171,7 +173,7 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
             expected.append(np.zeros(3))
             continue
         q = np.asarray(q)[::-1] if names[0] == 'mass_3' else q
-        x2, force = controllers.step(params, x2, q, None, h)
+        x2, force = step(x2, np.asarray(q, float))
         expected.append(np.asarray(force))
     got = np.array([c.data for c in commands])
     np.testing.assert_allclose(got, np.array(expected), rtol=1e-9, atol=1e-15)

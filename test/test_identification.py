@@ -4,8 +4,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_step
+from plant_sim.chain import load_chain, paper_chain
+from plant_sim.dynamics import chain_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
 from ninode_ros.identification import (IdentificationError, format_identification, identify_chain,
                                        regression_matrix)
@@ -97,3 +97,71 @@ def test_unusable_data_is_refused_with_the_reason():
     at_rest = np.zeros((51, 3))
     with pytest.raises(IdentificationError, match='never excite'):
         identify_chain(at_rest, at_rest, np.tile([1.0, 0.0, 0.0], (50, 1)), chain.timestep)
+
+
+# ------------------------------------------------------------------------------------------------ recorded sessions
+PERTURBATION = {'masses': (1.25, 0.8, 1.1), 'k_linear': (0.75, 1.3, 0.9), 'k_cubic': (1.2, 0.7, 1.28)}
+
+
+@pytest.fixture(scope='module')
+def perturbed_session(tmp_path_factory):
+    """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant whose masses and springs differ
+    from the paper's by up to 30 %."""
+    from plant_sim.chain import save_chain
+    from test_replay import record_session, run_cli
+
+    folder = tmp_path_factory.mktemp('identification')
+    base = paper_chain(1.0)
+    plant = dataclasses.replace(base, **{name: tuple(x * f for x, f in zip(getattr(base, name), factors))
+                                         for name, factors in PERTURBATION.items()})
+    plant_file = folder / 'plant_perturbed.yaml'
+    save_chain(plant, plant_file)
+    controller = folder / 'linear_ni.yaml'
+    result = run_cli('init', '--plant', plant_file, '--out', controller, '--kind', 'linear_ni', '--seed', 0)
+    assert result.returncode == 0, result.stderr
+    session = record_session(folder, 'perturbed', controller, 'lockstep', 2.0, offset=31, plant=plant_file)
+    return {'folder': folder, 'plant': plant, 'plant_file': plant_file, 'controller': controller, 'session': session}
+
+
+def test_identifies_the_recorded_plant_within_2_percent(perturbed_session):
+    from ninode_ros.analysis import session_record
+    from ninode_ros.identification import identify_sessions
+    from ninode_ros.session_reader import read_session
+
+    record = session_record(read_session(perturbed_session['session']))
+    assert record.chain == perturbed_session['plant']          # the session recorded the plant it ran
+    result = identify_sessions([record])
+    assert result.n_transitions == 1000
+    assert result.max_relative_error() < 0.02, format_identification(result, record.chain)
+    assert result.max_relative_error() < 1e-9                  # in fact exact: the model is MuJoCo's step
+    nominal = identify_sessions([record], reference=paper_chain(1.0))
+    assert nominal.max_relative_error(['masses', 'k_linear', 'k_cubic']) == pytest.approx(0.3, rel=1e-6)
+
+
+def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, capsys):
+    from ninode_ros import training
+    from ninode_ros.offline_training import run_from_mcap
+    from ninode_ros.param_file import load_controller
+
+    config = training.TrainConfig(steps=5, horizon=1000, warmup_steps=0, learning_rate=2e-2)
+    out = perturbed_session['folder'] / 'fine_tuned.yaml'
+    plant_out = perturbed_session['folder'] / 'identified_plant.yaml'
+    assert run_from_mcap([perturbed_session['session']], out, config, plant_out=plant_out, progress=False) == 0
+    printed = capsys.readouterr().out
+    assert 'largest relative error against the recorded plant description' in printed
+
+    identified = load_chain(plant_out)
+    tuned, meta = load_controller(out, plant=identified)
+    assert meta['certificate'].holds
+    assert meta['certificate'].eta == pytest.approx(plant_eta(identified), rel=1e-12)
+    assert meta['plant_eta'] == pytest.approx(plant_eta(perturbed_session['plant']), rel=1e-9)
+    assert meta['extra']['identified_from'] == [str(perturbed_session['session'])]
+    assert meta['extra']['cost_after'] < meta['extra']['cost_before']
+
+    # on the true plant (the one the session ran on), from the recorded initial state, over the session's length
+    original, _ = load_controller(perturbed_session['controller'])
+    true_plant = chain_arrays(perturbed_session['plant'])
+    q0 = np.array(perturbed_session['plant'].initial_positions)
+    j_before, _, _ = training.evaluate(original, true_plant, q0, config=config)
+    j_after, _, _ = training.evaluate(tuned, true_plant, q0, config=config)
+    assert j_after < j_before

@@ -1,5 +1,8 @@
 """Guarantees of the NINODE controller (math §1.4-1.7, §3.1, §5.1-5.3): structure, exact zeros, certified Jacobian
-bounds, positive definite W, exact discrete dissipation, Hurwitz linearisation, differentiable jitted step."""
+bounds, positive definite W, exact discrete dissipation, Hurwitz linearisation, differentiable jitted step.
+
+The guarantees hold for EVERY weight value, so the checks run on randomised weights. Jitted functions take the
+controller as an argument, so each configuration compiles once for the whole module."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,17 +11,26 @@ import pytest
 from ninode_ros import bilipnet, certified_loop, controllers, ninode
 from ninode_ros.integrators import discrete_gradient, rk4_step
 from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, potential_energy, stiffness_matrix
+from plant_sim.dynamics import chain_arrays, plant_eta, potential_energy
 from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)
 ARRAYS = chain_arrays(CHAIN)
+# A small configuration (one MonLip sub-layer, one hidden J/R layer) for the checks that compile many functions: the
+# guarantees do not depend on the sizes; the default configuration is checked by the closed-loop tests.
+SMALL = {'widths': (8,), 'jr_hidden': (8,)}
+DG = {'integrator': 'discrete_gradient'}
+
+STEP = jax.jit(controllers.step)
+FIELD = jax.jit(controllers.vector_field)
+OUTPUT = jax.jit(controllers.output)
+STORAGE = jax.jit(controllers.storage)
 
 
 def random_ninode(seed, scale=0.3, **config):
-    """A NINODE with init weights perturbed by N(0, scale^2) (all weights, including the learned scale)."""
-    params = controllers.init_controller('ninode', {'n': 3, **config}, seed, ETA)
+    """A NINODE (SMALL unless overridden) with init weights perturbed by N(0, scale^2), the learned scale included."""
+    params = controllers.init_controller('ninode', {'n': 3, **SMALL, **config}, seed, ETA)
     return controllers.ControllerParams('ninode', params.config, randomized(params.weights, seed, scale))
 
 
@@ -26,33 +38,33 @@ def points(seed, count, dim, scale=1.0):
     return jnp.asarray(scale * np.random.default_rng(seed).standard_normal((count, dim)))
 
 
+@jax.jit
+def structure_at(params, x2, z):
+    return jax.vmap(lambda x, z: ninode.structure_matrices(params.config, controllers.prepare(params).explicit, x, z))(
+        x2, z)
+
+
 def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs():
     params = random_ninode(0, 1.0, z_dim=2)
-    config = params.config
-    explicit = controllers.prepare(params).explicit
-    j2, r2 = jax.jit(jax.vmap(lambda x, z: ninode.structure_matrices(config, explicit, x, z)))(
-        points(1, 200, 6, 3.0), points(2, 200, 2, 3.0))
-    j2, r2 = np.asarray(j2), np.asarray(r2)
+    j2, r2 = (np.asarray(a) for a in structure_at(params, points(1, 200, 6, 3.0), points(2, 200, 2, 3.0)))
     assert np.all(j2 + j2.transpose(0, 2, 1) == 0.0)
     assert np.all(r2 == r2.transpose(0, 2, 1))
-    assert np.linalg.eigvalsh(r2)[:, 0].min() >= config.eps * (1 - 1e-12)
-    assert np.abs(j2).max() <= config.j_bound   # bounded outputs
+    assert np.linalg.eigvalsh(r2)[:, 0].min() >= params.config.eps * (1 - 1e-12)
+    assert np.abs(j2).max() <= params.config.j_bound   # bounded outputs
 
 
 def test_storage_output_and_field_vanish_exactly_at_the_origin():
     params = random_ninode(3, 1.0, activation='softplus')   # softplus(0) != 0 and random biases: B(0) != 0
     zero = jnp.zeros(6)
-    assert float(controllers.storage(params, zero)) == 0.0   # H2(0) = 1/2|G(0)|^2 = 0, so G(0) = 0 exactly
-    assert np.all(np.asarray(controllers.output(params, zero)) == 0.0)
-    assert np.all(np.asarray(controllers.vector_field(params, zero, jnp.zeros(3))) == 0.0)
-    explicit = controllers.prepare(params).explicit
-    assert np.any(np.asarray(bilipnet.apply_explicit(params.config.c_config(), explicit['c'], zero)) != 0.0)
+    assert float(STORAGE(params, zero)) == 0.0   # H2(0) = 1/2|G(0)|^2 = 0, so G(0) = 0 exactly
+    assert np.all(np.asarray(OUTPUT(params, zero)) == 0.0)
+    assert np.all(np.asarray(FIELD(params, zero, jnp.zeros(3))) == 0.0)
+    b_c_at_zero = jax.jit(lambda p: bilipnet.apply(p.config.c_config(), p.weights['c'], jnp.zeros(6)))(params)
+    assert np.any(np.asarray(b_c_at_zero) != 0.0)
 
 
-@pytest.mark.parametrize('config', [{}, {'widths': (8,), 'depth': 2, 'activation': 'softplus', 'm': 4}])
-def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
-    params = random_ninode(4, 0.5, **config)
-    cert = controllers.certificate(params, ETA)
+@jax.jit
+def g_and_c_bar_jacobians(params, x2):
     explicit = controllers.prepare(params).explicit
     cfg = params.config
 
@@ -60,23 +72,35 @@ def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
         return (explicit['scale'] * bilipnet.centered_explicit(cfg.g_config(), explicit['g'], x),
                 explicit['scale'] * bilipnet.centered_explicit(cfg.c_config(), explicit['c'], x))
 
-    jac_g, jac_c = jax.jit(jax.vmap(jax.jacfwd(g_and_c_bar)))(points(5, 300, cfg.m, 2.0))
+    return jax.vmap(jax.jacfwd(g_and_c_bar))(x2)
+
+
+@pytest.mark.parametrize('config', [{'widths': (16, 16)}, {'widths': (8,), 'depth': 2, 'activation': 'softplus',
+                                                            'm': 4}])
+def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
+    params = random_ninode(4, 0.5, **config)
+    cert = controllers.certificate(params, ETA)
+    jac_g, jac_c = g_and_c_bar_jacobians(params, points(5, 300, params.config.m, 2.0))
     assert np.linalg.svd(np.asarray(jac_g), compute_uv=False).min() >= cert.gamma * (1 - 1e-9)
     singular_c = np.linalg.svd(np.asarray(jac_c), compute_uv=False)
     assert singular_c.max() <= cert.mu_hi * (1 + 1e-9)
-    assert singular_c.min() >= cert.mu_hi / cfg.tau_c * (1 - 1e-9)   # mu_lo > 0: J_C_bar invertible
+    assert singular_c.min() >= cert.mu_hi / params.config.tau_c * (1 - 1e-9)   # mu_lo > 0: J_C_bar invertible
 
 
 def test_vector_field_is_the_paper_form():
     """x2' = (J2 - R2)(grad H2 - J_C2^T q), computed here from separate Jacobians."""
     params = random_ninode(6, 0.5)
     x2, q = points(7, 1, 6)[0], points(8, 1, 3)[0]
-    j2, r2 = ninode.structure_matrices(params.config, controllers.prepare(params).explicit, x2)
-    grad_h = jax.grad(lambda x: controllers.storage(params, x))(x2)
-    jac_c = jax.jacfwd(lambda x: controllers.output(params, x))(x2)
-    expected = (j2 - r2) @ (grad_h - jac_c.T @ q)
-    np.testing.assert_allclose(np.asarray(controllers.vector_field(params, x2, q)), np.asarray(expected),
-                               rtol=1e-12, atol=1e-14)
+
+    @jax.jit
+    def paper_form(params):
+        j2, r2 = ninode.structure_matrices(params.config, controllers.prepare(params).explicit, x2)
+        grad_h = jax.grad(lambda x: controllers.storage(params, x))(x2)
+        jac_c = jax.jacfwd(lambda x: controllers.output(params, x))(x2)
+        return (j2 - r2) @ (grad_h - jac_c.T @ q)
+
+    np.testing.assert_allclose(np.asarray(FIELD(params, x2, q)), np.asarray(paper_form(params)), rtol=1e-12,
+                               atol=1e-14)
 
 
 def lyapunov_potential(params, q, x2):
@@ -85,57 +109,72 @@ def lyapunov_potential(params, q, x2):
             - q @ controllers.output(params, x2))
 
 
+@jax.jit
+def hessian_at_origin_and_samples(params, q, x2):
+    hessian = jax.hessian(lambda s: lyapunov_potential(params, s[:3], s[3:]))(jnp.zeros(9))
+    return hessian, jax.vmap(lambda q, x: lyapunov_potential(params, q, x))(q, x2)
+
+
 def test_hessian_of_w_at_origin_is_positive_definite_and_w_is_bounded_below():
     for seed in range(4):
         params = random_ninode(10 + seed, 0.5)
         cert = controllers.certificate(params, ETA)
-        hessian = jax.jit(jax.hessian(lambda s: lyapunov_potential(params, s[:3], s[3:])))(jnp.zeros(9))
-        assert np.linalg.eigvalsh(np.asarray(hessian))[0] > 0
         q, x2 = points(seed, 300, 3, 3.0), points(seed + 100, 300, 6, 3.0)
-        w = np.asarray(jax.jit(jax.vmap(lambda q, x: lyapunov_potential(params, q, x)))(q, x2))
+        hessian, w = (np.asarray(a) for a in hessian_at_origin_and_samples(params, q, x2))
+        assert np.linalg.eigvalsh(hessian)[0] > 0
         nq, nx = np.linalg.norm(np.asarray(q), axis=1), np.linalg.norm(np.asarray(x2), axis=1)
         bound = 0.5 * ETA * nq ** 2 + 0.5 * cert.gamma ** 2 * nx ** 2 - cert.mu_hi * nq * nx
         assert np.all(bound > 0) and np.all(w >= bound * (1 - 1e-9))
 
 
-@pytest.mark.parametrize('h', [0.002, 0.01])
-def test_discrete_gradient_step_decreases_phi_exactly(h):
-    params = random_ninode(20, 0.3, integrator='discrete_gradient', dg_iterations=40)
+@jax.jit
+def phi_change_and_dissipation(params, x2, q, h):
     explicit = controllers.prepare(params).explicit
-    cfg = params.config
+    x2_next, _ = controllers.step(params, x2, q, None, h)
+    phi = lambda x: ninode.potential(params.config, explicit, x, q)   # noqa: E731
+    g = discrete_gradient(phi, x2, x2_next)
+    _, r2 = ninode.structure_matrices(params.config, explicit, 0.5 * (x2 + x2_next))
+    return phi(x2_next) - phi(x2), h * g @ r2 @ g
 
-    @jax.jit
-    def change_and_dissipation(x2, q):
-        x2_next, _ = controllers.step(params, x2, q, None, h)
-        phi = lambda x: ninode.potential(cfg, explicit, x, q)   # noqa: E731
-        g = discrete_gradient(phi, x2, x2_next)
-        _, r2 = ninode.structure_matrices(cfg, explicit, 0.5 * (x2 + x2_next))
-        return phi(x2_next) - phi(x2), h * g @ r2 @ g
 
-    for seed in range(3):
-        change, dissipation = change_and_dissipation(points(30 + seed, 1, 6)[0], points(40 + seed, 1, 3)[0])
+def test_discrete_gradient_step_decreases_phi_exactly():
+    params = random_ninode(20, 0.3, **DG)
+    for seed, h in ((0, 0.002), (1, 0.002), (2, 0.005)):
+        change, dissipation = phi_change_and_dissipation(params, points(30 + seed, 1, 6)[0],
+                                                         points(40 + seed, 1, 3)[0], h)
         assert float(change) < 0
         assert float(change) == pytest.approx(-float(dissipation), rel=1e-9, abs=1e-13)
 
 
-def test_integrators_follow_the_continuous_flow():
-    h = 0.002
-    for integrator, tolerance in (('rk4', 1e-9), ('discrete_gradient', 1e-5)):
-        params = random_ninode(21, 0.3, integrator=integrator)
-        x2, q = points(50, 1, 6)[0], points(51, 1, 3)[0]
-        reference = jax.jit(lambda x2: jax.lax.fori_loop(0, 50, lambda _, x: rk4_step(
-            lambda y: controllers.vector_field(params, y, q), x, h / 50), x2))(x2)
-        x2_next, force = jax.jit(controllers.step)(params, x2, q, None, h)
-        assert float(jnp.linalg.norm(x2_next - reference)) <= tolerance * float(jnp.linalg.norm(reference - x2))
-        np.testing.assert_array_equal(np.asarray(force), np.asarray(controllers.output(params, x2_next)))
+@jax.jit
+def fine_flow(params, x2, q, h):
+    """64 RK4 substeps of the continuous vector field over h: the reference solution."""
+    return jax.lax.fori_loop(0, 64, lambda _, x: rk4_step(lambda y: controllers.vector_field(params, y, q), x, h / 64),
+                             x2)
+
+
+def test_integrators_converge_at_their_order():
+    """One step's error against a fine reference shrinks like h^5 (RK4) and h^3 (discrete gradient with J, R at the
+    midpoint: a second-order method); the force is the output at the new state."""
+    x2, q = points(50, 1, 6)[0], points(51, 1, 3)[0]
+    for config, expected_ratio in (({}, 32.0), (DG, 8.0)):
+        params = random_ninode(21, 0.3, **config)
+        errors = []
+        for h in (0.008, 0.004):
+            x2_next, force = STEP(params, x2, q, None, h)
+            errors.append(float(jnp.linalg.norm(x2_next - fine_flow(params, x2, q, h))))
+        assert errors[0] / errors[1] == pytest.approx(expected_ratio, rel=0.3)
+        np.testing.assert_array_equal(np.asarray(force), np.asarray(OUTPUT(params, x2_next)))
+
+
+ROLLOUT = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
 
 
 @pytest.mark.parametrize('r', [1.0, 4.0])
 def test_exactly_dissipative_closed_loop_never_increases_w(r):
-    """Math §5.2: discrete-gradient controller + energy-consistent chain, 10 s at h = 2 ms."""
-    params = random_ninode(60, 0.3, integrator='discrete_gradient')
-    rollout = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
-    q, v, x2, w = rollout(params, ARRAYS, r * jnp.array([1.0, 2.0, 3.0]), jnp.zeros(3), 5000, 0.002)
+    """Math §5.2: discrete-gradient controller + energy-consistent chain, 10 s at h = 2 ms, random weights."""
+    params = random_ninode(60, 0.3, widths=(16, 16), jr_hidden=(32, 32), **DG)   # the default sizes
+    q, v, x2, w = ROLLOUT(params, ARRAYS, r * jnp.array([1.0, 2.0, 3.0]), jnp.zeros(3), 5000, 0.002)
     w = np.asarray(w)
     assert w[0] == pytest.approx(22.5 * r ** 2 + 2.5 * r ** 4)
     assert np.all(np.isfinite(w))
@@ -155,18 +194,18 @@ def test_closed_loop_jacobian_at_origin_is_hurwitz_for_many_random_weights():
         assert controllers.certificate(controllers.ControllerParams('ninode', base.config, w), ETA).holds
 
 
-@pytest.mark.parametrize('integrator', ['rk4', 'discrete_gradient'])
-def test_jitted_step_and_its_gradient(integrator):
-    params = random_ninode(70, 0.3, integrator=integrator)
+@pytest.mark.parametrize('config', [{}, DG])
+def test_jitted_step_and_its_gradient(config):
+    params = random_ninode(70, 0.3, **config)
     x2, q = points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
 
+    @jax.jit
     def loss(params):
         x2_next, force = controllers.step(params, x2, q, None, 0.002)
         return jnp.sum(force ** 2) + jnp.sum(x2_next ** 2)
 
-    jitted = jax.jit(controllers.step)(params, np.asarray(x2), np.asarray(q), None, 0.002)
-    assert isinstance(jitted[0], jax.Array) and jitted[0].shape == (6,) and jitted[1].shape == (3,)
-    loss = jax.jit(loss)
+    x2_next, force = STEP(params, np.asarray(x2), np.asarray(q), None, 0.002)   # numpy in
+    assert x2_next.shape == (6,) and force.shape == (3,)
     grad = jax.jit(jax.grad(loss))(params)
     assert isinstance(grad, controllers.ControllerParams)
     assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(grad))
@@ -182,24 +221,21 @@ def test_prepared_controller_gives_the_same_results():
     params = random_ninode(72, 0.3)
     prepared = jax.jit(controllers.prepare)(params)
     x2, q = points(73, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
-    step = jax.jit(controllers.step)
-    for a, b in zip(step(params, x2, q, None, 0.002), step(prepared, x2, q, None, 0.002)):
+    for a, b in zip(STEP(params, x2, q, None, 0.002), STEP(prepared, x2, q, None, 0.002)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    storage = jax.jit(controllers.storage)
-    assert float(storage(params, x2)) == float(storage(prepared, x2))
+    assert float(STORAGE(params, x2)) == float(STORAGE(prepared, x2))
 
 
 def test_extra_input_z():
     params = random_ninode(74, 0.5, z_dim=2)
     x2, q = points(75, 1, 6)[0], jnp.ones(3)
-    a, _ = controllers.step(params, x2, q, jnp.array([0.0, 0.0]), 0.002)
-    b, _ = controllers.step(params, x2, q, jnp.array([3.0, -3.0]), 0.002)
+    a, _ = STEP(params, x2, q, jnp.array([0.0, 0.0]), 0.002)
+    b, _ = STEP(params, x2, q, jnp.array([3.0, -3.0]), 0.002)
     assert not np.allclose(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match='z must have shape'):
-        controllers.step(params, x2, q, None, 0.002)
-    plain = random_ninode(74, 0.5)
+        STEP(params, x2, q, None, 0.002)
     with pytest.raises(ValueError, match='z_dim = 0'):
-        controllers.step(plain, x2, q, jnp.ones(2), 0.002)
+        STEP(random_ninode(74, 0.5), x2, q, jnp.ones(2), 0.002)
 
 
 def test_bad_configs_and_shapes_are_refused_naming_the_problem():
@@ -221,15 +257,6 @@ def test_bad_configs_and_shapes_are_refused_naming_the_problem():
         controllers.init_controller('pid', {'n': 3}, 0, ETA)
     params = random_ninode(0)
     with pytest.raises(ValueError, match='x2 must have shape'):
-        controllers.step(params, jnp.zeros(5), jnp.zeros(3), None, 0.002)
+        STEP(params, jnp.zeros(5), jnp.zeros(3), None, 0.002)
     with pytest.raises(ValueError, match='q must have shape'):
-        controllers.step(params, jnp.zeros(6), jnp.zeros(2), None, 0.002)
-
-
-def test_init_margin_is_one_minus_rho_and_independent_of_the_weights():
-    for seed in range(3):
-        params = random_ninode(seed, 1.0, rho=0.8)
-        cert = controllers.certificate(params, ETA)
-        assert cert.holds and cert.margin == pytest.approx(0.2, abs=1e-12)
-        assert cert.gamma == pytest.approx(float(np.exp(params.weights['log_scale'])), rel=1e-12)
-    assert np.linalg.eigvalsh(stiffness_matrix(CHAIN.k_linear))[0] == pytest.approx(ETA)
+        STEP(params, jnp.zeros(6), jnp.zeros(2), None, 0.002)

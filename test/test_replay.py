@@ -14,7 +14,8 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.analysis import load_session_controller, session_record
-from ninode_ros.replay import (ReplayError, load_recording, playback_offsets, playback_qos, verify_commands)
+from ninode_ros.replay import (ReplayError, load_recording, node_tick, playback_offsets, playback_qos,
+                               verify_commands)
 from ninode_ros.ros_env import node_executable, ros_environment, stop_process
 from ninode_ros.session_reader import read_session
 
@@ -43,10 +44,11 @@ def record_session(folder: Path, name: str, controller: Path, mode: str, duratio
     return folder / f'{name}.mcap'
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='session')
 def recorded(tmp_path_factory):
-    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0."""
-    folder = tmp_path_factory.mktemp('replay')
+    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0.
+    Session-scoped: test_analysis analyses the same recordings (import the fixture from here)."""
+    folder = tmp_path_factory.mktemp('recorded')
     controllers = {}
     for seed in (0, 1):
         controllers[seed] = folder / f'ninode_seed{seed}.yaml'
@@ -78,14 +80,15 @@ def test_verify_detects_a_changed_command(recorded):
     session = read_session(recorded['lockstep'])
     record = session_record(session)
     params = load_session_controller(session).params
-    exact = verify_commands(record, params)
+    tick = node_tick(params, record.h, None)
+    exact = verify_commands(record, params, tick=tick)
     assert exact.passed() and exact.ticks == len(record.forces) and exact.state_deviation <= 1e-9
     # as if the controller had sent (and the plant applied) a slightly different force at tick 500
     forces, effort = record.forces.copy(), record.effort.copy()
     forces[500, 1] += 1e-7
     effort[501, 1] = forces[500, 1]
     altered = dataclasses.replace(record, forces=forces, effort=effort)
-    result = verify_commands(altered, params)
+    result = verify_commands(altered, params, tick=tick)
     assert not result.passed() and result.first_bad_tick == 500
     assert result.force_deviation == pytest.approx(1e-7, rel=1e-3)
 
@@ -152,4 +155,5 @@ def test_replay_republishes_the_recorded_bytes(recorded, ros_env, tmp_path):
     for topic in topics:
         want = [data for _, t, data in original.messages if t == topic]
         got = [data for _, t, data in replayed.messages if t == topic]
-        assert got == want, topic
+        differ = [i for i, (a, b) in enumerate(zip(got, want)) if a != b]
+        assert got == want, f'{topic}: {len(got)} replayed, {len(want)} recorded, first difference at {differ[:1]}'

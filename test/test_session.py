@@ -22,16 +22,24 @@ NINODE = Path(sys.prefix) / 'bin' / 'ninode'
 TRAINED = sorted(Path(__file__).resolve().parents[1].glob('params/*ninode*.yaml'))
 
 
+def generated(folder, kind):
+    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
+    path = folder / f'{kind}.yaml'
+    param_file.save_controller(path, controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain)), plant=chain)
+    return path
+
+
 @pytest.fixture(scope='module')
 def controller_file(tmp_path_factory):
     """A trained NINODE from params/ if there is one, else a certified random initialisation (seed 0)."""
-    if TRAINED:
-        return TRAINED[0]
-    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
-    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
-    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
-                               plant=chain)
-    return path
+    return TRAINED[0] if TRAINED else generated(tmp_path_factory.mktemp('controller'), 'ninode')
+
+
+@pytest.fixture(scope='module')
+def converging_controller(tmp_path_factory):
+    """A controller that brings the chain to rest within 10 s: a trained NINODE from params/ if there is one, else a
+    certified linear NI controller (seed 0: RMS |q| falls to ~8 % within 10 s; a random NINODE barely moves)."""
+    return TRAINED[0] if TRAINED else generated(tmp_path_factory.mktemp('controller'), 'linear_ni')
 
 
 def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration=10.0):
@@ -79,15 +87,15 @@ def rms_decay(q, steps_per_window):
     return rms(norms[-steps_per_window:]) / rms(norms[:steps_per_window])
 
 
-def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params, controller_file):
+def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params, converging_controller):
     """10 s at 500 Hz, controller on its own steady-clock timer: |q| falls by the offline factor within 10 %."""
     n_steps = 5000
-    session, stdout = run_session(ros_env, tmp_path, plant_params, controller_file, 'realtime')
-    traj = offline(plant_params, controller_file, n_steps)
+    session, stdout = run_session(ros_env, tmp_path, plant_params, converging_controller, 'realtime')
+    traj = offline(plant_params, converging_controller, n_steps)
     js = session.joint_states
     assert len(js) == n_steps + 1
     predicted = rms_decay(np.asarray(traj.q), 500)
     measured = rms_decay(js.positions[1:], 500)
     print(f'RMS |q| last/first second: realtime session {measured:.4f}, offline {predicted:.4f}; {stdout}')
-    assert predicted < 0.9                        # the controller does bring the chain towards rest
+    assert predicted < 0.5                        # the controller does bring the chain towards rest
     assert abs(measured - predicted) <= 0.1 * predicted

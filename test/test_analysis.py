@@ -1,0 +1,118 @@
+"""`ninode analyze`: report fields on real recorded sessions (lockstep and realtime side by side), checked against an
+offline rollout of the same controller on the same plant, and the metrics on synthetic data with known answers."""
+import json
+
+import numpy as np
+import pytest
+
+from ninode_ros import cli, closed_loop, controllers
+from ninode_ros.analysis import (AnalysisError, W_TOLERANCE, analyze_session, convergence_fit, max_storage_increase,
+                                 session_cost, stamp_gaps, storage_trace, tick_timing)
+from ninode_ros.certified_loop import lyapunov
+from ninode_ros.param_file import load_controller
+from plant_sim.chain import load_chain, paper_chain
+from plant_sim.dynamics import chain_arrays, plant_eta
+from test_replay import PLANT, recorded  # noqa: F401 -- the session-scoped recordings fixture
+
+REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
+                 'messages', 'duration_s')
+
+
+@pytest.fixture(scope='module')
+def report(recorded, tmp_path_factory):
+    """The 2 s lockstep and 2 s realtime sessions of one ninode controller (test_replay's), analysed together."""
+    out = tmp_path_factory.mktemp('analysis') / 'report'
+    assert cli.main(['analyze', str(recorded['lockstep']), str(recorded['realtime']), '--out', str(out)]) == 0
+    return {'out': out, 'document': json.loads((out / 'report.json').read_text()),
+            'controller': recorded['controllers'][0], 'lockstep': recorded['lockstep'],
+            'realtime': recorded['realtime']}
+
+
+def test_report_has_every_field_for_both_sessions(report):
+    sessions = report['document']['sessions']
+    assert [s['mode'] for s in sessions] == ['lockstep', 'realtime']
+    for s in sessions:
+        for field in REPORT_FIELDS:
+            assert isinstance(s[field], (int, float)) and np.isfinite(s[field]), (field, s[field])
+        assert s['duration_s'] == pytest.approx(2.0)
+        assert s['certified'] and s['controller_hash_matches'] and s['commands_reproduced']
+        assert 0.0 < s['W_max_increase'] <= W_TOLERANCE and s['W_within_tolerance']
+    lockstep = sessions[0]
+    assert lockstep['dropped_messages'] == 0 and lockstep['measurements'] == 1001 and lockstep['commands'] == 1001
+    assert lockstep['messages'] == 6 * 1001
+    markdown = (report['out'] / 'report.md').read_text()
+    assert '[0] lockstep.mcap' in markdown and '[1] realtime.mcap' in markdown
+    for name in report['document']['plots']:
+        assert (report['out'] / name).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+        assert f'({name})' in markdown
+    assert set(report['document']['plots']) == {'positions_forces.png', 'convergence.png', 'storage.png',
+                                                'timing.png'}
+
+
+def test_lockstep_figures_equal_the_offline_rollout(report):
+    """Lockstep is deterministic: J, |q_f|/|q_0|, the fitted rate and W from the recording equal an offline rollout
+    (closed_loop.rollout) of the same controller on the same plant."""
+    chain = load_chain(PLANT)
+    arrays = chain_arrays(chain)
+    params, _ = load_controller(report['controller'])
+    q0, v0 = np.array(chain.initial_positions), np.array(chain.initial_velocities)
+    traj = closed_loop.rollout_jit(params, arrays, q0, v0, n_steps=1000)
+    summary = report['document']['sessions'][0]
+    assert summary['J'] == pytest.approx(float(closed_loop.cost(traj)), rel=1e-12)
+    assert summary['q_final_ratio'] == pytest.approx(float(closed_loop.q_final_ratio(traj, q0)), rel=1e-12)
+    q = np.vstack([q0, traj.q])
+    v = np.vstack([v0, traj.v])
+    x2 = np.vstack([np.asarray(controllers.initial_state(params)), traj.x2])
+    assert summary['convergence_rate'] == pytest.approx(convergence_fit(np.arange(1001) * chain.timestep, q)[0],
+                                                        rel=1e-9)
+    w = storage_trace(params, arrays, q, v, x2)
+    assert w[0] == pytest.approx(float(lyapunov(params, arrays, q0, v0, x2[0])))
+    assert summary['W0'] == pytest.approx(w[0], rel=1e-12) and summary['W_final'] == pytest.approx(w[-1], rel=1e-12)
+    assert summary['W_max_increase'] == pytest.approx(max_storage_increase(w), rel=1e-9)
+
+
+def test_realtime_timing_health(report):
+    analysis = analyze_session(report['realtime'])
+    s = analysis.summary
+    assert s['tick_period_nominal_s'] == pytest.approx(0.002)
+    assert s['late_ticks'] == int(np.sum(analysis.periods > 1.5 * 0.002))
+    assert analysis.latency.size == s['commands'] - s['zero_force_ticks'] and np.all(analysis.latency > 0)
+    assert s['latency_max_s'] >= s['latency_p50_s'] > 0
+
+
+def test_storage_rise_separates_integration_error_from_energy_injection():
+    """Under the certified controller W only oscillates (semi-implicit Euler); pumping energy into the plant with a
+    velocity-proportional force makes W rise far beyond the tolerance."""
+    chain = paper_chain(1.0)
+    arrays = chain_arrays(chain)
+    params = controllers.init_controller('linear_ni', {'n': 3}, 0, plant_eta(chain))
+    q0, v0 = np.array(chain.initial_positions), np.zeros(3)
+    x20 = controllers.initial_state(params)
+
+    def run(pump):
+        def policy(x2, q, v):
+            x2_next, force = controllers.step(params, x2, q, None, chain.timestep)
+            return x2_next, force + pump * arrays.masses * v
+        traj = closed_loop.simulate(policy, x20, arrays, q0, v0, 1000)
+        return storage_trace(params, arrays, np.vstack([q0, traj.q]), np.vstack([v0, traj.v]),
+                             np.vstack([x20, traj.x2]))
+
+    assert max_storage_increase(run(0.0)) <= W_TOLERANCE
+    assert max_storage_increase(run(2.0)) > 4 * W_TOLERANCE
+
+
+def test_metrics_on_known_data():
+    t = np.linspace(0.0, 2.0, 101)
+    q = np.exp(0.3 - 1.7 * t)[:, None] * np.array([1.0, -2.0, 0.5])
+    rate, intercept = convergence_fit(t, q)
+    assert rate == pytest.approx(1.7) and intercept == pytest.approx(0.3 + np.log(np.linalg.norm([1.0, -2.0, 0.5])))
+    assert max_storage_increase([10.0, 9.0, 9.8, 8.0, 8.5]) == pytest.approx(0.08)
+    assert max_storage_increase([3.0, 2.0, 1.0]) == 0.0
+    with pytest.raises(AnalysisError, match='W_0'):
+        max_storage_increase([0.0, 1.0])
+    assert stamp_gaps(np.array([0, 2, 4, 10, 12]) * 1_000_000, 0.002) == 2
+    timing = tick_timing(np.array([0, 2, 4, 9, 11]) * 1_000_000, nominal_period=0.002)
+    assert timing['late_ticks'] == 1 and timing['period_max_s'] == pytest.approx(0.005)
+    q_next = np.ones((4, 3))
+    forces = np.full((4, 3), 2.0)
+    assert session_cost(q_next, 2 * q_next, forces) == pytest.approx(4 * (3 + 12) + 0.1 * 4 * 12)

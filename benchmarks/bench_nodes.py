@@ -7,9 +7,9 @@
 2. controller tick compute time p50/p99: measured inside the node around the compiled step (the controller's exit
    summary), from the lockstep run.
 3. realtime on-time rate at 500 Hz and 1 kHz (plant timestep = controller period, real_time_factor 1) for --seconds
-   each, at normal priority and, where allowed, with the plant and the controller under `chrt -f 50`. A tick is on
-   time if its command was published before the next release of the controller's steady-clock timer (a skipped
-   release counts as late).
+   each, at normal priority and, where allowed, with the plant and the controller under `chrt -f 50`. Release j of
+   the controller's steady-clock timer is on time if a tick starts and publishes its command before release j+1
+   (a release without a tick is late).
 Targets (issue 5): tick p99 <= 200 us; >= 99 % on time at 500 Hz; >= 99.9 % at 1 kHz with chrt; lockstep >= 1500/s.
 Without --controller a certified NINODE (random initialisation, default config) is generated for the paper's plant.
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -50,8 +51,14 @@ def plant_with_timestep(folder: Path, plant_file: Path, timestep: float) -> Path
     return path
 
 
+def cpu_seconds(pid: int) -> float:
+    """user + system CPU seconds of a live process (/proc/<pid>/stat)."""
+    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def run(label, folder, plant_file, controller_file, mode, steps, timestep, record=False, prefix=None):
-    """One session; returns (steps per wall second, the controller's summary dict)."""
+    """One session; returns (steps per wall second, the controller's summary dict, CPU us per step per node)."""
     log_dir = folder / label
     run.count = getattr(run, 'count', 0) + 1
     env = ros_environment(domain_id=1 + (os.getpid() + run.count) % 100, log_dir=log_dir)
@@ -60,15 +67,28 @@ def run(label, folder, plant_file, controller_file, mode, steps, timestep, recor
     commands = node_commands(exes, plant_file, controller_file, mcap, mode, steps * timestep, rate_hz=1.0 / timestep,
                              prefix=prefix)
     session = Session(commands, env, log_dir, topics=None if record else plant_controller_topics())
+    cpu = {}
     try:
         session.start()
         session.wait_until_connected(300)
-        wall = session.run_plant(steps / 20 + 120)
+        before = {node: cpu_seconds(proc.pid) for node, proc in session.procs.items()}
+        reaped_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        wall = session.run_plant(steps / 20 + 120)      # reaps the plant only
+        reaped = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu['plant'] = reaped.ru_utime + reaped.ru_stime - reaped_before.ru_utime - reaped_before.ru_stime \
+            - before['plant']
+        for node, proc in session.procs.items():
+            if node != 'plant':
+                cpu[node] = cpu_seconds(proc.pid) - before[node]
     finally:
         codes = session.stop()
     if any(code not in (0, None) for code in codes.values()):
         raise RuntimeError(f'{label}: exit codes {codes}; logs in {log_dir}')
-    return steps / wall, session.controller_summary()
+    return steps / wall, session.controller_summary(), {node: 1e6 * c / steps for node, c in cpu.items()}
+
+
+def cpu_text(cpu: dict) -> str:
+    return 'CPU per step: ' + ', '.join(f'{node} {us:.0f} us' for node, us in sorted(cpu.items()))
 
 
 def main() -> int:
@@ -86,14 +106,16 @@ def main() -> int:
         controller = args.controller or generated_controller(folder, args.plant)
         from plant_sim.chain import load_chain
         h = load_chain(args.plant).timestep
-        print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}')
-        rate, summary = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h)
-        print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]')
+        print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} '
+              '(figures scale with the load other processes put on the machine)')
+        rate, summary, cpu = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h)
+        print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]; '
+              f'{cpu_text(cpu)}')
         print(f'controller tick compute (lockstep):  p50 {1e6 * summary["compute_p50_s"]:5.0f} us, '
               f'p99 {1e6 * summary["compute_p99_s"]:5.0f} us, max {1e6 * summary["compute_max_s"]:5.0f} us '
               f'[target p99 <= 200 us]')
-        rate, _ = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, record=True)
-        print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s')
+        rate, _, cpu = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, record=True)
+        print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s; {cpu_text(cpu)}')
         for hz, target in ((500, '>= 99 %'), (1000, '>= 99.9 % with chrt')):
             timestep = 1.0 / hz
             plant_file = args.plant if abs(timestep - h) < 1e-12 else plant_with_timestep(folder, args.plant, timestep)
@@ -101,11 +123,10 @@ def main() -> int:
             for priority in (['normal', 'chrt -f 50'] if chrt_ok else ['normal']):
                 prefix = {'plant': ['chrt', '-f', '50'], 'controller': ['chrt', '-f', '50']} \
                     if priority != 'normal' else None
-                _, s = run(f'rt{hz}_{priority[:4]}', folder, plant_file, controller, 'realtime', steps, timestep,
+                _, s, _ = run(f'rt{hz}_{priority[:4]}', folder, plant_file, controller, 'realtime', steps, timestep,
                            prefix=prefix)
-                late = s['late_ticks'] + s['missed_releases']
                 print(f'realtime {hz:4d} Hz, {priority:10s}:   on time {100 * s["on_time_fraction"]:7.3f} % '
-                      f'({late} late of {s["ticks"] + s["missed_releases"]}), compute p99 '
+                      f'({s["late_ticks"]} late of {s["releases"]} releases), compute p99 '
                       f'{1e6 * s["compute_p99_s"]:.0f} us   [target {target}]')
         if not chrt_ok:
             print('chrt -f 50 not permitted here: realtime runs at normal priority only')

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -376,7 +375,8 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
     diag_missing = 0 if record.x2 is None else max(0, computed - len(record.x2))
     dropped = stamp_gaps(record.stamp_ns, chain.timestep) + missing_commands + diag_missing
     summary = {
-        'path': str(record.path), 'mode': record.mode, 'controller': None if controller is None else str(controller.path),
+        'path': str(record.path), 'mode': record.mode,
+        'controller': None if controller is None else str(controller.path),
         'controller_hash_matches': None if controller is None else controller.hash_matches,
         'certified': certified,
         'J': cost, 'q_final_ratio': q_final_ratio, 'convergence_rate': fit[0],
@@ -516,19 +516,21 @@ def _fmt(value, spec='.4g') -> str:
     return str(value)
 
 
-REPORT_ROWS = [('mode', None), ('controller hash matches recording', 'controller_hash_matches'),
-               ('certified', 'certified'), ('max |recomputed - recorded command|', 'command_deviation'),
-               ('commands reproduced (<= 1e-9)', 'commands_reproduced'), ('J (Q = I, R = 0.1 I)', 'J'), ('|q_final| / |q_0|', 'q_final_ratio'),
-               ('convergence rate (1/s)', 'convergence_rate'), ('W0', 'W0'), ('W final', 'W_final'),
-               ('W max rise / W0', 'W_max_increase'), (f'W rise <= {W_TOLERANCE:.0%}', 'W_within_tolerance'),
-               ('duration (sim s)', 'duration_s'), ('wall duration (s)', 'wall_duration_s'),
-               ('messages', 'messages'), ('measurements', 'measurements'), ('commands', 'commands'),
-               ('dropped messages', 'dropped_messages'), ('republished measurements', 'duplicate_measurements'),
-               ('zero-force ticks', 'zero_force_ticks'), ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
-               ('tick period p99 (s)', 'tick_period_p99_s'), ('tick period max (s)', 'tick_period_max_s'),
-               ('tick jitter std (s)', 'tick_jitter_std_s'), ('latency p50 (s)', 'latency_p50_s'),
-               ('latency p99 (s)', 'latency_p99_s'), ('latency max (s)', 'latency_max_s'),
-               ('compute p50 (s)', 'compute_p50_s'), ('compute max (s)', 'compute_max_s')]
+REPORT_ROWS = [  # (row title -- no "|", it would split the markdown table --, report.json key)
+    ('mode', 'mode'), ('controller hash matches recording', 'controller_hash_matches'), ('certified', 'certified'),
+    ('max abs(recomputed - recorded command)', 'command_deviation'),
+    ('commands reproduced (<= 1e-9)', 'commands_reproduced'), ('J (Q = I, R = 0.1 I)', 'J'),
+    ('norm(q_final) / norm(q_0)', 'q_final_ratio'), ('convergence rate (1/s)', 'convergence_rate'), ('W0', 'W0'),
+    ('W final', 'W_final'), ('W max rise / W0', 'W_max_increase'),
+    (f'W rise <= {W_TOLERANCE:.0%} of W0', 'W_within_tolerance'), ('duration (sim s)', 'duration_s'),
+    ('wall duration (s)', 'wall_duration_s'), ('messages', 'messages'), ('measurements', 'measurements'),
+    ('commands', 'commands'), ('dropped messages', 'dropped_messages'),
+    ('republished measurements', 'duplicate_measurements'), ('zero-force ticks', 'zero_force_ticks'),
+    ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
+    ('tick period p99 (s)', 'tick_period_p99_s'), ('tick period max (s)', 'tick_period_max_s'),
+    ('tick jitter std (s)', 'tick_jitter_std_s'), ('latency p50 (s)', 'latency_p50_s'),
+    ('latency p99 (s)', 'latency_p99_s'), ('latency max (s)', 'latency_max_s'), ('compute p50 (s)', 'compute_p50_s'),
+    ('compute max (s)', 'compute_max_s')]
 
 
 def report_markdown(analyses: list[SessionAnalysis], plots: list[str]) -> str:
@@ -536,7 +538,6 @@ def report_markdown(analyses: list[SessionAnalysis], plots: list[str]) -> str:
     lines.append('| | ' + ' | '.join(_label(a, j) for j, a in enumerate(analyses)) + ' |')
     lines.append('|---|' + '---|' * len(analyses))
     for title, key in REPORT_ROWS:
-        key = key or title
         lines.append(f'| {title} | ' + ' | '.join(_fmt(a.summary.get(key)) for a in analyses) + ' |')
     lines += ['', '## Notes', '',
               '* J is the training cost on the recorded plant states and the forces the plant applied '

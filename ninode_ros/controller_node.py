@@ -44,6 +44,7 @@ At exit the node prints one line `controller: summary {json}` (ticks, late ticks
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import sys
@@ -69,6 +70,7 @@ from ninode_ros.ros_env import spin_until_done
 NODE_NAME = 'ninode_controller'
 MODES = ('realtime', 'lockstep')
 WARN_PERIOD = 1.0
+COMPUTE_TIMES_KEPT = 200_000   # compute-time percentiles are over the last this many ticks
 RCLError = _rclpy.RCLError
 
 
@@ -273,11 +275,13 @@ class ControllerNode(Node):
         self.last_answered_stamp = None
         self.last_problem = None
         self.stats = {'ticks': 0, 'zero_force_ticks': 0, 'invalid_measurements': 0, 'stale_ticks': 0,
-                      'nonfinite_outputs': 0, 'repeated_stamps': 0, 'late_ticks': 0, 'missed_releases': 0}
-        self.compute_times: list[float] = []
+                      'nonfinite_outputs': 0, 'repeated_stamps': 0, 'releases': 0, 'on_time_releases': 0,
+                      'missed_releases': 0}
+        self.compute_times = collections.deque(maxlen=COMPUTE_TIMES_KEPT)
+        self.grid_start_ns = None     # wall-clock mode: scheduled time of release 0
+        self.last_slot = -1
         self.zero_kind = None         # why the last ticks published zero force (None: they did not)
         self.zero_run = 0
-        self.prev_release_ns = None
         self.period_ns = round(1e9 / rate_hz)
         self.next_release_ns = None
         self.sim_now_ns = None
@@ -367,9 +371,17 @@ class ControllerNode(Node):
         self.tick()
 
     def on_timer(self) -> None:
-        release_ns = time.monotonic_ns() + self.timer.time_until_next_call() - self.period_ns
+        """Wall-clock tick. Releases are the grid t0 + j * period (t0: the first tick's scheduled time, which is the
+        rcl timer's own drift-free grid); release j is on time if a tick starts and publishes within [r_j, r_j+1)."""
+        start = time.monotonic_ns()
+        if self.grid_start_ns is None:
+            self.grid_start_ns = start + self.timer.time_until_next_call() - self.period_ns
+        slot = (start - self.grid_start_ns) // self.period_ns
         self.tick()
-        self.account_deadline(release_ns)
+        if slot > self.last_slot and time.monotonic_ns() < self.grid_start_ns + (slot + 1) * self.period_ns:
+            self.stats['on_time_releases'] += 1
+        self.last_slot = max(self.last_slot, slot)
+        self.stats['releases'] = self.last_slot + 1
 
     def tick(self) -> None:
         """One realtime tick from the latest measurement held (zero force if there is none, or it is stale)."""
@@ -388,16 +400,6 @@ class ControllerNode(Node):
         if self.use_sim_time:
             return (self.sim_now_ns - self.latest_stamp_ns) * 1e-9
         return time.monotonic() - self.latest_received
-
-    def account_deadline(self, release_ns: int) -> None:
-        """A tick is late if its commands were published after the next release (or its release was skipped)."""
-        if self.prev_release_ns is not None:
-            skipped = round((release_ns - self.prev_release_ns) / self.period_ns) - 1
-            if skipped > 0:
-                self.stats['missed_releases'] += skipped
-        self.prev_release_ns = release_ns
-        if time.monotonic_ns() > release_ns + self.period_ns:
-            self.stats['late_ticks'] += 1
 
     def compute_and_publish(self, q) -> None:
         t0 = time.perf_counter()
@@ -440,15 +442,18 @@ class ControllerNode(Node):
         return response
 
     def summary(self) -> dict:
+        """Counters and figures of the run. late_ticks: wall-clock releases not served on time; missed_releases:
+        sim-time period boundaries without a tick; compute_*: the compiled step, over the last COMPUTE_TIMES_KEPT."""
         times = np.array(self.compute_times) if self.compute_times else np.zeros(1)
         out = dict(self.stats)
-        released = out['ticks'] + out['missed_releases']
+        wall_clock = self.mode == 'realtime' and not self.use_sim_time
         out.update({
             'mode': self.mode, 'h': self.h, 'use_sim_time': bool(self.use_sim_time),
+            'late_ticks': out['releases'] - out['on_time_releases'],
             'compute_p50_s': float(np.percentile(times, 50)), 'compute_p99_s': float(np.percentile(times, 99)),
             'compute_max_s': float(times.max()),
-            'on_time_fraction': (None if self.mode == 'lockstep' or self.use_sim_time or not released
-                                 else 1.0 - (out['late_ticks'] + out['missed_releases']) / released),
+            'on_time_fraction': (out['on_time_releases'] / out['releases'] if wall_clock and out['releases']
+                                 else None),
         })
         return out
 

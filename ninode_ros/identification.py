@@ -4,7 +4,8 @@ The plant is integrated by MuJoCo's Euler step (`plant_sim.dynamics.plant_step`)
 
     v' = v + h (f_spring(q) + u - d v) / (m + h d),      q' = q + h v'
 
-Multiplying by (m + h d) / h and using f_spring(q)_i = -(kl_i D_i + kn_i D_i^3) + (kl_{i+1} D_{i+1} + kn_{i+1} D_{i+1}^3)
+Multiplying by (m + h d) / h and using
+    f_spring(q)_i = -(kl_i D_i + kn_i D_i^3) + (kl_{i+1} D_{i+1} + kn_{i+1} D_{i+1}^3)
 (D = spring_stretch(q)) gives, for every mass i and every recorded transition k -> k+1, an equation that is EXACTLY
 linear in the parameters theta = (m, k_linear, k_cubic, d):
 

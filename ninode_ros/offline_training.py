@@ -87,8 +87,9 @@ def fine_tune_from_sessions(sessions, config, start_controller=None, with_dampin
     if start_controller is None:
         others = {s.metadata.controller_content_hash for s in loaded}
         if len(others) > 1:
-            raise OfflineTrainingError(f'the sessions ran different controllers ({sorted(h[:12] for h in others if h)});'
-                                       ' pass the controller to start from')
+            hashes = sorted(h[:12] for h in others if h)
+            raise OfflineTrainingError(f'the sessions ran different controllers ({hashes}); pass the controller '
+                                       'to start from')
     plants = {r.chain.content_hash() for r in records}
     if len(plants) > 1:
         raise OfflineTrainingError(f'the sessions were recorded on {len(plants)} different plants; identify one plant '
@@ -131,7 +132,8 @@ def save_result(result: FineTuneResult, out, plant_out=None) -> None:
 
 # ------------------------------------------------------------------------------------------------ command line
 def add_from_mcap_arguments(parser) -> None:
-    """The options `ninode train` adds for training from recordings: --from-mcap, --fixed-damping, --identified-plant."""
+    """The options `ninode train` adds for training from recordings: --from-mcap, --fixed-damping and
+    --identified-plant."""
     parser.add_argument('--from-mcap', nargs='+', type=Path, metavar='SESSION.mcap',
                         help='identify the plant from these recorded sessions and fine-tune the controller they ran '
                              '(or the --init controller) on it; the certificate uses the identified eta')

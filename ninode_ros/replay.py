@@ -55,7 +55,7 @@ class Recording:
 def load_recording(path, topics=None) -> Recording:
     """Read the raw messages of `path` (only `topics` if given). A file cut short (killed recorder) is read up to the
     last readable message, with a warning; a topic selection naming an unrecorded topic is a ReplayError."""
-    from mcap.reader import make_reader
+    from mcap.reader import NonSeekingReader
 
     path = Path(path)
     if not path.is_file():
@@ -65,8 +65,8 @@ def load_recording(path, topics=None) -> Recording:
     complete = True
     with open(path, 'rb') as f:
         try:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
+            # front to back (no summary needed), so that a file cut short yields everything before the cut
+            for schema, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
                 if channel.topic not in recorded:
                     recorded[channel.topic] = RecordedTopic(channel.topic, schema.name if schema else '',
                                                             channel.metadata.get('offered_qos_profiles', ''))

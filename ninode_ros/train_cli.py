@@ -73,7 +73,7 @@ def run(args) -> int:
         q0s = np.array([r * training.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
     arrays = chain_arrays(chain)
-    params = controllers.init_controller(args.kind, controller_config, args.seed, plant_eta(chain))
+    params = training.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain))
     start = time.perf_counter()
     params, history = training.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
                                      resume=args.resume, progress=not args.quiet,

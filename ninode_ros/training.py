@@ -36,7 +36,6 @@ from ninode_ros import closed_loop
 from plant_sim.dynamics import ChainArrays, stiffness_matrix
 
 NORMALISERS = ('open_loop', 'r2', 'none')
-PAPER_DIRECTION = np.array([1.0, 2.0, 3.0])
 CHECKPOINT_NAME = 'checkpoint.npz'
 
 
@@ -80,6 +79,57 @@ class TrainConfig:
         return cls(**values)
 
 
+# The experiment's controller configurations (merged over the family defaults; `ninode train` uses them too).
+# NINODE: one MonLip sub-layer of width 8 in both BiLipNets and a 16-unit J/R network: ~2.5x faster gradients than
+# the family default ((16, 16), (32, 32)) at the same J after training (measured while tuning, see the report).
+DEFAULT_CONTROLLER_CONFIGS = {
+    'ninode': {'widths': (8,), 'jr_hidden': (16,)},
+    'linear_ni': {},
+    'ppf': {},
+    'lstm': {'hidden': 32},
+}
+# Initial NINODE scale s = exp(log_scale) (a weight: every value is certified). It sets the controller's bandwidth
+# (x2' scales with s^2); s = 1 starts ~50x too slow and training then spends most of its steps speeding it up.
+INITIAL_LOG_SCALE = {'ninode': 3.0}
+DEFAULT_TRAIN_CONFIGS = {
+    'ninode': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
+    'linear_ni': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
+    'ppf': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
+    'lstm': {'steps': 400, 'learning_rate': 0.01, 'warmup_steps': 20},
+}
+
+
+def paper_direction(n: int) -> np.ndarray:
+    """(1, 2, ..., n): q0 = r (1, 2, 3) stretches every spring of the chain by r."""
+    return np.arange(1.0, n + 1.0)
+
+
+def controller_config(kind: str, n: int, overrides: dict | None = None) -> dict:
+    """The config dict for controllers.init_controller: n, the experiment's defaults, then `overrides`."""
+    return {'n': n, **DEFAULT_CONTROLLER_CONFIGS[kind], **(overrides or {})}
+
+
+def train_config_values(kind: str) -> dict:
+    return dict(DEFAULT_TRAIN_CONFIGS[kind])
+
+
+def initial_controller(kind: str, config: dict, seed: int, eta: float, log_scale: float | None = None):
+    """controllers.init_controller with seed `seed`, and for the NINODE the initial scale log_scale (default
+    INITIAL_LOG_SCALE; the certificate does not depend on it: gamma and mu_hi scale together)."""
+    from ninode_ros import controllers
+
+    params = controllers.init_controller(kind, config, seed, eta)
+    if log_scale is None:
+        log_scale = INITIAL_LOG_SCALE.get(kind)
+    if log_scale is not None:
+        if 'log_scale' not in params.weights:
+            raise ValueError(f'{kind}: has no log_scale weight')
+        weights = dict(params.weights)
+        weights['log_scale'] = jnp.asarray(float(log_scale))
+        params = controllers.ControllerParams(params.kind, params.config, weights)
+    return params
+
+
 def learning_rate_schedule(config: TrainConfig):
     """Linear warmup from 0 to learning_rate over warmup_steps, cosine decay to end_lr_fraction * learning_rate."""
     total = max(config.steps, config.warmup_steps + 1)
@@ -117,7 +167,8 @@ def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray
     if config.normaliser == 'none':
         return np.ones(len(q0s))
     if config.normaliser == 'r2':
-        return np.array([(q0 @ q0 + v0 @ v0) / (PAPER_DIRECTION @ PAPER_DIRECTION) for q0, v0 in zip(q0s, v0s)])
+        direction = paper_direction(q0s.shape[1])
+        return np.array([(q0 @ q0 + v0 @ v0) / (direction @ direction) for q0, v0 in zip(q0s, v0s)])
     return np.array([zero_control_cost(chain, q0, v0, config.horizon, config.q_weight, config.r_weight,
                                        config.reading) for q0, v0 in zip(q0s, v0s)])
 

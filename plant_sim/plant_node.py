@@ -109,7 +109,7 @@ class PlantNode(Node):
         self.mode = self._declare_choice('mode', 'realtime', MODES)
         self.on_invalid_command = self._declare_choice('on_invalid_command', 'hold', INVALID_COMMAND_POLICIES)
         self.real_time_factor = float(self._declare('real_time_factor', 1.0))
-        command_topic = self._declare('command_topic', DEFAULT_COMMAND_TOPIC)
+        self.command_topic = command_topic = self._declare('command_topic', DEFAULT_COMMAND_TOPIC)
         max_steps = self._declare('max_steps', 0)
         duration = float(self._declare('duration', 0.0))
         start_paused = self._declare('start_paused', False)
@@ -132,8 +132,8 @@ class PlantNode(Node):
         self.n = self.chain.n
         self.command = np.zeros(self.n)      # the force applied at the next step
         self.applied = np.zeros(self.n)      # the force applied during the step that ended in the current state
-        self.steps_taken = 0                 # all steps, across resets; sim time = steps_taken * timestep
-        self.sim_time_ticks = 0              # steps_taken + one per reset
+        self.steps_taken = 0                 # all steps, across resets (what max_steps/duration count)
+        self.sim_time_ticks = 0              # steps_taken + one per reset; sim time = sim_time_ticks * timestep
         self.rejected_commands = 0
         self.unexpected_commands = 0
         self.resends = 0
@@ -191,7 +191,7 @@ class PlantNode(Node):
             value = self.declare_parameter(f'chain.{name}', None, ParameterDescriptor(
                 dynamic_typing=True, read_only=True, description=f'ChainDescription.{name}')).value
             if value is not None:
-                fields[name] = list(value) if isinstance(value, (list, tuple, np.ndarray)) else value
+                fields[name] = value if isinstance(value, (bool, int, float, str)) else list(value)
         if not fields:
             raise ChainDescriptionError('no chain.* parameters: start the plant with '
                                         '--ros-args --params-file <plant params file>')
@@ -294,14 +294,10 @@ class PlantNode(Node):
         self.rejected_commands += 1
         if self.on_invalid_command == 'zero':
             self.command = np.zeros(self.n)
-        self.get_logger().warn(f'rejected command on {self.command_topic_name}: {problem} '
+        self.get_logger().warn(f'rejected command on {self.command_topic}: {problem} '
                                f'({self.rejected_commands} rejected so far; applying '
                                f'{"zero force" if self.on_invalid_command == "zero" else "the last valid command"})',
                                throttle_duration_sec=WARN_PERIOD)
-
-    @property
-    def command_topic_name(self) -> str:
-        return self.get_parameter('command_topic').value
 
     def on_command(self, msg: Float64MultiArray) -> None:
         if self.finished.done():

@@ -12,15 +12,17 @@ from ninode_ros.certified_loop import lyapunov
 from ninode_ros.param_file import load_controller
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
-from test_replay import PLANT, recorded  # noqa: F401 -- the session-scoped recordings fixture
+from test_replay import PLANT, shared_recordings
 
 REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
                  'messages', 'duration_s')
 
 
 @pytest.fixture(scope='module')
-def report(recorded, tmp_path_factory):
-    """The 2 s lockstep and 2 s realtime sessions of one ninode controller (test_replay's), analysed together."""
+def report(tmp_path_factory):
+    """The 2 s lockstep and 2 s realtime sessions of one ninode controller (shared with test_replay), analysed
+    together."""
+    recorded = shared_recordings(tmp_path_factory)
     out = tmp_path_factory.mktemp('analysis') / 'report'
     assert cli.main(['analyze', str(recorded['lockstep']), str(recorded['realtime']), '--out', str(out)]) == 0
     return {'out': out, 'document': json.loads((out / 'report.json').read_text()),

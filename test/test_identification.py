@@ -52,7 +52,7 @@ def test_recovers_a_perturbed_chain_from_mujoco_data_to_round_off(seed):
 
 
 def test_regression_matrix_is_the_euler_step():
-    """A @ theta reproduces the applied forces for the true theta (the model is the plant step, not an approximation)."""
+    """A @ theta reproduces the applied forces for the true theta (the model is the plant step itself)."""
     true = perturbed_chain(3, damping=(0.02, 0.01, 0.0))
     ca = chain_arrays(true)
     rng = np.random.default_rng(3)
@@ -108,7 +108,8 @@ def perturbed_session(tmp_path_factory):
     """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant whose masses and springs differ
     from the paper's by up to 30 %."""
     from plant_sim.chain import save_chain
-    from test_replay import record_session, run_cli
+    from ninode_ros import cli
+    from test_replay import record_session
 
     folder = tmp_path_factory.mktemp('identification')
     base = paper_chain(1.0)
@@ -117,8 +118,7 @@ def perturbed_session(tmp_path_factory):
     plant_file = folder / 'plant_perturbed.yaml'
     save_chain(plant, plant_file)
     controller = folder / 'linear_ni.yaml'
-    result = run_cli('init', '--plant', plant_file, '--out', controller, '--kind', 'linear_ni', '--seed', 0)
-    assert result.returncode == 0, result.stderr
+    assert cli.main(['init', '--plant', str(plant_file), '--out', str(controller), '--kind', 'linear_ni']) == 0
     session = record_session(folder, 'perturbed', controller, 'lockstep', 2.0, offset=31, plant=plant_file)
     return {'folder': folder, 'plant': plant, 'plant_file': plant_file, 'controller': controller, 'session': session}
 

@@ -22,6 +22,7 @@ ARRAYS = chain_arrays(CHAIN)
 SMALL = {'widths': (8,), 'jr_hidden': (8,)}
 DG = {'integrator': 'discrete_gradient'}
 
+PREPARE = jax.jit(controllers.prepare)
 STEP = jax.jit(controllers.step)
 FIELD = jax.jit(controllers.vector_field)
 OUTPUT = jax.jit(controllers.output)
@@ -34,18 +35,22 @@ def random_ninode(seed, scale=0.3, **config):
     return controllers.ControllerParams('ninode', params.config, randomized(params.weights, seed, scale))
 
 
+def random_prepared(seed, scale=0.3, **config):
+    """The same, prepared (explicit weights): what most checks evaluate, at half the compilation cost."""
+    return PREPARE(random_ninode(seed, scale, **config))
+
+
 def points(seed, count, dim, scale=1.0):
     return jnp.asarray(scale * np.random.default_rng(seed).standard_normal((count, dim)))
 
 
 @jax.jit
 def structure_at(params, x2, z):
-    return jax.vmap(lambda x, z: ninode.structure_matrices(params.config, controllers.prepare(params).explicit, x, z))(
-        x2, z)
+    return jax.vmap(lambda x, z: ninode.structure_matrices(params.config, params.explicit, x, z))(x2, z)
 
 
 def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs():
-    params = random_ninode(0, 1.0, z_dim=2)
+    params = random_prepared(0, 1.0, z_dim=2)
     j2, r2 = (np.asarray(a) for a in structure_at(params, points(1, 200, 6, 3.0), points(2, 200, 2, 3.0)))
     assert np.all(j2 + j2.transpose(0, 2, 1) == 0.0)
     assert np.all(r2 == r2.transpose(0, 2, 1))
@@ -54,18 +59,19 @@ def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs
 
 
 def test_storage_output_and_field_vanish_exactly_at_the_origin():
-    params = random_ninode(3, 1.0, activation='softplus')   # softplus(0) != 0 and random biases: B(0) != 0
+    raw = random_ninode(3, 1.0, activation='softplus')   # softplus(0) != 0 and random biases: B(0) != 0
+    params = PREPARE(raw)
     zero = jnp.zeros(6)
     assert float(STORAGE(params, zero)) == 0.0   # H2(0) = 1/2|G(0)|^2 = 0, so G(0) = 0 exactly
     assert np.all(np.asarray(OUTPUT(params, zero)) == 0.0)
     assert np.all(np.asarray(FIELD(params, zero, jnp.zeros(3))) == 0.0)
-    b_c_at_zero = jax.jit(lambda p: bilipnet.apply(p.config.c_config(), p.weights['c'], jnp.zeros(6)))(params)
+    b_c_at_zero = jax.jit(lambda p: bilipnet.apply_explicit(p.config.c_config(), p.explicit['c'], zero))(params)
     assert np.any(np.asarray(b_c_at_zero) != 0.0)
 
 
 @jax.jit
 def g_and_c_bar_jacobians(params, x2):
-    explicit = controllers.prepare(params).explicit
+    explicit = params.explicit
     cfg = params.config
 
     def g_and_c_bar(x):
@@ -78,23 +84,23 @@ def g_and_c_bar_jacobians(params, x2):
 @pytest.mark.parametrize('config', [{'widths': (16, 16)}, {'widths': (8,), 'depth': 2, 'activation': 'softplus',
                                                             'm': 4}])
 def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
-    params = random_ninode(4, 0.5, **config)
-    cert = controllers.certificate(params, ETA)
-    jac_g, jac_c = g_and_c_bar_jacobians(params, points(5, 300, params.config.m, 2.0))
+    raw = random_ninode(4, 0.5, **config)
+    cert = controllers.certificate(raw, ETA)
+    jac_g, jac_c = g_and_c_bar_jacobians(PREPARE(raw), points(5, 300, raw.config.m, 2.0))
     assert np.linalg.svd(np.asarray(jac_g), compute_uv=False).min() >= cert.gamma * (1 - 1e-9)
     singular_c = np.linalg.svd(np.asarray(jac_c), compute_uv=False)
     assert singular_c.max() <= cert.mu_hi * (1 + 1e-9)
-    assert singular_c.min() >= cert.mu_hi / params.config.tau_c * (1 - 1e-9)   # mu_lo > 0: J_C_bar invertible
+    assert singular_c.min() >= cert.mu_hi / raw.config.tau_c * (1 - 1e-9)   # mu_lo > 0: J_C_bar invertible
 
 
 def test_vector_field_is_the_paper_form():
     """x2' = (J2 - R2)(grad H2 - J_C2^T q), computed here from separate Jacobians."""
-    params = random_ninode(6, 0.5)
+    params = random_prepared(6, 0.5)
     x2, q = points(7, 1, 6)[0], points(8, 1, 3)[0]
 
     @jax.jit
     def paper_form(params):
-        j2, r2 = ninode.structure_matrices(params.config, controllers.prepare(params).explicit, x2)
+        j2, r2 = ninode.structure_matrices(params.config, params.explicit, x2)
         grad_h = jax.grad(lambda x: controllers.storage(params, x))(x2)
         jac_c = jax.jacfwd(lambda x: controllers.output(params, x))(x2)
         return (j2 - r2) @ (grad_h - jac_c.T @ q)
@@ -117,10 +123,10 @@ def hessian_at_origin_and_samples(params, q, x2):
 
 def test_hessian_of_w_at_origin_is_positive_definite_and_w_is_bounded_below():
     for seed in range(4):
-        params = random_ninode(10 + seed, 0.5)
-        cert = controllers.certificate(params, ETA)
+        raw = random_ninode(10 + seed, 0.5)
+        cert = controllers.certificate(raw, ETA)
         q, x2 = points(seed, 300, 3, 3.0), points(seed + 100, 300, 6, 3.0)
-        hessian, w = (np.asarray(a) for a in hessian_at_origin_and_samples(params, q, x2))
+        hessian, w = (np.asarray(a) for a in hessian_at_origin_and_samples(PREPARE(raw), q, x2))
         assert np.linalg.eigvalsh(hessian)[0] > 0
         nq, nx = np.linalg.norm(np.asarray(q), axis=1), np.linalg.norm(np.asarray(x2), axis=1)
         bound = 0.5 * ETA * nq ** 2 + 0.5 * cert.gamma ** 2 * nx ** 2 - cert.mu_hi * nq * nx
@@ -129,7 +135,7 @@ def test_hessian_of_w_at_origin_is_positive_definite_and_w_is_bounded_below():
 
 @jax.jit
 def phi_change_and_dissipation(params, x2, q, h):
-    explicit = controllers.prepare(params).explicit
+    explicit = params.explicit
     x2_next, _ = controllers.step(params, x2, q, None, h)
     phi = lambda x: ninode.potential(params.config, explicit, x, q)   # noqa: E731
     g = discrete_gradient(phi, x2, x2_next)
@@ -138,7 +144,7 @@ def phi_change_and_dissipation(params, x2, q, h):
 
 
 def test_discrete_gradient_step_decreases_phi_exactly():
-    params = random_ninode(20, 0.3, **DG)
+    params = random_prepared(20, 0.3, **DG)
     for seed, h in ((0, 0.002), (1, 0.002), (2, 0.005)):
         change, dissipation = phi_change_and_dissipation(params, points(30 + seed, 1, 6)[0],
                                                          points(40 + seed, 1, 3)[0], h)
@@ -158,7 +164,7 @@ def test_integrators_converge_at_their_order():
     midpoint: a second-order method); the force is the output at the new state."""
     x2, q = points(50, 1, 6)[0], points(51, 1, 3)[0]
     for config, expected_ratio in (({}, 32.0), (DG, 8.0)):
-        params = random_ninode(21, 0.3, **config)
+        params = random_prepared(21, 0.3, **config)
         errors = []
         for h in (0.008, 0.004):
             x2_next, force = STEP(params, x2, q, None, h)
@@ -194,9 +200,9 @@ def test_closed_loop_jacobian_at_origin_is_hurwitz_for_many_random_weights():
         assert controllers.certificate(controllers.ControllerParams('ninode', base.config, w), ETA).holds
 
 
-@pytest.mark.parametrize('config', [{}, DG])
-def test_jitted_step_and_its_gradient(config):
-    params = random_ninode(70, 0.3, **config)
+def test_jitted_step_and_its_gradient():
+    """jit(step) with numpy in; grad through step w.r.t. params is a ControllerParams and matches finite differences."""
+    params = random_ninode(70, 0.3)
     x2, q = points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
 
     @jax.jit
@@ -217,6 +223,25 @@ def test_jitted_step_and_its_gradient(config):
     assert float(grad.weights['log_scale']) == pytest.approx(float(numeric), rel=1e-6)
 
 
+def test_gradient_through_the_discrete_gradient_step():
+    """The fixed-point loop differentiates (w.r.t. the prepared weights; prepare's gradient is checked above)."""
+    params = random_prepared(70, 0.3, **DG)
+    x2, q = points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
+
+    def loss(params):
+        x2_next, force = controllers.step(params, x2, q, None, 0.002)
+        return jnp.sum(force ** 2) + jnp.sum(x2_next ** 2)
+
+    grad = jax.jit(jax.grad(loss))(params)
+    assert isinstance(grad, controllers.PreparedController)
+    step = 1e-6
+    shifted = [controllers.PreparedController('ninode', params.config,
+                                              dict(params.explicit, scale=params.explicit['scale'] * (1 + d)))
+               for d in (step, -step)]
+    numeric = (jax.jit(loss)(shifted[0]) - jax.jit(loss)(shifted[1])) / (2 * step * params.explicit['scale'])
+    assert float(grad.explicit['scale']) == pytest.approx(float(numeric), rel=1e-5)
+
+
 def test_prepared_controller_gives_the_same_results():
     params = random_ninode(72, 0.3)
     prepared = jax.jit(controllers.prepare)(params)
@@ -227,7 +252,7 @@ def test_prepared_controller_gives_the_same_results():
 
 
 def test_extra_input_z():
-    params = random_ninode(74, 0.5, z_dim=2)
+    params = random_prepared(0, 1.0, z_dim=2)   # the configuration of the structure test: no new compilation
     x2, q = points(75, 1, 6)[0], jnp.ones(3)
     a, _ = STEP(params, x2, q, jnp.array([0.0, 0.0]), 0.002)
     b, _ = STEP(params, x2, q, jnp.array([3.0, -3.0]), 0.002)
@@ -235,7 +260,7 @@ def test_extra_input_z():
     with pytest.raises(ValueError, match='z must have shape'):
         STEP(params, x2, q, None, 0.002)
     with pytest.raises(ValueError, match='z_dim = 0'):
-        STEP(random_ninode(74, 0.5), x2, q, jnp.ones(2), 0.002)
+        STEP(random_prepared(6, 0.5), x2, q, jnp.ones(2), 0.002)
 
 
 def test_bad_configs_and_shapes_are_refused_naming_the_problem():
@@ -255,7 +280,7 @@ def test_bad_configs_and_shapes_are_refused_naming_the_problem():
         controllers.init_controller('ninode', {}, 0, ETA)
     with pytest.raises(ValueError, match='unknown controller kind'):
         controllers.init_controller('pid', {'n': 3}, 0, ETA)
-    params = random_ninode(0)
+    params = random_prepared(0)
     with pytest.raises(ValueError, match='x2 must have shape'):
         STEP(params, jnp.zeros(5), jnp.zeros(3), None, 0.002)
     with pytest.raises(ValueError, match='q must have shape'):

@@ -44,19 +44,26 @@ def record_session(folder: Path, name: str, controller: Path, mode: str, duratio
     return folder / f'{name}.mcap'
 
 
-@pytest.fixture(scope='session')
+def shared_recordings(tmp_path_factory) -> dict:
+    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0,
+    recorded once per pytest run (under the run's base temp folder) for test_replay and test_analysis."""
+    folder = tmp_path_factory.getbasetemp() / 'recorded'
+    paths = {'controllers': {seed: folder / f'ninode_seed{seed}.yaml' for seed in (0, 1)},
+             'lockstep': folder / 'lockstep.mcap', 'realtime': folder / 'realtime.mcap', 'folder': folder}
+    if (folder / 'complete').exists():
+        return paths
+    folder.mkdir(exist_ok=True)
+    for seed, controller in paths['controllers'].items():
+        assert cli.main(['init', '--plant', str(PLANT), '--out', str(controller), '--seed', str(seed)]) == 0
+    record_session(folder, 'lockstep', paths['controllers'][0], 'lockstep', 2.0, offset=11)
+    record_session(folder, 'realtime', paths['controllers'][0], 'realtime', 2.0, offset=12)
+    (folder / 'complete').touch()
+    return paths
+
+
+@pytest.fixture(scope='module')
 def recorded(tmp_path_factory):
-    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0.
-    Session-scoped: test_analysis analyses the same recordings (import the fixture from here)."""
-    folder = tmp_path_factory.mktemp('recorded')
-    controllers = {}
-    for seed in (0, 1):
-        controllers[seed] = folder / f'ninode_seed{seed}.yaml'
-        result = run_cli('init', '--plant', PLANT, '--out', controllers[seed], '--seed', seed)
-        assert result.returncode == 0, result.stderr
-    lockstep = record_session(folder, 'lockstep', controllers[0], 'lockstep', 2.0, offset=11)
-    realtime = record_session(folder, 'realtime', controllers[0], 'realtime', 2.0, offset=12)
-    return {'controllers': controllers, 'lockstep': lockstep, 'realtime': realtime, 'folder': folder}
+    return shared_recordings(tmp_path_factory)
 
 
 def test_verify_reproduces_a_lockstep_session_and_rejects_another_controller(recorded, capsys):
@@ -157,3 +164,17 @@ def test_replay_republishes_the_recorded_bytes(recorded, ros_env, tmp_path):
         got = [data for _, t, data in replayed.messages if t == topic]
         differ = [i for i, (a, b) in enumerate(zip(got, want)) if a != b]
         assert got == want, f'{topic}: {len(got)} replayed, {len(want)} recorded, first difference at {differ[:1]}'
+
+
+def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, capsys):
+    data = recorded['lockstep'].read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    with pytest.warns(UserWarning, match='incomplete session file'):
+        recording = load_recording(cut)
+    full = load_recording(recorded['lockstep'])
+    assert not recording.complete and 0 < len(recording.messages) < len(full.messages)
+    assert recording.messages == full.messages[:len(recording.messages)]
+    with pytest.warns(UserWarning, match='incomplete session file'):
+        assert cli.main(['replay', str(cut), '--verify']) == 0
+    assert 'OK: the recorded commands are reproduced' in capsys.readouterr().out

@@ -1,0 +1,239 @@
+"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (math §4), every controller at every r.
+
+For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
+J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
+
+* ninode, linear_ni, ppf, lstm: trained on J at that r (one controller per r; `seeds` random initialisations per
+  r trained side by side in one vmapped population, the best kept), certified kinds checked after training;
+* lqr_full_state: discrete LQR on the linearised plant (sees q and qdot), run on the nonlinear chain;
+* open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
+* zero: no control.
+
+Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
+trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
+`--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ninode_ros.jax_config import configure_jax
+
+PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
+TRAINED_KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
+REFERENCE_ROWS = ('lqr_full_state', 'open_loop_optimum', 'zero')
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
+    training.DEFAULT_TRAIN_CONFIGS), seeds per r, and the open-loop optimiser's iteration cap."""
+
+    r_values: tuple[float, ...] = PAPER_R
+    kinds: tuple[str, ...] = TRAINED_KINDS
+    train_overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+    seeds: tuple[int, ...] = (0, 1)
+    open_loop_iterations: int = 3000
+    trajectory_r: float = 1.0
+
+    def train_values(self, kind: str) -> dict:
+        from ninode_ros import training
+
+        values = training.train_config_values(kind)
+        values.update(dict(dict(self.train_overrides).get(kind, ())))
+        return values
+
+
+FULL_PLAN = Plan()
+QUICK_PLAN = Plan(
+    r_values=(0.25, 1.0),
+    train_overrides=tuple((kind, (('steps', 40), ('warmup_steps', 5))) for kind in TRAINED_KINDS),
+    seeds=(0,),
+    open_loop_iterations=300,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('name', choices=['paper'], help='which experiment (the paper\'s 3-mass comparison)')
+    parser.add_argument('--out', required=True, help='output folder')
+    parser.add_argument('--quick', action='store_true', help='a few training steps at two r (minutes)')
+    parser.add_argument('--plant', default=None, help='plant parameter file (default: the paper\'s chain)')
+    parser.add_argument('--r', type=float, nargs='+', default=None, help='override the r values')
+    parser.add_argument('--kinds', nargs='+', choices=TRAINED_KINDS, default=None, help='trained kinds to run')
+    parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
+    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+
+
+def _r_name(r: float) -> str:
+    return f'{r:g}'.replace('.', 'p')
+
+
+def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print) -> list[dict]:
+    """Run the plan, write every output into out_dir, return the rows (also in results.json)."""
+    import jax.numpy as jnp
+
+    from ninode_ros import closed_loop, controllers, lqr, open_loop, param_file, plots, training
+    from plant_sim.chain import paper_chain
+    from plant_sim.dynamics import chain_arrays, plant_eta
+
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    (out_dir / 'params').mkdir(parents=True, exist_ok=True)
+    chain = paper_chain() if chain is None else chain
+    arrays = chain_arrays(chain)
+    eta = plant_eta(chain)
+    n = chain.n
+    direction = training.paper_direction(n)
+    rows: list[dict] = []
+    trajectories: dict = {}
+    timings: dict = {}
+
+    def add_row(r, name, j, ratio, seconds=None, params_file=None, **extra):
+        rows.append({'r': float(r), 'controller': name, 'J': float(j), 'q_final_ratio': float(ratio),
+                     'train_seconds': None if seconds is None else float(seconds), 'params_file': params_file,
+                     **extra})
+
+    # references: zero control, LQR, open-loop optimum
+    solution = lqr.solve_lqr(arrays)
+    timings['open_loop_seconds'] = 0.0
+    horizon = training.TrainConfig().horizon
+    for r in plan.r_values:
+        q0, v0 = jnp.asarray(r * direction), jnp.zeros(n)
+        zero = closed_loop.open_loop_trajectory(arrays, q0, v0, jnp.zeros((horizon, n)))
+        add_row(r, 'zero', closed_loop.cost(zero), closed_loop.q_final_ratio(zero, q0))
+        lqr_traj = lqr.lqr_rollout_jit(solution, arrays, q0, v0, n_steps=horizon)
+        add_row(r, 'lqr_full_state', closed_loop.cost(lqr_traj), closed_loop.q_final_ratio(lqr_traj, q0),
+                spectral_radius=float(np.max(np.abs(np.linalg.eigvals(lqr.closed_loop_matrix(solution))))))
+        result = open_loop.optimise_forces(arrays, q0, v0, horizon, max_iterations=plan.open_loop_iterations)
+        timings['open_loop_seconds'] += result.seconds
+        ol_traj = closed_loop.open_loop_trajectory(arrays, q0, v0, result.forces)
+        add_row(r, 'open_loop_optimum', result.J, closed_loop.q_final_ratio(ol_traj, q0), seconds=result.seconds,
+                iterations=result.iterations, grad_norm=result.grad_norm, warm_start_J=result.J_initial)
+        log(f'r = {r:g}: J_zero = {rows[-3]["J"]:.6g}, J_lqr = {rows[-2]["J"]:.6g}, J_open_loop_opt = {result.J:.6g} '
+            f'({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
+
+    # trained controllers: one population per kind (every r x every seed, trained side by side)
+    for kind in plan.kinds:
+        config = training.TrainConfig.from_dict(plan.train_values(kind))
+        controller_config = training.controller_config(kind, n)
+        members = [(r, seed) for r in plan.r_values for seed in plan.seeds]
+        initial = [training.initial_controller(kind, controller_config, seed, eta) for _, seed in members]
+        states = [np.array([r * direction]) for r, _ in members]
+        start = time.perf_counter()
+        trained, histories = training.train_population(initial, arrays, states, config, progress=progress,
+                                                       description=f'{kind} x{len(members)}')
+        seconds = time.perf_counter() - start
+        timings[f'{kind}_train_seconds'] = seconds
+        timings[f'{kind}_steps'] = config.steps
+        timings[f'{kind}_population'] = len(members)
+        for r in plan.r_values:
+            candidates = []
+            for (r_m, seed), params, history in zip(members, trained, histories):
+                if r_m == r:
+                    j, ratio, traj = training.evaluate(params, arrays, r * direction, None, config)
+                    candidates.append((j if np.isfinite(j) else np.inf, seed, params, ratio, traj, history))
+            j, seed, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
+            cert = controllers.certificate(params, eta)
+            path = out_dir / 'params' / f'{kind}_r{_r_name(r)}.yaml'
+            param_file.save_controller(path, params, plant=chain.with_initial_state(r * direction), metadata={
+                'trained_by': 'ninode experiment paper', 'r': float(r), 'seed': int(seed), 'steps': config.steps,
+                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'J': float(j),
+                'q_final_ratio': float(ratio), 'best_step': int(history['best_step'])})
+            add_row(r, kind, j, ratio, seconds=seconds / len(plan.r_values),
+                    params_file=str(path.relative_to(out_dir)), seed=int(seed),
+                    certified=None if cert is None else bool(cert.holds),
+                    certificate_margin=None if cert is None else float(cert.margin),
+                    all_seeds_J=[float(c[0]) for c in sorted(candidates, key=lambda c: c[1])])
+            if r == plan.trajectory_r:
+                trajectories[kind] = np.asarray(traj.q)
+        log(f'{kind}: ' + ', '.join(f'r = {row["r"]:g}: J = {row["J"]:.6g}' for row in rows
+                                    if row['controller'] == kind) + f' ({seconds:.0f} s for {len(members)} '
+                                                                    f'controllers x {config.steps} steps)')
+
+    timings['total_seconds'] = time.perf_counter() - started
+    write_outputs(out_dir, rows, timings, plan, chain, trajectories)
+    return rows
+
+
+def lower_bound(rows, r):
+    return next(row['J'] for row in rows if row['controller'] == 'open_loop_optimum' and row['r'] == r)
+
+
+def results_markdown(rows, timings, plan: Plan) -> str:
+    r_values = sorted({row['r'] for row in rows})
+    names = [k for k in TRAINED_KINDS if any(row['controller'] == k for row in rows)] + list(REFERENCE_ROWS)
+    by = {(row['r'], row['controller']): row for row in rows}
+    lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '',
+             '## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"]:.5g}' if (r, k) in by else '-' for k in names)
+                     + ' |')
+    lines += ['', '## J / J(open-loop optimum)', '', '| r | ' + ' | '.join(names) + ' |',
+              '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        bound = lower_bound(rows, r)
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"] / bound:.4g}' if (r, k) in by else '-'
+                                                 for k in names) + ' |')
+    lines += ['', '## |q(10 s)| / |q0|', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["q_final_ratio"]:.3g}' if (r, k) in by else '-'
+                                                 for k in names) + ' |')
+    certified = [row for row in rows if row.get('certified') is not None]
+    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0)', '',
+              '| r | controller | certified | margin | params file |', '|---|---|---|---|---|']
+    for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
+        lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '
+                     f'| {row["params_file"]} |')
+    lines += ['', '## Run', '']
+    for kind in plan.kinds:
+        if f'{kind}_train_seconds' in timings:
+            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers ({len(plan.r_values)} r x '
+                         f'{len(plan.seeds)} seeds, best seed per r kept) x {timings[f"{kind}_steps"]} gradient '
+                         f'steps in {timings[f"{kind}_train_seconds"]:.0f} s (train_seconds per row = this / '
+                         'number of r)')
+    lines.append(f'- open-loop optimum (L-BFGS, <= {plan.open_loop_iterations} iterations per r): '
+                 f'{timings["open_loop_seconds"]:.0f} s')
+    lines.append(f'- total wall time: {timings["total_seconds"]:.0f} s on {platform.machine()} '
+                 f'({platform.processor() or "cpu"})')
+    return '\n'.join(lines) + '\n'
+
+
+def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories) -> None:
+    from ninode_ros import plots
+
+    (out_dir / 'results.json').write_text(json.dumps(rows, indent=1) + '\n')
+    (out_dir / 'timings.json').write_text(json.dumps(timings, indent=1) + '\n')
+    (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan))
+    q0 = plan.trajectory_r * np.arange(1.0, chain.n + 1.0)
+    shown = {k: trajectories[k] for k in ('lstm', 'ninode') if k in trajectories}
+    if shown:
+        plots.plot_trajectories(out_dir / 'trajectories.png', chain.timestep, q0, shown, plan.trajectory_r)
+    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows)
+
+
+def run(args) -> int:
+    configure_jax()
+    from plant_sim.chain import load_chain
+
+    plan = QUICK_PLAN if args.quick else FULL_PLAN
+    if args.r is not None:
+        plan = dataclasses.replace(plan, r_values=tuple(args.r),
+                                   trajectory_r=1.0 if 1.0 in args.r else float(args.r[0]))
+    if args.kinds is not None:
+        plan = dataclasses.replace(plan, kinds=tuple(args.kinds))
+    if args.steps is not None:
+        overrides = {kind: dict(dict(plan.train_overrides).get(kind, ())) for kind in TRAINED_KINDS}
+        for kind in overrides:
+            overrides[kind]['steps'] = args.steps
+        plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
+    chain = load_chain(args.plant) if args.plant else None
+    rows = run_experiment(plan, args.out, chain, progress=not args.quiet)
+    print((Path(args.out) / 'results.md').read_text())
+    return 0 if rows else 1

@@ -1,0 +1,88 @@
+"""The experiment's two figures (matplotlib, Agg backend, PNG).
+
+* `plot_trajectories`: positions under the LSTM and the NINODE (the paper's Fig. 3): left, each mass for the first
+  4 s; right, |q(t)| on a log scale over the whole horizon.
+* `plot_cost_vs_r`: the final J of each trained controller and the open-loop lower bound against r, log-log (the
+  paper's Fig. 4), and J / J_lower_bound against r.
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+LABELS = {'ninode': 'NINODE', 'linear_ni': 'linear NI', 'ppf': 'PPF', 'lstm': 'LSTM',
+          'lqr_full_state': 'LQR (full state)', 'open_loop_optimum': 'open-loop optimum (lower bound)',
+          'zero': 'no control'}
+STYLES = {'ninode': dict(color='C3', marker='o'), 'linear_ni': dict(color='C0', marker='s'),
+          'ppf': dict(color='C2', marker='^'), 'lstm': dict(color='C1', marker='v'),
+          'open_loop_optimum': dict(color='k', marker='x', linestyle='--'),
+          'lqr_full_state': dict(color='0.5', marker='+', linestyle=':')}
+
+
+def plot_trajectories(path, h: float, q0, trajectories: dict, r: float, first_seconds: float = 4.0) -> None:
+    """trajectories: {label: q array (N, n) of positions after each step}; q0 is prepended (t = 0)."""
+    names = list(trajectories)
+    fig, axes = plt.subplots(len(names), 2, figsize=(11, 3.2 * len(names)), squeeze=False)
+    for row, name in enumerate(names):
+        q = np.vstack([np.asarray(q0)[None], np.asarray(trajectories[name])])
+        t = h * np.arange(q.shape[0])
+        shown = t <= first_seconds + 1e-12
+        ax = axes[row, 0]
+        for i in range(q.shape[1]):
+            ax.plot(t[shown], q[shown, i], label=f'$q_{i + 1}$')
+        ax.axhline(0.0, color='0.6', linewidth=0.8)
+        ax.set_title(f'{LABELS.get(name, name)}: positions (r = {r:g})')
+        ax.set_xlabel('t [s]')
+        ax.set_ylabel('q [m]')
+        ax.legend(loc='upper right')
+        ax = axes[row, 1]
+        ax.semilogy(t, np.maximum(np.linalg.norm(q, axis=1), 1e-300), color=STYLES.get(name, {}).get('color'))
+        ax.set_title(f'{LABELS.get(name, name)}: |q| (log scale)')
+        ax.set_xlabel('t [s]')
+        ax.set_ylabel('|q| [m]')
+        ax.grid(True, which='both', alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_cost_vs_r(path, rows: list[dict], controllers=('ninode', 'linear_ni', 'ppf', 'lstm', 'open_loop_optimum'),
+                   extra=('lqr_full_state',)) -> None:
+    """Final J against r (log-log) for each controller, and J / J(open-loop optimum) against r."""
+    def series(name):
+        chosen = sorted((row['r'], row['J']) for row in rows if row['controller'] == name)
+        return np.array([c[0] for c in chosen]), np.array([c[1] for c in chosen])
+
+    bound_r, bound_j = series('open_loop_optimum')
+    fig, (ax_j, ax_ratio) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for name in tuple(controllers) + tuple(extra):
+        r, j = series(name)
+        if r.size == 0:
+            continue
+        style = STYLES.get(name, {})
+        ax_j.loglog(r, j, label=LABELS.get(name, name), **style)
+        if name != 'open_loop_optimum' and bound_r.size:
+            ratio = np.array([jj / bound_j[np.flatnonzero(bound_r == rr)[0]] for rr, jj in zip(r, j)
+                              if rr in bound_r])
+            ax_ratio.loglog([rr for rr in r if rr in bound_r], ratio, label=LABELS.get(name, name), **style)
+    ax_j.set_xlabel('r (q0 = r (1, 2, 3))')
+    ax_j.set_ylabel('final J')
+    ax_j.set_title('final cost after training')
+    ax_j.grid(True, which='both', alpha=0.3)
+    ax_j.legend(fontsize=8)
+    ax_ratio.axhline(1.0, color='k', linestyle='--', linewidth=0.8)
+    ax_ratio.set_xlabel('r')
+    ax_ratio.set_ylabel('J / J(open-loop optimum)')
+    ax_ratio.set_title('cost relative to the lower bound')
+    ax_ratio.grid(True, which='both', alpha=0.3)
+    ax_ratio.legend(fontsize=8)
+    for ax in (ax_j, ax_ratio):
+        ax.set_xticks(sorted({row['r'] for row in rows}))
+        ax.get_xaxis().set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f'{x:g}'))
+        ax.minorticks_off()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -67,9 +67,10 @@ def recorded_initial_states(records) -> tuple[np.ndarray, np.ndarray]:
     return states[:, :n], states[:, n:]
 
 
-def fine_tune_from_sessions(sessions, config, start_controller=None, with_damping: bool = True,
-                            progress: bool = True) -> FineTuneResult:
-    """Steps 1-3 of the module docstring on the session files `sessions` with the training.TrainConfig `config`."""
+def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_damping: bool = True,
+                            progress: bool = True, train_overrides: dict | None = None) -> FineTuneResult:
+    """Steps 1-3 of the module docstring on the session files `sessions`. config: a training.TrainConfig, or None
+    for the defaults of the controller's kind (training.train_config_values) updated with `train_overrides`."""
     from plant_sim.dynamics import chain_arrays
     from ninode_ros import training
     from ninode_ros.analysis import AnalysisError, load_session_controller, session_record
@@ -102,6 +103,14 @@ def fine_tune_from_sessions(sessions, config, start_controller=None, with_dampin
         raise OfflineTrainingError(f'{controller.path}: controller for n = {controller.params.config.n}, the recorded '
                                    f'plant has {identification.chain.n} masses')
     identified = chain_arrays(identification.chain)
+    if config is None:
+        try:
+            config = training.TrainConfig.from_dict({**training.train_config_values(controller.params.kind),
+                                                     **(train_overrides or {})})
+        except ValueError as e:
+            raise OfflineTrainingError(str(e)) from None
+    elif train_overrides:
+        raise OfflineTrainingError('give either a TrainConfig or train_overrides, not both')
     start = retarget(controller.params, identification.eta)
     q0s, v0s = recorded_initial_states(records)
     params, history = training.train(start, identified, (q0s, v0s), config, progress=progress,
@@ -143,17 +152,18 @@ def add_from_mcap_arguments(parser) -> None:
                         help='with --from-mcap: also write the identified plant as a plant parameter file')
 
 
-def run_from_mcap(sessions, out, config, start_controller=None, with_damping: bool = True, plant_out=None,
-                  progress: bool = True) -> int:
+def run_from_mcap(sessions, out, config=None, start_controller=None, with_damping: bool = True, plant_out=None,
+                  progress: bool = True, train_overrides: dict | None = None) -> int:
     """The `ninode train --from-mcap` command: fine-tune, print identification and costs, write `out`. Returns the
-    exit status (2 with a message naming the problem when the recordings cannot be used)."""
+    exit status (2 with a message naming the problem when the recordings cannot be used).
+    config / train_overrides: as in fine_tune_from_sessions (overrides: TrainConfig field -> value, e.g. steps)."""
     from ninode_ros.jax_config import configure_jax
 
     configure_jax()
     from ninode_ros.certificate import describe
 
     try:
-        result = fine_tune_from_sessions(sessions, config, start_controller, with_damping, progress)
+        result = fine_tune_from_sessions(sessions, config, start_controller, with_damping, progress, train_overrides)
     except OfflineTrainingError as e:
         print(f'ninode train --from-mcap: {e}', file=sys.stderr)
         return 2

@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from ninode_ros import controllers
-from ninode_ros.certificate import CertificateError, certificate, check_certificate, describe
+from ninode_ros.certificate import CertificateError, certificate, check_certificate
 from plant_sim.chain import ChainDescription, ChainDescriptionError, ros_parameters
 from plant_sim.dynamics import plant_eta
 
@@ -322,7 +322,3 @@ def load_controller(path, plant: ChainDescription | None = None):
     metadata = {'content_hash': actual_hash, 'certificate': cert, 'plant_eta': plant_eta_stored,
                 'plant_hash': plant_hash, 'extra': extra}
     return params, metadata
-
-
-__all__ = ['ControllerFileError', 'NODE_NAME', 'content_hash', 'controller_document', 'save_controller',
-           'load_controller', 'describe']

@@ -335,15 +335,20 @@ def run(args) -> int:
     except ReplayError as e:
         print(f'replay: {e}', file=sys.stderr)
         return 2
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
+    import signal
 
-    rclpy.init()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    # Ctrl-C and SIGTERM end the playback between two messages (rclpy's own handler would invalidate the context
+    # under a publish in progress)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         counts = play(recording, rate=args.rate, loop=args.loop, wait_for_subscribers=args.wait_for_subscribers)
         print('replay: published ' + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except KeyboardInterrupt:
+        print('replay: interrupted')
     finally:
         rclpy.try_shutdown()
     return 0

@@ -283,7 +283,9 @@ def summarize(path, chain, mode: str, wall: float | None, controller: dict | Non
     from ninode_ros.closed_loop import cost
     from ninode_ros.session_reader import read_session
     session = read_session(path)
-    counts = ', '.join(f'{len(series)} {topic}' for topic, series in sorted(session.topics.items()))
+    counts = ', '.join(f'{len(series)} {topic}' for topic, series in sorted(session.topics.items())) or 'nothing'
+    if '/joint_states' not in session.topics or not len(session.joint_states):
+        return f'Session {path} ({mode}): no joint states recorded; recorded {counts}.'
     traj, q0 = recorded_trajectory(session)
     steps = len(traj.q)
     parts = [f'Session {path} ({mode}): {steps} steps = {steps * chain.timestep:.6g} s of sim time']

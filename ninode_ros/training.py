@@ -191,7 +191,7 @@ def _update_fn(chain: ChainArrays, config: TrainConfig, optimizer):
         (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(params, chain, q0s, v0s, norms,
                                                                                config)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, costs, optax.global_norm(grads)
+        return optax.apply_updates(params, updates), opt_state, loss, costs, optax.tree.norm(grads)
 
     return update
 
@@ -232,8 +232,12 @@ def _load_checkpoint(path: Path, template):
 
 
 def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
-                     checkpoint_dir=None, resume: bool = False, progress: bool = True, description: str = 'train'):
+                     checkpoint_dir=None, resume: bool = False, progress: bool = True, description: str = 'train',
+                     stop_at: int | None = None):
     """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
+
+    stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
+    interruption would; a later call with resume=True and the same arguments continues to config.steps.
 
     Returns (params_list, histories): each member's best params and its history, a dict of lists 'step', 'loss'
     (normalised), 'J' (raw J per initial state), 'grad_norm', 'learning_rate', 'seconds' (wall time since the start,
@@ -281,7 +285,8 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
 
     schedule = learning_rate_schedule(config)
     started = time.perf_counter()
-    bar = tqdm(range(start_step, config.steps), desc=description, disable=not progress, dynamic_ncols=True,
+    end_step = config.steps if stop_at is None else min(stop_at, config.steps)
+    bar = tqdm(range(start_step, end_step), desc=description, disable=not progress, dynamic_ncols=True,
                initial=start_step, total=config.steps)
     for step in bar:
         state, loss, costs, grad_norm = train_step(state)
@@ -308,7 +313,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
                                best_params, params)
     best_loss = jnp.where(better, final_loss, best_loss)
     if checkpoint is not None:
-        _save_checkpoint(checkpoint, config.steps, state, histories)
+        _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
 
     members = unstack(best_params, size)
     check_certificates(members, chain)
@@ -338,10 +343,11 @@ def check_certificates(members, chain: ChainArrays) -> None:
 
 
 def train(params, chain: ChainArrays, initial_states, config: TrainConfig = TrainConfig(), checkpoint_dir=None,
-          resume: bool = False, progress: bool = True, description: str = 'train'):
-    """Train one controller on the mean normalised cost over `initial_states`; returns (best params, history)."""
+          resume: bool = False, progress: bool = True, description: str = 'train', stop_at: int | None = None):
+    """Train one controller on the mean normalised cost over `initial_states`; returns (best params, history).
+    initial_states: q0s (B, n) (v0 = 0) or a pair (q0s, v0s). See train_population for the rest."""
     members, histories = train_population([params], chain, [initial_states], config, checkpoint_dir, resume,
-                                          progress, description)
+                                          progress, description, stop_at)
     return members[0], histories[0]
 
 

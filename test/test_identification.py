@@ -143,10 +143,12 @@ def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, 
     from ninode_ros.offline_training import run_from_mcap
     from ninode_ros.param_file import load_controller
 
-    config = training.TrainConfig(steps=5, horizon=1000, warmup_steps=0, learning_rate=2e-2)
+    # the training settings as `ninode train --steps 5 --horizon 1000 ...` passes them: over the kind's defaults
+    overrides = {'steps': 5, 'horizon': 1000, 'warmup_steps': 0, 'learning_rate': 2e-2}
     out = perturbed_session['folder'] / 'fine_tuned.yaml'
     plant_out = perturbed_session['folder'] / 'identified_plant.yaml'
-    assert run_from_mcap([perturbed_session['session']], out, config, plant_out=plant_out, progress=False) == 0
+    assert run_from_mcap([perturbed_session['session']], out, plant_out=plant_out, progress=False,
+                         train_overrides=overrides) == 0
     printed = capsys.readouterr().out
     assert 'largest relative error against the recorded plant description' in printed
 
@@ -157,6 +159,9 @@ def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, 
     assert meta['plant_eta'] == pytest.approx(plant_eta(perturbed_session['plant']), rel=1e-9)
     assert meta['extra']['identified_from'] == [str(perturbed_session['session'])]
     assert meta['extra']['cost_after'] < meta['extra']['cost_before']
+    assert meta['extra']['train_steps'] == 5
+
+    config = training.TrainConfig(horizon=1000)
 
     # on the true plant (the one the session ran on), from the recorded initial state, over the session's length
     original, _ = load_controller(perturbed_session['controller'])
@@ -165,3 +170,20 @@ def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, 
     j_before, _, _ = training.evaluate(original, true_plant, q0, config=config)
     j_after, _, _ = training.evaluate(tuned, true_plant, q0, config=config)
     assert j_after < j_before
+
+
+def test_from_mcap_options_and_unusable_recordings(tmp_path, capsys):
+    import argparse
+    from pathlib import Path
+
+    from ninode_ros.offline_training import add_from_mcap_arguments, run_from_mcap
+
+    parser = argparse.ArgumentParser()
+    add_from_mcap_arguments(parser)
+    args = parser.parse_args(['--from-mcap', 'a.mcap', 'b.mcap', '--fixed-damping'])
+    assert args.from_mcap == [Path('a.mcap'), Path('b.mcap')] and args.fixed_damping and args.identified_plant is None
+    not_a_session = tmp_path / 'notes.mcap'
+    not_a_session.write_text('not a recording')
+    assert run_from_mcap([not_a_session], tmp_path / 'out.yaml', train_overrides={'steps': 1}) == 2
+    assert 'not an MCAP file' in capsys.readouterr().err
+    assert not (tmp_path / 'out.yaml').exists()

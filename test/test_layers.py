@@ -39,7 +39,7 @@ def random_points(seed, count, dim, scale=2.0):
 def test_cayley_has_orthonormal_columns_or_rows():
     for shape in [(5, 3), (3, 5), (4, 4), (6, 6), (32, 6), (6, 32), (1, 1), (7, 1)]:
         w = 3.0 * np.random.default_rng(sum(shape)).standard_normal(shape)
-        c = np.asarray(cayley.cayley(jnp.asarray(w)))
+        c = np.asarray(jax.jit(cayley.cayley)(jnp.asarray(w)))
         assert c.shape == shape
         p, q = shape
         gram = c.T @ c if p >= q else c @ c.T
@@ -137,8 +137,9 @@ def test_plnet_is_a_sum_not_a_mean():
     config = BiLipConfig(6, (8,), 1, 0.7, 4.0, 'tanh')
     params = plnet.init_plnet(jax.random.PRNGKey(3), config)
     x = jnp.arange(6.0) / 6
-    g = bilipnet.apply(config, params, x) - bilipnet.apply(config, params, jnp.zeros(6))
-    assert float(plnet.apply(config, params, x)) == pytest.approx(0.5 * float(jnp.sum(g ** 2)), rel=1e-14)
+    g, h = jax.jit(lambda p: (bilipnet.apply(config, p, x) - bilipnet.apply(config, p, jnp.zeros(6)),
+                              plnet.apply(config, p, x)))(params)
+    assert float(h) == pytest.approx(0.5 * float(jnp.sum(g ** 2)), rel=1e-14)
 
 
 def test_activations_outside_slope_zero_one_or_nonsmooth_are_refused():

@@ -99,3 +99,17 @@ def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params
     print(f'RMS |q| last/first second: realtime session {measured:.4f}, offline {predicted:.4f}; {stdout}')
     assert predicted < 0.5                        # the controller does bring the chain towards rest
     assert abs(measured - predicted) <= 0.1 * predicted
+
+
+def test_session_reports_a_controller_that_refuses_to_start(ros_env, tmp_path, plant_params, controller_file):
+    """A plant the certificate does not cover: the controller exits 2, the session exits 1 with its message."""
+    import dataclasses
+    from plant_sim.chain import save_chain
+    chain = load_chain(plant_params)
+    weak = tmp_path / 'weak_plant.yaml'
+    save_chain(dataclasses.replace(chain, k_linear=tuple(k / 10 for k in chain.k_linear)), weak)
+    result = subprocess.run([str(NINODE), 'session', '--duration', '1', '--plant', str(weak), '--controller',
+                             str(controller_file), '--out', str(tmp_path), '--name', 'refused'],
+                            env=ros_env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert 'controller exited with 2' in result.stderr and 'certificate violated' in result.stderr, result.stderr

@@ -1,0 +1,99 @@
+"""Training: it lowers J, members of a population are independent, checkpoint/resume is exact, `ninode train` works."""
+import numpy as np
+import pytest
+
+import jax
+
+from ninode_ros import cli, closed_loop, controllers, param_file, training
+from ninode_ros.certificate import check_certificate
+from plant_sim.chain import paper_chain
+from plant_sim.dynamics import chain_arrays, plant_eta
+
+CHAIN = paper_chain()
+ARRAYS = chain_arrays(CHAIN)
+ETA = plant_eta(CHAIN)
+SHORT = dict(horizon=400, warmup_steps=2, learning_rate=0.05)
+
+
+def leaves_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_training_lowers_the_cost_and_keeps_the_certificate():
+    params = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    config = training.TrainConfig(steps=25, **SHORT)
+    q0 = np.array([[1.0, 2.0, 3.0]])
+    j_before = float(training.rollout_costs(params, ARRAYS, q0, np.zeros_like(q0), config)[0])
+    trained, history = training.train(params, ARRAYS, q0, config, progress=False)
+    j_after = float(training.rollout_costs(trained, ARRAYS, q0, np.zeros_like(q0), config)[0])
+    assert j_after < 0.7 * j_before
+    assert history['J'][0][0] == pytest.approx(j_before, rel=1e-12)
+    assert history['best_loss'] == pytest.approx(j_after / history['normalisers'][0], rel=1e-12)
+    assert len(history['step']) == 25 and history['learning_rate'][0] == 0.0
+    check_certificate(trained, ETA)
+
+
+def test_normalisers():
+    q0s = np.array([[1.0, 2.0, 3.0], [0.5, 1.0, 1.5]])
+    v0s = np.zeros_like(q0s)
+    config = training.TrainConfig(horizon=5000)
+    np.testing.assert_allclose(training.normalisers(ARRAYS, q0s, v0s, training.TrainConfig(normaliser='r2')),
+                               [1.0, 0.25], rtol=1e-15)
+    open_loop = training.normalisers(ARRAYS, q0s, v0s, config)
+    assert open_loop[0] == pytest.approx(6.30e6, rel=5e-3)   # ninode-math.md 4.3
+    assert open_loop[1] == pytest.approx(1.47e6, rel=5e-3)
+
+
+def test_population_members_train_independently():
+    """Two controllers trained side by side (vmap, per-member clipping and Adam) = each trained alone."""
+    config = training.TrainConfig(steps=6, clip_norm=1e-3, **SHORT)   # clipping active: it must be per member
+    first = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    second = training.initial_controller('linear_ni', {'n': 3}, 1, ETA)
+    states = [np.array([[1.0, 2.0, 3.0]]), np.array([[0.25, 0.5, 0.75]])]
+    together, histories = training.train_population([first, second], ARRAYS, states, config, progress=False)
+    for params, state, trained, history in zip([first, second], states, together, histories):
+        alone, alone_history = training.train(params, ARRAYS, state, config, progress=False)
+        for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(alone)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(history['loss'], alone_history['loss'], rtol=1e-9)
+    assert not leaves_equal(together[0], together[1])
+
+
+@pytest.mark.parametrize('kind', ['linear_ni', 'lstm'])
+def test_checkpoint_resume_reproduces_the_uninterrupted_run(tmp_path, kind):
+    params = training.initial_controller(kind, training.controller_config(kind, 3, {'hidden': 8} if kind == 'lstm'
+                                                                           else {}), 3, ETA)
+    config = training.TrainConfig(steps=8, checkpoint_every=2, **SHORT)
+    q0 = np.array([[1.0, 2.0, 3.0]])
+    straight, straight_history = training.train(params, ARRAYS, q0, config, progress=False)
+    interrupted, _ = training.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, progress=False, stop_at=5)
+    assert not leaves_equal(interrupted, straight)      # it really stopped early
+    resumed, resumed_history = training.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True,
+                                              progress=False)
+    assert leaves_equal(resumed, straight)
+    assert resumed_history['loss'] == straight_history['loss']
+    assert resumed_history['step'] == list(range(8))
+    # a checkpoint of another controller is refused, not silently mixed in
+    other = training.initial_controller('ppf', {'n': 3}, 0, ETA)
+    with pytest.raises(ValueError, match='checkpoint'):
+        training.train(other, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True, progress=False)
+
+
+def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_params):
+    out = tmp_path / 'ppf.yaml'
+    argv = ['train', '--plant', str(plant_params), '--kind', 'ppf', '--r', '0.5', '--steps', '4', '--horizon', '300',
+            '--seed', '1', '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
+    assert cli.main(argv + ['--out', str(out)]) == 0
+    params, metadata = param_file.load_controller(out, plant=CHAIN)
+    assert params.kind == 'ppf' and metadata['certificate'].holds
+    assert metadata['plant_hash'] == CHAIN.content_hash()
+    extra = metadata['extra']
+    assert extra['r'] == [0.5] and extra['steps'] == 4 and extra['seed'] == 1
+    q0 = 0.5 * np.array([1.0, 2.0, 3.0])
+    traj = closed_loop.rollout_jit(params, ARRAYS, q0, np.zeros(3), n_steps=300)
+    assert float(closed_loop.cost(traj)) == pytest.approx(extra['J'][0], rel=1e-12)
+    # --resume from the finished checkpoint writes the same controller
+    again = tmp_path / 'again.yaml'
+    assert cli.main(argv + ['--out', str(again), '--resume']) == 0
+    assert param_file.content_hash(param_file.load_controller(again)[0]) == metadata['content_hash']
+    assert controllers.certificate(params, ETA).holds

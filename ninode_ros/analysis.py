@@ -18,8 +18,9 @@ Per session (report.json `sessions[i]`):
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
   histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
   late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in
-  lockstep where no schedule exists); in realtime the measurement a tick used is the one `replay.verify_commands`
-  matches to it; dropped messages (measurement stamp gaps, commands missing for answered
+  lockstep where no schedule exists; idle ticks, before the plant's first measurement or zero-force ticks after
+  its last, are counted apart); in realtime the measurement a tick used is the one
+  `replay.verify_commands` matches to it; dropped messages (measurement stamp gaps, commands missing for answered
   measurements, controller diagnostics missing for computed ticks).
 * command_deviation: max |recomputed - recorded command| (`replay.verify_commands`, the node's own tick function).
 * messages (all topics), duration_s (sim time spanned by the measurements), wall_duration_s.
@@ -352,8 +353,16 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         w_t = record.t[rows]
         w_increase = max_storage_increase(w)
 
-    computed = int(np.sum(~np.all(record.forces == 0.0, axis=1)))
-    timing = tick_timing(record.command_publish_ns, record.h if record.mode == 'realtime' else None)
+    zero = np.all(record.forces == 0.0, axis=1)
+    computed = int(np.sum(~zero))
+    # realtime: ticks while the plant was not running -- before its first measurement, or after its last one once
+    # the controller has only zero force left (stale measurement) -- are idle ticks, counted apart from the timing
+    # and zero-force statistics
+    published = record.command_publish_ns
+    last_computed = published[~zero].max() if computed else published[0]
+    end = max(record.measurement_publish_ns[-1], last_computed)
+    running = (published >= record.measurement_publish_ns[0]) & (published <= end)
+    timing = tick_timing(record.command_publish_ns[running], record.h if record.mode == 'realtime' else None)
     if record.mode == 'lockstep':
         pairs = record.lockstep_pairs()
         # the publication of stamp k that the controller answered: the last one before the command went out
@@ -382,7 +391,7 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         'J': cost, 'q_final_ratio': q_final_ratio, 'convergence_rate': fit[0],
         'command_deviation': None if verification is None else verification.force_deviation,
         'commands_reproduced': None if verification is None else verification.passed(),
-        'zero_force_ticks': int(len(record.forces) - computed),
+        'zero_force_ticks': int(np.sum(zero & running)), 'idle_ticks': int(np.sum(~running)),
         'W_max_increase': w_increase, 'W_tolerance': W_TOLERANCE,
         'W_within_tolerance': None if w_increase is None else bool(w_increase <= W_TOLERANCE),
         'W0': None if w is None else float(w[0]), 'W_final': None if w is None else float(w[-1]),
@@ -525,7 +534,8 @@ REPORT_ROWS = [  # (row title -- no "|", it would split the markdown table --, r
     (f'W rise <= {W_TOLERANCE:.0%} of W0', 'W_within_tolerance'), ('duration (sim s)', 'duration_s'),
     ('wall duration (s)', 'wall_duration_s'), ('messages', 'messages'), ('measurements', 'measurements'),
     ('commands', 'commands'), ('dropped messages', 'dropped_messages'),
-    ('republished measurements', 'duplicate_measurements'), ('zero-force ticks', 'zero_force_ticks'),
+    ('republished measurements', 'duplicate_measurements'), ('idle ticks (plant not running)', 'idle_ticks'),
+    ('zero-force ticks (plant running)', 'zero_force_ticks'),
     ('late ticks', 'late_ticks'), ('tick period p50 (s)', 'tick_period_p50_s'),
     ('tick period p99 (s)', 'tick_period_p99_s'), ('tick period max (s)', 'tick_period_max_s'),
     ('tick jitter std (s)', 'tick_jitter_std_s'), ('latency p50 (s)', 'latency_p50_s'),

@@ -67,12 +67,16 @@ def simulate(policy: Callable, policy_state0, chain: ChainArrays, q0, v0, n_step
     return traj
 
 
-def controller_policy(params, z=None, h: float | None = None, chain: ChainArrays | None = None):
+def controller_policy(params, z=None, h: float | None = None, chain: ChainArrays | None = None,
+                      substeps: int = 1):
     """The position-feedback policy of a controller: (x2, q, v) -> controllers.step(prepared, x2, q, z, h).
 
     The controller only sees q (v is ignored). `controllers.prepare` (the weight-only work: the NINODE's Cayley maps,
     the linear controllers' matrices) runs once here, outside the scan, instead of once per step: identical numbers,
     ~6x less time for a NINODE gradient through 5000 steps. Gradients flow through it to params.
+    substeps > 1 (a diagnostic) advances the controller by `substeps` steps of h/substeps per sample, q still held
+    for the whole sample and the force taken after the last one: J barely changing with it shows that a trained
+    controller's performance is that of its continuous-time dynamics, not an artefact of the step size.
     """
     from ninode_ros import controllers
 
@@ -82,25 +86,33 @@ def controller_policy(params, z=None, h: float | None = None, chain: ChainArrays
 
     def policy(x2, q, v):
         del v  # NI controllers (and the LSTM baseline) only see the measured positions
-        return controllers.step(prepared, x2, q, z, h)
+        if substeps == 1:
+            return controllers.step(prepared, x2, q, z, h)
+        x2, force = controllers.step(prepared, x2, q, z, h / substeps)
+        return jax.lax.fori_loop(1, substeps, lambda _, c: controllers.step(prepared, c[0], q, z, h / substeps),
+                                 (x2, force))
 
     return policy
 
 
 def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = None, z=None,
-            checkpoint_every: int = 0) -> Trajectory:
+            checkpoint_every: int = 0, substeps: int = 1) -> Trajectory:
     """The closed loop of a controller (ControllerParams) and the chain from (q0, v0, x2_0 = 0) over n_steps.
 
     h is the controller's step (defaults to the plant timestep; the loop is designed for h = timestep, ZOH). z is the
-    optional extra controller input, held constant (None when unused).
+    optional extra controller input, held constant (None when unused). checkpoint_every: see `simulate`;
+    substeps: see `controller_policy` (1 = the experiment's loop).
     """
     from ninode_ros import controllers
 
-    policy = controller_policy(params, z, h, chain)
+    q0 = jnp.asarray(q0, float)
+    if q0.shape != (params.config.n,):
+        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    policy = controller_policy(params, z, h, chain, substeps)
     return simulate(policy, controllers.initial_state(params), chain, q0, v0, n_steps, checkpoint_every)
 
 
-rollout_jit = jax.jit(rollout, static_argnames=('n_steps', 'h', 'checkpoint_every'))
+rollout_jit = jax.jit(rollout, static_argnames=('n_steps', 'h', 'checkpoint_every', 'substeps'))
 
 
 @partial(jax.jit, static_argnames=('n_steps', 'h', 'checkpoint_every'))

@@ -239,18 +239,8 @@ class ControllerNode(Node):
         self.z_dim = z_dim
 
         # -- compile the tick once (AOT) ----------------------------------------------------------------------------
-        prepared = controllers.prepare(params)
-        h = self.h
-
-        def tick(x2, q):
-            # the prepared weights, z and h are constants of the compiled tick: two small arguments per call
-            # (a third of the dispatch time of passing the weight pytree)
-            x2_next, force = controllers.step(prepared, x2, q, z, h)
-            return x2_next, force, controllers.storage(prepared, x2_next)
-
         t0 = time.perf_counter()
-        self.x2_initial = np.asarray(controllers.initial_state(params))
-        self.compiled_tick = jax.jit(tick).lower(self.x2_initial, np.zeros(n)).compile()
+        self.compiled_tick, self.x2_initial = controllers.compile_tick(params, self.h, z)
         x2_check, force_check, _ = self.compiled_tick(self.x2_initial, np.zeros(n))
         if not (np.all(np.isfinite(np.asarray(force_check))) and np.all(np.isfinite(np.asarray(x2_check)))):
             raise ControllerStartError(f'{controller_file}: the step from the rest state is not finite')

@@ -201,3 +201,23 @@ def vector_field(params, x2, q, z=None):
 def certificate(params: ControllerParams, eta: float) -> Certificate | None:
     """The certificate against a plant with constant eta (None for lstm); see ninode_ros.certificate."""
     return certificate_module.certificate(params, eta)
+
+
+def compile_tick(params: ControllerParams, h: float, z=None):
+    """(tick, x2_initial): the controller's fixed-rate tick, compiled ahead of time for float64 (x2, q).
+
+    tick(x2, q) -> (x2_next, force, H2(x2_next)) is `step` + `storage` with the prepared weights, z and h as
+    compile-time constants (two small arguments per call: a third of the dispatch time of passing the weights).
+    The ROS controller node and `ninode replay --verify` both run this function, so a replay reproduces the node's
+    commands bit for bit.
+    """
+    import numpy as np
+    prepared = prepare(params)
+
+    def tick(x2, q):
+        x2_next, force = step(prepared, x2, q, z, h)
+        return x2_next, force, storage(prepared, x2_next)
+
+    x2_initial = np.asarray(initial_state(params))
+    compiled = jax.jit(tick).lower(x2_initial, np.zeros(params.config.n)).compile()
+    return compiled, x2_initial

@@ -3,8 +3,8 @@
 For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
 J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
 
-* ninode, linear_ni, ppf, lstm: trained on J at that r (one controller per r; `seeds` random initialisations per
-  r trained side by side in one vmapped population, the best kept), certified kinds checked after training;
+* ninode, linear_ni, ppf, lstm: trained on J at that r (one controller per r; `inits` initialisations per r
+  trained side by side in one vmapped population, the best kept), certified kinds checked after training;
 * lqr_full_state: discrete LQR on the linearised plant (sees q and qdot), run on the nonlinear chain;
 * open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
 * zero: no control.
@@ -34,14 +34,16 @@ REFERENCE_ROWS = ('lqr_full_state', 'open_loop_optimum', 'zero')
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
-    training.DEFAULT_TRAIN_CONFIGS), seeds per r, and the open-loop optimiser's iteration cap."""
+    training.DEFAULT_TRAIN_CONFIGS), the initialisations per r (seed, NINODE initial log_scale: None = the default
+    training.INITIAL_LOG_SCALE; ignored by the other kinds), and the open-loop optimiser's iteration cap."""
 
     r_values: tuple[float, ...] = PAPER_R
     kinds: tuple[str, ...] = TRAINED_KINDS
     train_overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
-    seeds: tuple[int, ...] = (0, 1)
+    inits: tuple[tuple[int, float | None], ...] = ((0, 2.5), (1, 2.5), (2, 3.0))
     open_loop_iterations: int = 3000
     trajectory_r: float = 1.0
+    substep_check: int = 16
 
     def train_values(self, kind: str) -> dict:
         from ninode_ros import training
@@ -54,9 +56,11 @@ class Plan:
 FULL_PLAN = Plan()
 QUICK_PLAN = Plan(
     r_values=(0.25, 1.0),
-    train_overrides=tuple((kind, (('steps', 40), ('warmup_steps', 5))) for kind in TRAINED_KINDS),
-    seeds=(0,),
+    train_overrides=tuple((kind, (('steps', 40), ('warmup_steps', 5)) + ((('learning_rate', 0.06),) if kind == 'ninode'
+                                                                    else ())) for kind in TRAINED_KINDS),
+    inits=((0, 2.5),),
     open_loop_iterations=300,
+    substep_check=0,
 )
 
 
@@ -119,13 +123,22 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         log(f'r = {r:g}: J_zero = {rows[-3]["J"]:.6g}, J_lqr = {rows[-2]["J"]:.6g}, J_open_loop_opt = {result.J:.6g} '
             f'({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
 
-    # trained controllers: one population per kind (every r x every seed, trained side by side)
+    # trained controllers: one population per kind (every r x every initialisation, trained side by side)
     for kind in plan.kinds:
         config = training.TrainConfig.from_dict(plan.train_values(kind))
         controller_config = training.controller_config(kind, n)
-        members = [(r, seed) for r in plan.r_values for seed in plan.seeds]
-        initial = [training.initial_controller(kind, controller_config, seed, eta) for _, seed in members]
-        states = [np.array([r * direction]) for r, _ in members]
+        uses_log_scale = kind in training.INITIAL_LOG_SCALE
+        members = [(r, seed, log_scale if uses_log_scale else None) for r in plan.r_values
+                   for seed, log_scale in plan.inits]
+        initial = [training.initial_controller(kind, controller_config, seed, eta, log_scale)
+                   for _, seed, log_scale in members]
+        # families with a deterministic initialisation (ppf) give identical members: train each distinct one once
+        distinct = {}
+        for index, ((r, _, _), params) in enumerate(zip(members, initial)):
+            distinct.setdefault((r, param_file.content_hash(params)), index)
+        kept = sorted(distinct.values())
+        members, initial = [members[i] for i in kept], [initial[i] for i in kept]
+        states = [np.array([r * direction]) for r, _, _ in members]
         start = time.perf_counter()
         trained, histories = training.train_population(initial, arrays, states, config, progress=progress,
                                                        description=f'{kind} x{len(members)}')
@@ -135,22 +148,32 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         timings[f'{kind}_population'] = len(members)
         for r in plan.r_values:
             candidates = []
-            for (r_m, seed), params, history in zip(members, trained, histories):
+            for index, ((r_m, seed, log_scale), params, history) in enumerate(zip(members, trained, histories)):
                 if r_m == r:
                     j, ratio, traj = training.evaluate(params, arrays, r * direction, None, config)
-                    candidates.append((j if np.isfinite(j) else np.inf, seed, params, ratio, traj, history))
-            j, seed, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
+                    candidates.append((j if np.isfinite(j) else np.inf, index, seed, log_scale, params, ratio, traj,
+                                       history))
+            j, _, seed, log_scale, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
             cert = controllers.certificate(params, eta)
+            extra = {}
+            if plan.substep_check > 1 and cert is not None:
+                # the same controller integrated with plan.substep_check steps per sample (q still held): J should
+                # not move if the trained performance is that of the continuous-time controller
+                fine = closed_loop.rollout_jit(params, arrays, r * direction, np.zeros(n), n_steps=config.horizon,
+                                               substeps=plan.substep_check)
+                extra[f'J_controller_substeps_{plan.substep_check}'] = float(closed_loop.cost(fine))
             path = out_dir / 'params' / f'{kind}_r{_r_name(r)}.yaml'
             param_file.save_controller(path, params, plant=chain.with_initial_state(r * direction), metadata={
                 'trained_by': 'ninode experiment paper', 'r': float(r), 'seed': int(seed), 'steps': config.steps,
                 'learning_rate': config.learning_rate, 'horizon': config.horizon, 'J': float(j),
-                'q_final_ratio': float(ratio), 'best_step': int(history['best_step'])})
+                'q_final_ratio': float(ratio), 'best_step': int(history['best_step']),
+                **({} if not uses_log_scale else {'initial_log_scale': float(
+                    training.INITIAL_LOG_SCALE[kind] if log_scale is None else log_scale)})})
             add_row(r, kind, j, ratio, seconds=seconds / len(plan.r_values),
                     params_file=str(path.relative_to(out_dir)), seed=int(seed),
                     certified=None if cert is None else bool(cert.holds),
                     certificate_margin=None if cert is None else float(cert.margin),
-                    all_seeds_J=[float(c[0]) for c in sorted(candidates, key=lambda c: c[1])])
+                    all_inits_J=[float(c[0]) for c in sorted(candidates, key=lambda c: c[1])], **extra)
             if r == plan.trajectory_r:
                 trajectories[kind] = np.asarray(traj.q)
         log(f'{kind}: ' + ', '.join(f'r = {row["r"]:g}: J = {row["J"]:.6g}' for row in rows
@@ -186,18 +209,22 @@ def results_markdown(rows, timings, plan: Plan) -> str:
         lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["q_final_ratio"]:.3g}' if (r, k) in by else '-'
                                                  for k in names) + ' |')
     certified = [row for row in rows if row.get('certified') is not None]
+    substep_key = f'J_controller_substeps_{plan.substep_check}'
     lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0)', '',
-              '| r | controller | certified | margin | params file |', '|---|---|---|---|---|']
+              f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample (q held): '
+              'a check that the trained performance is not a step-size artefact.', '',
+              '| r | controller | certified | margin | J | J(substeps) | params file |', '|---|---|---|---|---|---|---|']
     for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
+        fine = f'{row[substep_key]:.6g}' if substep_key in row else '-'
         lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '
-                     f'| {row["params_file"]} |')
+                     f'| {row["J"]:.6g} | {fine} | {row["params_file"]} |')
     lines += ['', '## Run', '']
     for kind in plan.kinds:
         if f'{kind}_train_seconds' in timings:
-            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers ({len(plan.r_values)} r x '
-                         f'{len(plan.seeds)} seeds, best seed per r kept) x {timings[f"{kind}_steps"]} gradient '
-                         f'steps in {timings[f"{kind}_train_seconds"]:.0f} s (train_seconds per row = this / '
-                         'number of r)')
+            per_r = timings[f'{kind}_population'] // len(plan.r_values)
+            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers trained side by side ({per_r} '
+                         f'initialisation(s) per r, the best per r kept) x {timings[f"{kind}_steps"]} gradient steps '
+                         f'in {timings[f"{kind}_train_seconds"]:.0f} s (train_seconds of a row = this / number of r)')
     lines.append(f'- open-loop optimum (L-BFGS, <= {plan.open_loop_iterations} iterations per r): '
                  f'{timings["open_loop_seconds"]:.0f} s')
     lines.append(f'- total wall time: {timings["total_seconds"]:.0f} s on {platform.machine()} '

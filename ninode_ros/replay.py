@@ -173,22 +173,9 @@ MAX_CANDIDATES = 200     # realtime: most measurements tried per tick (a held me
 
 
 def node_tick(params, h, z):
-    """(compiled tick, x2_initial) built exactly as ninode_ros.controller_node builds its tick: the prepared weights,
-    z and h are constants; tick(x2, q) -> (x2_next, force, H2(x2_next)) = controllers.step + controllers.storage,
-    jitted and compiled ahead of time for float64 (x2, q)."""
-    import jax
-
+    """(compiled tick, x2_initial): the controller node's own tick (controllers.compile_tick)."""
     from ninode_ros import controllers
-
-    prepared = controllers.prepare(params)
-
-    def tick(x2, q):
-        x2_next, force = controllers.step(prepared, x2, q, z, h)
-        return x2_next, force, controllers.storage(prepared, x2_next)
-
-    x2_initial = np.asarray(controllers.initial_state(params))
-    compiled = jax.jit(tick).lower(x2_initial, np.zeros(params.config.n)).compile()
-    return compiled, x2_initial
+    return controllers.compile_tick(params, h, z)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,6 +330,7 @@ def run(args) -> int:
     # Ctrl-C and SIGTERM end the playback between two messages (rclpy's own handler would invalidate the context
     # under a publish in progress)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         counts = play(recording, rate=args.rate, loop=args.loop, wait_for_subscribers=args.wait_for_subscribers)

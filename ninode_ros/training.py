@@ -93,8 +93,8 @@ DEFAULT_CONTROLLER_CONFIGS = {
 INITIAL_LOG_SCALE = {'ninode': 3.0}
 DEFAULT_TRAIN_CONFIGS = {
     'ninode': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
-    'linear_ni': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
-    'ppf': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
+    'linear_ni': {'steps': 400, 'learning_rate': 0.1, 'warmup_steps': 20},
+    'ppf': {'steps': 400, 'learning_rate': 0.1, 'warmup_steps': 20},
     'lstm': {'steps': 400, 'learning_rate': 0.01, 'warmup_steps': 20},
 }
 

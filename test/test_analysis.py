@@ -78,7 +78,9 @@ def test_realtime_timing_health(report):
     s = analysis.summary
     assert s['tick_period_nominal_s'] == pytest.approx(0.002)
     assert s['late_ticks'] == int(np.sum(analysis.periods > 1.5 * 0.002))
-    assert analysis.latency.size == s['commands'] - s['zero_force_ticks'] and np.all(analysis.latency > 0)
+    assert analysis.periods.size == s['commands'] - s['idle_ticks'] - 1
+    assert analysis.latency.size == s['commands'] - s['idle_ticks'] - s['zero_force_ticks']
+    assert np.all(analysis.latency > 0)
     assert s['latency_max_s'] >= s['latency_p50_s'] > 0
 
 

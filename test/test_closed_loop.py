@@ -169,3 +169,20 @@ def test_open_loop_optimum_improves_on_lqr_on_the_nonlinear_chain():
     assert result.J < result.J_initial * (1 - 1e-3)
     traj = closed_loop.open_loop_trajectory(ARRAYS, 2.0 * Q0, V0, result.forces)
     assert float(closed_loop.cost(traj)) == pytest.approx(result.J, rel=1e-12)
+
+
+def test_controller_substeps_integrate_the_controller_with_q_held():
+    params = make_controller('ninode', seed=1)
+    h = CHAIN.timestep
+    base = closed_loop.rollout_jit(params, ARRAYS, Q0, V0, n_steps=30)
+    same = closed_loop.rollout_jit(params, ARRAYS, Q0, V0, n_steps=30, substeps=1)
+    np.testing.assert_array_equal(base.q, same.q)
+    fine = closed_loop.rollout_jit(params, ARRAYS, Q0, V0, n_steps=30, substeps=3)
+    step = jax.jit(lambda x2, q: controllers.step(params, x2, q, None, h / 3))
+    x2, q, v = controllers.initial_state(params), Q0, V0
+    for k in range(30):
+        for _ in range(3):
+            x2, u = step(x2, q)
+        q, v = plant_step(ARRAYS, q, v, u)
+        np.testing.assert_allclose(fine.force[k], u, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(fine.q[-1], q, rtol=1e-12)

@@ -1,0 +1,95 @@
+"""Training speed: gradient steps per second through the 5000-step closed loop, for every controller kind.
+
+For each kind (the experiment's configuration, training.DEFAULT_CONTROLLER_CONFIGS) it times the jitted training
+update (value and gradient of J through the 5000-step rollout, clipping, Adam) for one controller and for a
+population of P controllers trained side by side (the experiment trains 6 r x k initialisations per kind), after
+one warm-up call (compile time reported separately). Then it prints the wall time of the full experiment as recorded
+in results/paper/timings.json (`ninode experiment paper --out results/paper`), or times the quick experiment with
+--quick-experiment.
+
+    .venv/bin/python benchmarks/bench_training.py [--population 6] [--repeats 3] [--kinds ninode lstm] [--quick-experiment]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from ninode_ros.jax_config import configure_jax  # noqa: E402
+
+configure_jax()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ninode_ros import training  # noqa: E402
+from plant_sim.chain import paper_chain  # noqa: E402
+from plant_sim.dynamics import chain_arrays, plant_eta  # noqa: E402
+
+
+def time_updates(kind: str, population: int, repeats: int) -> tuple[float, float]:
+    """(compile + first call seconds, seconds per update) of the vmapped training update for `population` members."""
+    chain = paper_chain()
+    arrays, eta = chain_arrays(chain), plant_eta(chain)
+    config = training.TrainConfig.from_dict(training.train_config_values(kind))
+    optimizer = training.make_optimizer(config)
+    members = [training.initial_controller(kind, training.controller_config(kind, chain.n), seed, eta)
+               for seed in range(population)]
+    params = training.stack(members)
+    opt_state = jax.vmap(optimizer.init)(params)
+    q0s = np.stack([[[1.0, 2.0, 3.0]]] * population)
+    v0s = np.zeros_like(q0s)
+    norms = np.stack([training.normalisers(arrays, q0s[0], v0s[0], config)] * population)
+    update = jax.jit(jax.vmap(training._update_fn(arrays, config, optimizer)))
+    start = time.perf_counter()
+    jax.block_until_ready(update(params, opt_state, q0s, v0s, norms))
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        params, opt_state, *_ = jax.block_until_ready(update(params, opt_state, q0s, v0s, norms))
+        times.append(time.perf_counter() - start)
+    return first, float(np.median(times))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    parser.add_argument('--population', type=int, default=6)
+    parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--kinds', nargs='+', default=['ninode', 'linear_ni', 'ppf', 'lstm'])
+    parser.add_argument('--quick-experiment', action='store_true', help='also time `ninode experiment paper --quick`')
+    args = parser.parse_args()
+    print(f'gradient steps through the 5000-step closed loop (h = 2 ms), float64, {os.cpu_count()} CPU(s), '
+          f'load average {os.getloadavg()[0]:.1f}')
+    print(f'{"kind":10s} {"compile s":>10s} {"1 ctrl: steps/s":>16s} '
+          f'{f"{args.population} ctrls: steps/s":>18s} {"ctrl-steps/s":>13s}')
+    for kind in args.kinds:
+        first, single = time_updates(kind, 1, args.repeats)
+        _, batch = time_updates(kind, args.population, args.repeats)
+        print(f'{kind:10s} {first:10.1f} {1 / single:16.3f} {1 / batch:18.3f} {args.population / batch:13.3f}',
+              flush=True)
+    timings_file = REPO / 'results' / 'paper' / 'timings.json'
+    if timings_file.exists():
+        timings = json.loads(timings_file.read_text())
+        print(f'full experiment (results/paper/timings.json): {timings["total_seconds"]:.0f} s wall time')
+    else:
+        print('full experiment: no results/paper/timings.json (run `ninode experiment paper --out results/paper`)')
+    if args.quick_experiment:
+        from ninode_ros import cli
+
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            cli.main(['experiment', 'paper', '--out', out, '--quick', '--quiet'])
+            print(f'quick experiment: {time.perf_counter() - start:.0f} s wall time')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

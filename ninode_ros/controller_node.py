@@ -138,7 +138,6 @@ class ControllerNode(Node):
         super().__init__(NODE_NAME)
         from ninode_ros.jax_config import configure_jax
         configure_jax()
-        import jax
         from ninode_ros import controllers
         from ninode_ros.certificate import describe
         from ninode_ros.param_file import ControllerFileError, load_controller

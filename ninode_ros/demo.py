@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -96,9 +95,11 @@ def run(args) -> int:
               f'({time.perf_counter() - t0:.1f} s wall)', flush=True)
     if args.no_ros:
         return 0
-    if ninode_file is None:
-        print('no trained NINODE file in params/: skipping the ROS session', file=sys.stderr)
-        return 1
+    if ninode_file is None:   # no trained file: run the session with a random certified NINODE
+        from ninode_ros import param_file
+        args.out.mkdir(parents=True, exist_ok=True)
+        ninode_file = args.out / 'ninode_random_init.yaml'
+        param_file.save_controller(ninode_file, controller_for('ninode', chain, directory)[0], plant=chain)
     from ninode_ros.cli import main as ninode
     name = 'demo_' + time.strftime('%Y%m%d_%H%M%S')
     print(f'\nROS 2 session: ninode session --mode lockstep --duration {args.duration:g} --plant {plant_file} '

@@ -18,7 +18,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -79,7 +82,8 @@ def _r_name(r: float) -> str:
     return f'{r:g}'.replace('.', 'p')
 
 
-def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print) -> list[dict]:
+def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,
+                   command: str | None = None) -> list[dict]:
     """Run the plan, write every output into out_dir, return the rows (also in results.json)."""
     import jax.numpy as jnp
 
@@ -97,7 +101,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     direction = training.paper_direction(n)
     rows: list[dict] = []
     trajectories: dict = {}
-    timings: dict = {}
+    timings: dict = {'command': command}
 
     def add_row(r, name, j, ratio, seconds=None, params_file=None, **extra):
         rows.append({'r': float(r), 'controller': name, 'J': float(j), 'q_final_ratio': float(ratio),
@@ -228,7 +232,9 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     lines.append(f'- open-loop optimum (L-BFGS, <= {plan.open_loop_iterations} iterations per r): '
                  f'{timings["open_loop_seconds"]:.0f} s')
     lines.append(f'- total wall time: {timings["total_seconds"]:.0f} s on {platform.machine()} '
-                 f'({platform.processor() or "cpu"})')
+                 f'({os.cpu_count()} CPUs)')
+    if timings.get('command'):
+        lines.append(f'- command: `{timings["command"]}`')
     return '\n'.join(lines) + '\n'
 
 
@@ -261,6 +267,7 @@ def run(args) -> int:
             overrides[kind]['steps'] = args.steps
         plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
     chain = load_chain(args.plant) if args.plant else None
-    rows = run_experiment(plan, args.out, chain, progress=not args.quiet)
+    command = 'ninode ' + ' '.join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ['experiment'] else None
+    rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command)
     print((Path(args.out) / 'results.md').read_text())
     return 0 if rows else 1

@@ -30,7 +30,7 @@ def chain_mjcf(chain: ChainDescription) -> str:
             f'    <flag contact="disable"/>\n'
             f'  </option>\n'
             f'  <worldbody>\n' + '\n'.join(bodies) + '\n  </worldbody>\n'
-            f'  <actuator>\n' + '\n'.join(motors) + '\n  </actuator>\n'
+            '  <actuator>\n' + '\n'.join(motors) + '\n  </actuator>\n'
             f'</mujoco>\n')
 
 

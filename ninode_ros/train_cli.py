@@ -12,7 +12,9 @@ weights, the certificate against the plant, the plant's eta and hash, and the tr
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import yaml
@@ -21,8 +23,12 @@ from ninode_ros.jax_config import configure_jax
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('--plant', required=True, help='plant parameter file (node plant, namespace chain)')
-    parser.add_argument('--kind', required=True, choices=['ninode', 'linear_ni', 'ppf', 'lstm'])
+    from ninode_ros import offline_training
+    parser.add_argument('--plant', help='plant parameter file (node plant, namespace chain); required unless '
+                        '--from-mcap')
+    parser.add_argument('--kind', choices=['ninode', 'linear_ni', 'ppf', 'lstm'], help='required unless --from-mcap')
+    parser.add_argument('--init', type=Path, default=None,
+                        help='with --from-mcap: the controller to start from (default: the one the first session ran)')
     parser.add_argument('--r', type=float, nargs='+', default=None,
                         help='initial-state scale(s): q0 = r (1, 2, ..., n); default: the plant file\'s initial state')
     parser.add_argument('--config', default=None, help='YAML with optional `controller:` and `training:` mappings')
@@ -34,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')
     parser.add_argument('--resume', action='store_true', help='continue from the checkpoint in --checkpoint-dir')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    offline_training.add_from_mcap_arguments(parser)
 
 
 def load_train_config_file(path) -> tuple[dict, dict]:
@@ -52,6 +59,12 @@ def load_train_config_file(path) -> tuple[dict, dict]:
 
 def run(args) -> int:
     configure_jax()
+    if args.from_mcap:
+        return run_from_recordings(args)
+    if args.plant is None or args.kind is None:
+        print('ninode train: --plant and --kind are required (or train from recordings with --from-mcap)',
+              file=sys.stderr)
+        return 2
     from ninode_ros import controllers, param_file, training
     from ninode_ros.certificate import describe
     from plant_sim.chain import load_chain
@@ -95,3 +108,14 @@ def run(args) -> int:
     print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')
     print(f'wrote {args.out} ({seconds:.1f} s of training, best step {history["best_step"]})')
     return 0
+
+
+def run_from_recordings(args) -> int:
+    """`ninode train --from-mcap ...`: identify the plant from the sessions, fine-tune, write --out."""
+    from ninode_ros import offline_training
+    _, training_overrides = load_train_config_file(args.config)
+    overrides = {**training_overrides, **{name: value for name, value in (('steps', args.steps),
+                 ('learning_rate', args.lr), ('horizon', args.horizon)) if value is not None}}
+    return offline_training.run_from_mcap(args.from_mcap, args.out, start_controller=args.init,
+                                          with_damping=not args.fixed_damping, plant_out=args.identified_plant,
+                                          progress=not args.quiet, train_overrides=overrides)

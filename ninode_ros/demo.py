@@ -50,18 +50,15 @@ def controller_for(kind: str, chain, directory: Path, seed: int = 0):
 
 def run_on_mujoco(params, chain, duration: float):
     """Closed loop on MuJoCo C with the shared controller step: (J, |q_final| / |q0|)."""
-    import jax
     from ninode_ros import controllers
     from ninode_ros.closed_loop import Trajectory, cost
     from plant_sim.mujoco_plant import MujocoPlant
     plant = MujocoPlant(chain)
-    step = jax.jit(controllers.step)
-    prepared = controllers.prepare(params)
-    x2 = controllers.initial_state(params)
+    tick, x2 = controllers.compile_tick(params, chain.timestep)   # the controller node's own compiled tick
     q0 = plant.q
     qs, vs, us = [], [], []
     for _ in range(round(duration / chain.timestep)):
-        x2, force = step(prepared, x2, plant.q, None, chain.timestep)
+        x2, force, _ = tick(x2, plant.q)
         force = np.asarray(force)
         plant.step(force)
         qs.append(plant.q)

@@ -37,9 +37,12 @@ def controller_file(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def converging_controller(tmp_path_factory):
-    """A controller that brings the chain to rest within 10 s: a trained NINODE from params/ if there is one, else a
-    certified linear NI controller (seed 0: RMS |q| falls to ~8 % within 10 s; a random NINODE barely moves)."""
-    return TRAINED[0] if TRAINED else generated(tmp_path_factory.mktemp('controller'), 'linear_ni')
+    """A certified linear NI controller (seed 0) whose RMS |q| falls to ~8 % within 10 s.
+
+    Deliberately not the trained NINODE: that one brings |q| down by 1e-4 or more, a residual so small that a few
+    late ticks on a loaded 2-core machine change it by far more than 10 %, so the comparison would measure the
+    machine's load, not the loop."""
+    return generated(tmp_path_factory.mktemp('controller'), 'linear_ni')
 
 
 def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration=10.0):

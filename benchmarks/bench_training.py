@@ -39,22 +39,19 @@ def time_updates(kind: str, population: int, repeats: int) -> tuple[float, float
     chain = paper_chain()
     arrays, eta = chain_arrays(chain), plant_eta(chain)
     config = training.TrainConfig.from_dict(training.train_config_values(kind))
-    optimizer = training.make_optimizer(config)
     members = [training.initial_controller(kind, training.controller_config(kind, chain.n), seed, eta)
                for seed in range(population)]
-    params = training.stack(members)
-    opt_state = jax.vmap(optimizer.init)(params)
+    state = jax.vmap(lambda p: training.initial_member_state(p, config))(training.stack(members))
     q0s = np.stack([[[1.0, 2.0, 3.0]]] * population)
     v0s = np.zeros_like(q0s)
     norms = np.stack([training.normalisers(arrays, q0s[0], v0s[0], config)] * population)
-    update = jax.jit(jax.vmap(training._update_fn(arrays, config, optimizer)))
     start = time.perf_counter()
-    jax.block_until_ready(update(params, opt_state, q0s, v0s, norms))
+    state = jax.block_until_ready(training.population_step(state, arrays, q0s, v0s, norms, config))[0]
     first = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        params, opt_state, *_ = jax.block_until_ready(update(params, opt_state, q0s, v0s, norms))
+        state = jax.block_until_ready(training.population_step(state, arrays, q0s, v0s, norms, config))[0]
         times.append(time.perf_counter() - start)
     return first, float(np.median(times))
 

@@ -5,8 +5,9 @@ Per step k (zero-order hold, controller period = plant timestep h):
 Cost (paper eq. (loss)):  J = sum_{k=0}^{N-1} x_{k+1}^T Q x_{k+1} + u_k^T R u_k  with x = (q, qdot) by default
 (Q = q_weight I, R = r_weight I), or x = (q, p), p = M qdot, with reading='qp'.
 
-Training, the experiment, the LQR and open-loop references, the ROS lockstep test and replay all go through
-`simulate` (the one scan over plant_step) and `cost`. Everything here is a pure JAX function: jit it with
+Training, the experiment, the LQR reference, the ROS lockstep test and replay all go through `simulate` (the one
+scan over plant_step) and `cost`; the open-loop reference drives the same plant_step with a force sequence
+(`open_loop_trajectory`). Everything here is a pure JAX function: jit it with
 `n_steps` static (see `rollout_jit`), vmap it over initial states (`rollout_batch`), differentiate it w.r.t. params.
 """
 from __future__ import annotations

@@ -65,7 +65,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from ninode_ros.ros_env import spin_until_done
+from ninode_ros.ros_env import spin_until_done, stopped_by_signal
 
 NODE_NAME = 'ninode_controller'
 MODES = ('realtime', 'lockstep')
@@ -464,6 +464,9 @@ def main(args=None) -> int:
     except (ControllerStartError, InvalidParameterTypeException, InvalidParameterValueException) as e:
         print(f'controller: error: {e}', file=sys.stderr)
         return 2
+    except Exception:
+        if not stopped_by_signal():
+            raise
     finally:
         if node is not None and hasattr(node, 'stats'):
             print(f'controller: summary {json.dumps(node.summary())}', file=sys.stderr, flush=True)

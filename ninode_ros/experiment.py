@@ -87,7 +87,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     """Run the plan, write every output into out_dir, return the rows (also in results.json)."""
     import jax.numpy as jnp
 
-    from ninode_ros import closed_loop, controllers, lqr, open_loop, param_file, plots, training
+    from ninode_ros import closed_loop, controllers, lqr, open_loop, param_file, training
     from plant_sim.chain import paper_chain
     from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -214,10 +214,12 @@ def results_markdown(rows, timings, plan: Plan) -> str:
                                                  for k in names) + ' |')
     certified = [row for row in rows if row.get('certified') is not None]
     substep_key = f'J_controller_substeps_{plan.substep_check}'
-    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0)', '',
-              f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample (q held): '
-              'a check that the trained performance is not a step-size artefact.', '',
-              '| r | controller | certified | margin | J | J(substeps) | params file |', '|---|---|---|---|---|---|---|']
+    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0)', '']
+    if plan.substep_check > 1:
+        lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample '
+                  '(q held): a check that the trained performance is that of the continuous-time controller, not a '
+                  'step-size artefact.', '']
+    lines += ['| r | controller | certified | margin | J | J(substeps) | params file |', '|---|---|---|---|---|---|---|']
     for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
         fine = f'{row[substep_key]:.6g}' if substep_key in row else '-'
         lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '

@@ -129,6 +129,10 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
     """The parameter-file document (a dict ready for YAML) of a controller."""
     if not isinstance(params, controllers.ControllerParams):
         raise TypeError(f'save_controller: expected ControllerParams, got {type(params).__name__}')
+    if not jax.config.read('jax_enable_x64'):
+        # float32 weights and a float32 certificate would not match the float64 check every reader makes.
+        raise ControllerFileError('save_controller needs float64: call ninode_ros.jax_config.configure_jax() '
+                                  'before creating or training the controller')
     weights = {}
     for path, array in _flat_weights(params.weights):
         node = weights

@@ -48,6 +48,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from mcap.writer import CompressionType, Writer
 
 from ninode_ros import mcap_schema as ms
+from ninode_ros.ros_env import stopped_by_signal
 
 DEFAULT_FLUSH_PERIOD = 0.5
 MAX_FLUSH_PERIOD = 1.0
@@ -281,6 +282,9 @@ def main(args=None) -> int:
     except (RecorderError, LookupError, InvalidParameterTypeException) as e:
         print(f'recorder: {e}', file=sys.stderr)
         return 1
+    except Exception:
+        if not stopped_by_signal():
+            raise
     finally:
         # A second Ctrl-C or SIGTERM must not interrupt writing the summary.
         signal.signal(signal.SIGINT, signal.SIG_IGN)

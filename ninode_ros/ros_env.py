@@ -7,6 +7,7 @@
   (ament index -> package prefix -> executable file in lib/<package>).
 * `stop_process(proc)`: SIGINT, wait, then SIGTERM, wait, then SIGKILL -- the clean way to end a node process.
 * `spin_until_done(executor, done)`: the spin loop of every ninode_ros node (see its docstring for why not spin()).
+* `stopped_by_signal()`: whether an exception in a node's main is just the fallout of Ctrl-C / SIGTERM.
 
 Nothing here imports JAX; plant_sim.plant_node uses it too.
 """
@@ -116,6 +117,17 @@ def spin_until_done(executor, done=None, poll_period: float = 0.5) -> None:
     done = Future() if done is None else done
     while rclpy.ok() and not done.done():
         executor.spin_until_future_complete(done, timeout_sec=poll_period)
+
+
+def stopped_by_signal() -> bool:
+    """True once rclpy's signal handler has shut the default context down (Ctrl-C, SIGTERM).
+
+    A signal that arrives while a node is still starting (declaring parameters, compiling) shuts the context down
+    under the call in flight, which then raises (rclpy: RCLError "publisher's context is invalid"; JAX: whatever
+    the interrupted compile raises). A node's main treats any exception raised after that as a clean stop.
+    """
+    import rclpy
+    return not rclpy.ok()
 
 
 class Participant:

@@ -4,8 +4,9 @@
 
 over a set of initial states (the experiment uses one state per controller), normalised by the zero-control cost
 J_open (default), by r^2 = |q0|^2/|(1,2,3)|^2, or not at all; the history records the raw J. Optimiser: Adam with a
-linear-warmup + cosine-decay learning rate and global-norm gradient clipping (optax), updates skipped when the loss
-or gradient is not finite. The returned params are the best seen (lowest loss at an evaluated step).
+linear-warmup + cosine-decay learning rate and global-norm gradient clipping (optax); a step whose loss or gradient
+is not finite is undone and retried at half the length (member_step). The returned params are the best seen (lowest
+loss at an evaluated step).
 
 Every certified family (ninode, linear_ni, ppf) is certified for every weight value, so training is unconstrained
 in the weights and every iterate is certified; `train` re-checks the certificate of what it returns.
@@ -25,7 +26,9 @@ import dataclasses
 import json
 import os
 import time
+from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -89,13 +92,14 @@ DEFAULT_CONTROLLER_CONFIGS = {
     'lstm': {'hidden': 32},
 }
 # Initial NINODE scale s = exp(log_scale) (a weight: every value is certified). It sets the controller's bandwidth
-# (x2' scales with s^2); s = 1 starts ~50x too slow and training then spends most of its steps speeding it up.
-INITIAL_LOG_SCALE = {'ninode': 3.0}
+# (x2' scales with s^2); from s = 1 training spends most of its steps speeding the controller up (at r = 1 after 100
+# steps: J = 1.8e5 from log_scale 0, 4.4e4 from 1, 2.8e4 from 2, 1.8e4 from 3; log_scale 4 diverged).
+INITIAL_LOG_SCALE = {'ninode': 2.5}
 DEFAULT_TRAIN_CONFIGS = {
-    'ninode': {'steps': 400, 'learning_rate': 0.03, 'warmup_steps': 20},
-    'linear_ni': {'steps': 400, 'learning_rate': 0.1, 'warmup_steps': 20},
-    'ppf': {'steps': 400, 'learning_rate': 0.1, 'warmup_steps': 20},
-    'lstm': {'steps': 400, 'learning_rate': 0.01, 'warmup_steps': 20},
+    'ninode': {'steps': 500, 'learning_rate': 0.04, 'warmup_steps': 20},
+    'linear_ni': {'steps': 500, 'learning_rate': 0.1, 'warmup_steps': 20},
+    'ppf': {'steps': 500, 'learning_rate': 0.1, 'warmup_steps': 20},
+    'lstm': {'steps': 500, 'learning_rate': 0.01, 'warmup_steps': 20},
 }
 
 
@@ -138,9 +142,8 @@ def learning_rate_schedule(config: TrainConfig):
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """clip_by_global_norm -> Adam(schedule); an update with a non-finite loss or gradient is skipped."""
-    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(config.clip_norm),
-                                             optax.adam(learning_rate_schedule(config))), max_consecutive_errors=10**9)
+    """clip_by_global_norm -> Adam(schedule). (Non-finite steps are handled by the training loop: see member_step.)"""
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(learning_rate_schedule(config)))
 
 
 def initial_state_arrays(initial_states, n: int):
@@ -185,15 +188,72 @@ def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
     return jnp.mean(costs / norms), costs
 
 
-def _update_fn(chain: ChainArrays, config: TrainConfig, optimizer):
-    """One member's update: (params, opt_state, q0s, v0s, norms) -> (params', opt_state', loss, costs, grad_norm)."""
-    def update(params, opt_state, q0s, v0s, norms):
-        (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(params, chain, q0s, v0s, norms,
-                                                                               config)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, costs, optax.tree.norm(grads)
+class MemberState(NamedTuple):
+    """One population member's training state (a pytree; the checkpoint holds every leaf).
 
-    return update
+    params/opt_state: current iterate; previous_*: the iterate before the last step (the rollback point);
+    best_params/best_loss: the lowest-loss params evaluated so far (what training returns); step_scale: multiplies
+    every Adam update, halved at each rollback."""
+
+    params: object
+    opt_state: object
+    previous_params: object
+    previous_opt_state: object
+    best_params: object
+    best_loss: jnp.ndarray
+    step_scale: jnp.ndarray
+
+
+def _tree_where(condition, on_true, on_false):
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
+
+
+def member_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """One member's training step: MemberState -> (MemberState', loss, costs, grad_norm, finite).
+
+    loss/costs are those of the params before the step. When the loss or gradient is not finite (the rollout or its
+    gradient blew up: BPTT through 5000 steps can explode where the controller's sampled dynamics get stiff), the
+    step is undone: params and optimiser state go back to the previous iterate and step_scale is halved, so the
+    retried step is half as long (deterministic, so resuming from a checkpoint still reproduces the run)."""
+    optimizer = make_optimizer(config)
+    (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(state.params, chain, q0s, v0s, norms,
+                                                                           config)
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
+    updates, opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
+    stepped = optax.apply_updates(state.params, jax.tree.map(lambda u: state.step_scale * u, updates))
+    better = jnp.isfinite(loss) & (loss < state.best_loss)
+    new_state = MemberState(
+        params=_tree_where(finite, stepped, state.previous_params),
+        opt_state=_tree_where(finite, opt_state, state.previous_opt_state),
+        previous_params=_tree_where(finite, state.params, state.previous_params),
+        previous_opt_state=_tree_where(finite, state.opt_state, state.previous_opt_state),
+        best_params=_tree_where(better, state.params, state.best_params),
+        best_loss=jnp.where(better, loss, state.best_loss),
+        step_scale=jnp.where(finite, state.step_scale, 0.5 * state.step_scale))
+    return new_state, loss, costs, grad_norm, finite
+
+
+@partial(jax.jit, static_argnames=('config',))
+def population_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """member_step for every member (leading axis of state, q0s, v0s, norms), jitted once per config and shapes."""
+    return jax.vmap(member_step, in_axes=(0, None, 0, 0, 0, None))(state, chain, q0s, v0s, norms, config)
+
+
+@partial(jax.jit, static_argnames=('config',))
+def population_loss(params, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """(loss, costs) of every member's params (no gradient)."""
+    return jax.vmap(loss_and_costs, in_axes=(0, None, 0, 0, 0, None))(params, chain, q0s, v0s, norms, config)
+
+
+def initial_member_state(params, config: TrainConfig) -> MemberState:
+    """The state before the first step. Every leaf is made strongly typed (initialisers may return weakly typed
+    arrays), so that the state a step returns has the same signature as the one it took: population_step compiles
+    once, not once per changed leaf."""
+    opt_state = make_optimizer(config).init(params)
+    state = MemberState(params, opt_state, params, opt_state, params, jnp.asarray(jnp.inf), jnp.asarray(1.0))
+    return jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype=jnp.asarray(leaf).dtype), state)
 
 
 def stack(trees):
@@ -240,8 +300,10 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     interruption would; a later call with resume=True and the same arguments continues to config.steps.
 
     Returns (params_list, histories): each member's best params and its history, a dict of lists 'step', 'loss'
-    (normalised), 'J' (raw J per initial state), 'grad_norm', 'learning_rate', 'seconds' (wall time since the start,
-    across resumes), plus 'best_loss', 'best_step', 'normalisers'.
+    (normalised), 'J' (raw J per initial state), 'grad_norm', 'finite' (False: the step was undone), 'learning_rate'
+    (nominal, at the loop step), 'step_scale' (see member_step),
+    'seconds' (wall time since the start, across resumes), plus 'best_loss', 'best_step', 'final_J',
+    'normalisers', 'rollbacks'.
     """
     from tqdm import tqdm
 
@@ -256,13 +318,9 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     v0s = jnp.asarray(np.stack([s[1] for s in states]))
     norms = jnp.asarray(np.stack([normalisers(chain, s[0], s[1], config) for s in states]))
 
-    optimizer = make_optimizer(config)
-    params = stack(params_list)
-    opt_state = jax.vmap(optimizer.init)(params)
-    best_loss = jnp.full(size, jnp.inf)
-    state = (params, opt_state, params, best_loss)
-    histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'learning_rate': [], 'seconds': []}
-                 for _ in range(size)]
+    state = jax.vmap(lambda p: initial_member_state(p, config))(stack(params_list))
+    histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'finite': [], 'learning_rate': [],
+                  'step_scale': [], 'seconds': []} for _ in range(size)]
     start_step, seconds_before = 0, 0.0
     checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if checkpoint is not None:
@@ -271,49 +329,38 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
             start_step, state, histories = _load_checkpoint(checkpoint, state)
             seconds_before = histories[0]['seconds'][-1] if histories[0]['seconds'] else 0.0
 
-    update = jax.jit(jax.vmap(_update_fn(chain, config, optimizer)))
-
-    @jax.jit
-    def train_step(state):
-        params, opt_state, best_params, best_loss = state
-        new_params, new_opt_state, loss, costs, grad_norm = update(params, opt_state, q0s, v0s, norms)
-        # `loss` is that of `params` (before the update): keep them if they are the best so far.
-        better = jnp.isfinite(loss) & (loss < best_loss)
-        best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
-                                   best_params, params)
-        return (new_params, new_opt_state, best_params, jnp.where(better, loss, best_loss)), loss, costs, grad_norm
-
     schedule = learning_rate_schedule(config)
     started = time.perf_counter()
     end_step = config.steps if stop_at is None else min(stop_at, config.steps)
     bar = tqdm(range(start_step, end_step), desc=description, disable=not progress, dynamic_ncols=True,
                initial=start_step, total=config.steps)
     for step in bar:
-        state, loss, costs, grad_norm = train_step(state)
-        loss, costs, grad_norm = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm)
+        scales = np.asarray(state.step_scale)
+        state, loss, costs, grad_norm, finite = population_step(state, chain, q0s, v0s, norms, config)
+        loss, costs, grad_norm, finite = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm), np.asarray(finite)
         elapsed = seconds_before + time.perf_counter() - started
         for i, history in enumerate(histories):
             history['step'].append(step)
             history['loss'].append(float(loss[i]))
             history['J'].append([float(c) for c in costs[i]])
             history['grad_norm'].append(float(grad_norm[i]))
+            history['finite'].append(bool(finite[i]))
             history['learning_rate'].append(float(schedule(step)))
+            history['step_scale'].append(float(scales[i]))
             history['seconds'].append(elapsed)
         bar.set_postfix_str('J=' + ','.join(f'{np.mean(c):.4g}' for c in costs))
         if checkpoint is not None and config.checkpoint_every and (step + 1) % config.checkpoint_every == 0:
             _save_checkpoint(checkpoint, step + 1, state, histories)
     bar.close()
-
-    # The final params have not been evaluated yet: one more evaluation decides between them and the best so far.
-    params, opt_state, best_params, best_loss = state
-    final_loss, final_costs = jax.jit(jax.vmap(lambda p, q, v, w: loss_and_costs(p, chain, q, v, w, config)))(
-        params, q0s, v0s, norms)
-    better = jnp.isfinite(final_loss) & (final_loss < best_loss)
-    best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
-                               best_params, params)
-    best_loss = jnp.where(better, final_loss, best_loss)
     if checkpoint is not None:
         _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
+
+    # The last iterate has not been evaluated yet: one more evaluation decides between it and the best so far.
+    final_loss, final_costs = population_loss(state.params, chain, q0s, v0s, norms, config)
+    better = jnp.isfinite(final_loss) & (final_loss < state.best_loss)
+    best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+                               state.best_params, state.params)
+    best_loss = jnp.where(better, final_loss, state.best_loss)
 
     members = unstack(best_params, size)
     check_certificates(members, chain)
@@ -324,6 +371,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
         history['best_step'] = int(np.argmin(finite)) if np.isfinite(finite).any() else -1
         history['final_J'] = [float(c) for c in np.asarray(final_costs[i])]
         history['normalisers'] = [float(x) for x in np.asarray(norms[i])]
+        history['rollbacks'] = int(sum(1 for finite in history['finite'] if not finite))
     return members, histories
 
 

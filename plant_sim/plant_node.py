@@ -68,7 +68,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.ros_env import spin_until_done
+from ninode_ros.ros_env import spin_until_done, stopped_by_signal
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.mujoco_plant import MujocoPlant
 
@@ -386,6 +386,9 @@ def main(args=None) -> int:
             InvalidParameterValueException) as e:
         print(f'plant: error: {e}', file=sys.stderr)
         return 2
+    except Exception:
+        if not stopped_by_signal():
+            raise
     finally:
         if node is not None:
             print(node.summary(), file=sys.stderr, flush=True)

@@ -81,14 +81,17 @@ def test_checkpoint_resume_reproduces_the_uninterrupted_run(tmp_path, kind):
 
 def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_params):
     out = tmp_path / 'ppf.yaml'
+    config = tmp_path / 'config.yaml'
+    config.write_text('controller: {omega_init: 20.0}\ntraining: {warmup_steps: 1, learning_rate: 0.2}\n')
     argv = ['train', '--plant', str(plant_params), '--kind', 'ppf', '--r', '0.5', '--steps', '4', '--horizon', '300',
-            '--seed', '1', '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
+            '--seed', '1', '--config', str(config), '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
     assert cli.main(argv + ['--out', str(out)]) == 0
     params, metadata = param_file.load_controller(out, plant=CHAIN)
     assert params.kind == 'ppf' and metadata['certificate'].holds
     assert metadata['plant_hash'] == CHAIN.content_hash()
     extra = metadata['extra']
-    assert extra['r'] == [0.5] and extra['steps'] == 4 and extra['seed'] == 1
+    assert extra['r'] == [0.5] and extra['steps'] == 4 and extra['seed'] == 1 and extra['learning_rate'] == 0.2
+    assert params.config.omega_init == 20.0
     q0 = 0.5 * np.array([1.0, 2.0, 3.0])
     traj = closed_loop.rollout_jit(params, ARRAYS, q0, np.zeros(3), n_steps=300)
     assert float(closed_loop.cost(traj)) == pytest.approx(extra['J'][0], rel=1e-12)
@@ -97,3 +100,18 @@ def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_
     assert cli.main(argv + ['--out', str(again), '--resume']) == 0
     assert param_file.content_hash(param_file.load_controller(again)[0]) == metadata['content_hash']
     assert controllers.certificate(params, ETA).holds
+
+
+def test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length():
+    # a learning rate far too large: some steps throw the linear NI controller into a region where the RK4-sampled
+    # loop diverges (loss NaN); each must be undone (the next loss is the one before) with the step scale halved
+    params = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    config = training.TrainConfig(steps=12, learning_rate=3.0, warmup_steps=0, horizon=400)
+    trained, history = training.train(params, ARRAYS, np.array([[1.0, 2.0, 3.0]]), config, progress=False)
+    bad = [k for k, finite in enumerate(history['finite']) if not finite]
+    assert bad and history['rollbacks'] == len(bad)
+    for k in (k for k in bad if k + 1 < config.steps):
+        assert history['loss'][k + 1] == history['loss'][k - 1]
+        assert history['step_scale'][k + 1] == 0.5 * history['step_scale'][k]
+    assert np.isfinite(history['best_loss']) and history['best_loss'] < history['loss'][0]
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(trained))

@@ -6,7 +6,7 @@ The controller file (written by ninode_ros.param_file.save_controller) is a ROS 
 Which file: the parameter `controller_file` if set; otherwise the one `--params-file` argument of the command line
 that holds a `controller` section for `ninode_controller` (the usual case: the file is passed once, rclpy parses it
 for `ros2 param`, and the node reads the same file with param_file.load_controller for the weights, hash and
-certificate). The node declares `controller.kind`, `controller.content_hash`, `controller.format_version`,
+certificate). The node declares `controller.type` (the family), `controller.content_hash`, `controller.format_version`,
 `controller.config.*`, `controller.certificate.*` and `controller.plant.*` (read-only, so `ros2 param get/dump` show
 what runs); a value given on the command line that disagrees with the file is refused.
 
@@ -114,7 +114,7 @@ def controller_file_from_args(argv) -> str:
 def declared_config_parameters(params, metadata, section_extra: dict) -> dict:
     """The read-only parameters that describe the running controller: name -> value (as the file stores them)."""
     from ninode_ros import controllers, param_file
-    out = {'controller.format_version': param_file.FORMAT_VERSION, 'controller.kind': params.kind,
+    out = {'controller.format_version': section_extra['format_version'], 'controller.type': params.kind,
            'controller.content_hash': metadata['content_hash']}
     for name, value in controllers.config_dict(params.config).items():
         out[f'controller.config.{name}'] = value

@@ -5,9 +5,9 @@ Layout (every name under `controller`):
     ninode_controller:
       ros__parameters:
         controller:
-          format_version: 1
-          kind: 'ninode'
-          content_hash: 'sha256 hex'   # over kind, config and the weights' float64 bytes; checked on load
+          format_version: 2
+          type: 'ninode'               # the family: ninode, linear_ni, ppf, lstm (format 1 named it `kind`)
+          content_hash: 'sha256 hex'   # over the family, config and the weights' float64 bytes; checked on load
           config: {n: 3, m: 6, rho: 0.9, widths: [16, 16], ...}        # the family's config fields
           weights:                     # the weights' nested names; each leaf array:
             g: {orthogonal_0: {weight: {shape: [6, 6], values: [0.1, ...]}, scale: {values: [1.7]}, ...}}
@@ -38,7 +38,9 @@ from plant_sim.chain import ChainDescription, ChainDescriptionError, ros_paramet
 from plant_sim.dynamics import plant_eta
 
 NODE_NAME = 'ninode_controller'
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# The name of the family entry in each readable format version (format 1 called it `kind`).
+FAMILY_KEY = {1: 'kind', 2: 'type'}
 CHUNK = 8192
 # Relative tolerance between a stored certificate and the one the stored weights give.
 CERTIFICATE_TOLERANCE = 1e-9
@@ -139,7 +141,7 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
         for key in path[:-1]:
             node = node.setdefault(key, {})
         node[path[-1]] = _array_entry('.'.join(path), array)
-    section = {'format_version': FORMAT_VERSION, 'kind': params.kind, 'content_hash': content_hash(params),
+    section = {'format_version': FORMAT_VERSION, FAMILY_KEY[FORMAT_VERSION]: params.kind, 'content_hash': content_hash(params),
                'config': controllers.config_dict(params.config), 'weights': weights}
     eta = plant_eta(plant) if plant is not None else getattr(params.config, 'eta_design', None)
     cert = certificate(params, eta) if eta is not None else None
@@ -286,11 +288,13 @@ def load_controller(path, plant: ChainDescription | None = None):
         raise ControllerFileError(str(e)) from None
     section = _get(parameters, 'controller', f'{NODE_NAME}.ros__parameters', dict, path)
     version = _get(section, 'format_version', 'controller', int, path)
-    if version != FORMAT_VERSION:
-        raise ControllerFileError(f'{path}: controller.format_version = {version}, this reader knows {FORMAT_VERSION}')
-    kind = _get(section, 'kind', 'controller', str, path)
+    if version not in FAMILY_KEY:
+        raise ControllerFileError(f'{path}: controller.format_version = {version}, this reader knows '
+                                  f'{sorted(FAMILY_KEY)}')
+    family_key = FAMILY_KEY[version]
+    kind = _get(section, family_key, 'controller', str, path)
     if kind not in controllers.KINDS:
-        raise ControllerFileError(f'{path}: controller.kind = {kind!r}; known: {list(controllers.KINDS)}')
+        raise ControllerFileError(f'{path}: controller.{family_key} = {kind!r}; known: {list(controllers.KINDS)}')
     try:
         config = controllers.make_config(kind, _get(section, 'config', 'controller', dict, path), strict=True)
     except ValueError as e:

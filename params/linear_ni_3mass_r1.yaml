@@ -1,8 +1,8 @@
 ninode_controller:
   ros__parameters:
     controller:
-      format_version: 1
-      kind: linear_ni
+      format_version: 2
+      type: linear_ni
       content_hash: f8d316702af654972bd040e0f772528d9cba34fd9c19465bf20a0551659fb092
       config:
         'n': 3

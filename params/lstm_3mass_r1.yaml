@@ -1,8 +1,8 @@
 ninode_controller:
   ros__parameters:
     controller:
-      format_version: 1
-      kind: lstm
+      format_version: 2
+      type: lstm
       content_hash: '69f86040a9660c685b0d994988f15bb875f0fdc32e30c3cc7073a5cb657ce969'
       config:
         'n': 3

@@ -1,8 +1,8 @@
 ninode_controller:
   ros__parameters:
     controller:
-      format_version: 1
-      kind: ninode
+      format_version: 2
+      type: ninode
       content_hash: '0f37a581ff34a4a6e68867160f13378cfb593c8b27c27810886789a49cec15f4'
       config:
         'n': 3

@@ -1,8 +1,8 @@
 ninode_controller:
   ros__parameters:
     controller:
-      format_version: 1
-      kind: ppf
+      format_version: 2
+      type: ppf
       content_hash: dd51f52b7cf908673a2bc723a86fc10d4232fcaff1160591bda2ad9a41cbca76
       config:
         'n': 3

@@ -81,8 +81,8 @@ def test_bad_controller_files_are_refused_with_a_clear_message(ros_env, files, t
     save_chain(dataclasses.replace(chain, masses=tuple(2 * m for m in chain.masses)), heavier_plant)
     first_value = re.search(r'values: \[(-?[0-9.e-]+)', ninode.read_text()).group(1)
     cases = {
-        'missing kind': (edited(ninode, tmp_path, 'no_kind.yaml', '      kind: ninode\n', ''), [], files['plant'],
-                         'controller.kind is missing'),
+        'missing type': (edited(ninode, tmp_path, 'no_type.yaml', '      type: ninode\n', ''), [], files['plant'],
+                         'controller.type is missing'),
         'wrong shape': (edited(ninode, tmp_path, 'shape.yaml', 'shape: [6]', 'shape: [7]'), [], files['plant'],
                         'shape = [7] but the config needs [6]'),
         'NaN weight': (edited(ninode, tmp_path, 'nan.yaml', f'values: [{first_value}', 'values: [.nan'), [],

@@ -110,7 +110,7 @@ rclpy.shutdown()
     result = subprocess.run([sys.executable, '-c', script], env=ros_env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     parameters = json.loads(result.stdout.strip().splitlines()[-1])
-    assert parameters['kind'] == ['str', 'ninode']
+    assert parameters['type'] == ['str', 'ninode']
     assert parameters['content_hash'][1] == content_hash(params)[:40]
     assert parameters['config.rho'][0] == 'float' and parameters['config.m'][0] == 'int'
     assert parameters['certificate.holds'] == ['bool', 'True']
@@ -205,13 +205,25 @@ def test_tampered_certificate_is_refused(saved):
     refused(saved, r'controller\.certificate\.margin = 0\.5 but the weights give 0\.0999')
 
 
-def test_unknown_kind_and_version_are_refused(saved, tmp_path):
-    corrupt(saved, lambda s: s.update(kind='pid'))
-    refused(saved, r"controller\.kind = 'pid'")
+def test_unknown_type_and_version_are_refused(saved, tmp_path):
+    corrupt(saved, lambda s: s.update(type='pid'))
+    refused(saved, r"controller\.type = 'pid'")
     other = tmp_path / 'v.yaml'
     save_controller(other, random_controller('ppf'))
     corrupt(other, lambda s: s.update(format_version=7))
     refused(other, r'controller\.format_version = 7')
+
+
+def test_a_format_1_file_names_the_family_kind_and_still_loads(saved):
+    params, metadata = load_controller(saved)
+    def to_format_1(s):
+        s['format_version'] = 1
+        s['kind'] = s.pop('type')
+    corrupt(saved, to_format_1)
+    old, old_metadata = load_controller(saved)
+    assert old.kind == params.kind and old_metadata['content_hash'] == metadata['content_hash']
+    corrupt(saved, lambda s: s.update(format_version=2))     # format 2 with the old name: refused, named
+    refused(saved, r'controller\.type is missing')
 
 
 def test_not_a_controller_file_is_refused(tmp_path, plant_params):

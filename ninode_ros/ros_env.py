@@ -111,9 +111,17 @@ def spin_until_done(executor, done=None, poll_period: float = 0.5) -> None:
 
     rclpy 7.1.6's experimental EventsExecutor never fires timers and ignores SIGINT inside a bare spin() (measured);
     spinning with a timeout does both correctly, so every node spins through this loop.
+
+    Before spinning, gc.freeze() moves everything allocated during start-up (rclpy, JAX, the compiled model) out of
+    the cyclic collector's reach: a full collection inside the loop then scans only what the loop allocated, instead
+    of pausing a tick for milliseconds.
     """
+    import gc
+
     import rclpy
     from rclpy.task import Future
+    gc.collect()
+    gc.freeze()
     done = Future() if done is None else done
     while rclpy.ok() and not done.done():
         executor.spin_until_future_complete(done, timeout_sec=poll_period)

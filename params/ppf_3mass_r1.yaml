@@ -3,7 +3,7 @@ ninode_controller:
     controller:
       format_version: 2
       type: ppf
-      content_hash: dd51f52b7cf908673a2bc723a86fc10d4232fcaff1160591bda2ad9a41cbca76
+      content_hash: '2673a8a2b226e956b2a2d4fc27d44cb66ab8f18776994bd1bffa4dde6aa81f36'
       config:
         'n': 3
         eta_design: 2.579040203865365
@@ -15,14 +15,14 @@ ninode_controller:
       weights:
         gain_logit:
           shape: [3]
-          values: [4.299830279532416, 4.257309518136996, 5.65217079384622]
+          values: [4.299830279532453, 4.257309518137012, 5.6521707938463175]
         log_omega:
           shape: [3]
-          values: [3.413076049557052, 4.03032671271344, 2.8181841174550284]
+          values: [3.413076049557052, 4.03032671271344, 2.8181841174550293]
         log_zeta:
           shape: [3]
-          values: [-1.8626349282431112, -1.620121138171688, -0.7832629736810378]
-      certificate: {eta: 2.579040203865365, gamma: 1.0, mu_hi: 1.5208608573256661, margin: 0.052977218709504004, holds: true}
+          values: [-1.862634928243111, -1.6201211381716882, -0.7832629736810369]
+      certificate: {eta: 2.579040203865365, gamma: 1.0, mu_hi: 1.5208608573256663, margin: 0.05297721870950389, holds: true}
       plant:
         eta: 2.579040203865365
         content_hash: '6def8791b021246c130abdcd7873ee2a31c63a711e4881993bc70337cd27b557'
@@ -34,6 +34,6 @@ ninode_controller:
         steps: 500
         learning_rate: 0.1
         horizon: 5000
-        J: 78716.41361960032
-        q_final_ratio: 8.929778588907458e-08
+        J: 78716.41361960027
+        q_final_ratio: 8.929778588907562e-08
         best_step: 500

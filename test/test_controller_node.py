@@ -225,11 +225,11 @@ def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, 
 
 
 def test_configuration_is_visible_as_ros_parameters(ros_env, files):
-    """What `ros2 param get /ninode_controller controller.kind` etc. show: the file's kind, hash and config."""
+    """What `ros2 param get /ninode_controller controller.type` etc. show: the file's family, hash and config."""
     params = files['ninode_params']
     with Participant('probe', ros_env) as probe:
         proc = start_controller(ros_env, files['ninode'], plant=files['plant'])
-        names = ['controller.kind', 'controller.content_hash', 'controller.config.n', 'controller.config.m',
+        names = ['controller.type', 'controller.content_hash', 'controller.config.n', 'controller.config.m',
                  'controller.config.widths', 'controller.certificate.margin', 'mode', 'rate_hz']
         try:
             response = probe.call(GetParameters, '/ninode_controller/get_parameters',
@@ -237,7 +237,7 @@ def test_configuration_is_visible_as_ros_parameters(ros_env, files):
         finally:
             stop_process(proc)
     values = dict(zip(names, response.values))
-    assert values['controller.kind'].string_value == 'ninode'
+    assert values['controller.type'].string_value == 'ninode'
     assert values['controller.content_hash'].string_value == param_file.content_hash(params)
     assert values['controller.config.n'].integer_value == 3
     assert values['controller.config.m'].integer_value == params.config.m

@@ -265,6 +265,7 @@ KEY_CONTROLLER_SHA256 = 'ninode.controller_params_sha256'     # sha256 of the fi
 KEY_CONTROLLER_CERTIFICATE = 'ninode.controller_certificate'  # JSON of controller.certificate, if in the file
 KEY_CONTROLLER_METADATA = 'ninode.controller_metadata'        # JSON of controller.metadata, if in the file
 KEY_CONTROLLER_HASH = 'ninode.controller_content_hash'        # controller.content_hash, if in the file
+KEY_PACKAGE_VERSION = 'ninode.package_version'                # ninode_ros version of the recording process
 
 
 class SessionDescriptionError(ValueError):
@@ -329,13 +330,26 @@ def controller_description(path) -> dict[str, str]:
     return out
 
 
+def package_version() -> str:
+    """The installed ninode_ros distribution's version, or 'unknown' (e.g. run from a source tree, not installed).
+
+    A content hash pins the weights, not the code that runs them: the version recorded beside it tells replay
+    --verify which release produced a session."""
+    from importlib import metadata
+    try:
+        return metadata.version('ninode_ros')
+    except metadata.PackageNotFoundError:
+        return 'unknown'
+
+
 def session_custom_data(*, start_ns: int, topics: Sequence[str], plant_params_file=None,
                         controller_params_file=None) -> dict[str, str]:
     """Everything the recorder stores about a session at its start (SessionDescriptionError for an unusable file)."""
     seconds, ns = divmod(int(start_ns), 1_000_000_000)
     start_utc = datetime.datetime.fromtimestamp(seconds, datetime.timezone.utc).replace(microsecond=ns // 1000)
     out = {KEY_FORMAT: FORMAT_VERSION, KEY_START_NS: str(int(start_ns)),
-           KEY_START_UTC: start_utc.isoformat(timespec='microseconds'), KEY_TOPICS: _json(list(topics))}
+           KEY_START_UTC: start_utc.isoformat(timespec='microseconds'), KEY_TOPICS: _json(list(topics)),
+           KEY_PACKAGE_VERSION: package_version()}
     if plant_params_file:
         out.update(plant_description(plant_params_file))
     if controller_params_file:

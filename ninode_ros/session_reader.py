@@ -150,6 +150,7 @@ class SessionMetadata:
     controller_certificate: Any
     controller_metadata: Any
     controller_content_hash: str | None
+    package_version: str | None   # ninode_ros version that recorded the session (None: recorded before it was kept)
 
     def plant_chain(self):
         """The recorded plant as a validated ChainDescription (SessionFileError if the session has none)."""
@@ -467,7 +468,8 @@ def _metadata(path, scan: _Scan) -> SessionMetadata:
         plant_content_hash=custom.get(ms.KEY_PLANT_HASH), plant_params_yaml=custom.get(ms.KEY_PLANT_YAML),
         controller_params_file=custom.get(ms.KEY_CONTROLLER_FILE),
         controller_sha256=custom.get(ms.KEY_CONTROLLER_SHA256), controller_certificate=certificate,
-        controller_metadata=controller_metadata, controller_content_hash=custom.get(ms.KEY_CONTROLLER_HASH))
+        controller_metadata=controller_metadata, controller_content_hash=custom.get(ms.KEY_CONTROLLER_HASH),
+        package_version=custom.get(ms.KEY_PACKAGE_VERSION))
 
 
 def read_session(path) -> Session:

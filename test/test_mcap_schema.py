@@ -1,5 +1,6 @@
 """mcap_schema reproduces what rosbag2 writes: schema text, type hash, QoS YAML, BagMetadata v9, session custom_data."""
 import hashlib
+import importlib.metadata
 import json
 import sys
 from pathlib import Path
@@ -156,6 +157,7 @@ def test_session_custom_data_describes_plant_and_controller(tmp_path, plant_para
     assert all(isinstance(k, str) and isinstance(v, str) for k, v in custom.items())
     assert custom[ms.KEY_START_NS] == '1700000000123456789'
     assert custom[ms.KEY_START_UTC].startswith('2023-11-14T22:13:20.123456')
+    assert custom[ms.KEY_PACKAGE_VERSION] == importlib.metadata.version('ninode_ros')
     assert custom[ms.KEY_PLANT_YAML] == plant_params.read_text()
     chain = load_chain(plant_params)
     assert custom[ms.KEY_PLANT_HASH] == chain.content_hash()

@@ -4,6 +4,7 @@ The sessions are real: `ninode session` runs plant, controller and recorder as R
 realtime), and the tests check the recorded commands against the controller file the session names.
 """
 import dataclasses
+import importlib.metadata
 import os
 import subprocess
 import sys
@@ -73,6 +74,8 @@ def test_verify_reproduces_a_lockstep_session_and_rejects_another_controller(rec
     deviation = float(out.split('max force deviation: ')[1].split()[0])
     assert deviation <= 1e-9
     assert '1001 measurements answered one to one' in out
+    version = importlib.metadata.version('ninode_ros')     # the recorder process ran the installed package
+    assert f'recorded with ninode_ros {version}; verifying with {version}' in out
 
     # the same session checked against another controller file: different hash, commands not reproduced
     assert cli.main(['replay', str(recorded['lockstep']), '--verify',

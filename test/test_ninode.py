@@ -191,10 +191,12 @@ def test_exactly_dissipative_closed_loop_never_increases_w(r):
 def test_closed_loop_jacobian_at_origin_is_hurwitz_for_many_random_weights():
     base = controllers.init_controller('ninode', {'n': 3}, 0, ETA)
     draws = [randomized(base.weights, seed, 0.5) for seed in range(50)]
-    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *draws)
-    jacobians = jax.jit(jax.vmap(lambda w: certified_loop.origin_jacobian(
-        controllers.ControllerParams('ninode', base.config, w), ARRAYS)))(stacked)
-    largest_real = np.linalg.eigvals(np.asarray(jacobians)).real.max(axis=1)
+    # one jitted draw at a time: the same computation vmapped over all 50 draws once hung forever inside XLA's CPU
+    # runtime (BlockUntilReady, 0 % CPU) after certain earlier tests, in two CI runs in a row
+    jacobian = jax.jit(lambda w: certified_loop.origin_jacobian(controllers.ControllerParams('ninode', base.config, w),
+                                                                ARRAYS))
+    jacobians = np.stack([np.asarray(jacobian(w)) for w in draws])
+    largest_real = np.linalg.eigvals(jacobians).real.max(axis=1)
     assert np.all(largest_real < 0), largest_real.max()
     for w in draws[:5]:
         assert controllers.certificate(controllers.ControllerParams('ninode', base.config, w), ETA).holds

@@ -177,7 +177,11 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
         recording = load_recording(cut)
     full = load_recording(recorded['lockstep'])
     assert not recording.complete and 0 < len(recording.messages) < len(full.messages)
-    assert recording.messages == full.messages[:len(recording.messages)]
+    # what survives is the full recording's messages of the intact chunks, in the same order (not necessarily a
+    # prefix: log times of different topics interleave across a chunk boundary)
+    recovered = set(recording.messages)
+    assert len(recovered) == len(recording.messages)
+    assert recording.messages == [message for message in full.messages if message in recovered]
     with pytest.warns(UserWarning, match='incomplete session file'):
         assert cli.main(['replay', str(cut), '--verify']) == 0
     assert 'OK: the recorded commands are reproduced' in capsys.readouterr().out

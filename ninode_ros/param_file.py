@@ -141,8 +141,9 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
         for key in path[:-1]:
             node = node.setdefault(key, {})
         node[path[-1]] = _array_entry('.'.join(path), array)
-    section = {'format_version': FORMAT_VERSION, FAMILY_KEY[FORMAT_VERSION]: params.kind, 'content_hash': content_hash(params),
-               'config': controllers.config_dict(params.config), 'weights': weights}
+    section = {'format_version': FORMAT_VERSION, FAMILY_KEY[FORMAT_VERSION]: params.kind,
+               'content_hash': content_hash(params), 'config': controllers.config_dict(params.config),
+               'weights': weights}
     eta = plant_eta(plant) if plant is not None else getattr(params.config, 'eta_design', None)
     cert = certificate(params, eta) if eta is not None else None
     if cert is not None:

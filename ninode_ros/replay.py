@@ -284,8 +284,9 @@ def run_verify(args) -> int:
         return 2
     from ninode_ros.mcap_schema import package_version
     recorded_version, running_version = session.metadata.package_version, package_version()
+    recorded_text = recorded_version or '(version not recorded)'
     print(f'controller: {controller.describe()}')
-    print(f'recorded with ninode_ros {recorded_version or "(version not recorded)"}; verifying with {running_version}')
+    print(f'recorded with ninode_ros {recorded_text}; verifying with {running_version}')
     print(f'{record.mode} session, {result.note}')
     print(f'max force deviation: {result.force_deviation:.3e} over {result.ticks} ticks (tolerance {args.tolerance:g})')
     if result.state_deviation is not None:
@@ -296,7 +297,7 @@ def run_verify(args) -> int:
     elif not result.passed(args.tolerance):
         print(f'FAIL: recomputed commands deviate from the recorded ones (first at tick {result.first_bad_tick})')
         if recorded_version != running_version:
-            print(f'  (the weights match, but the session was recorded with ninode_ros {recorded_version}: the model '
+            print(f'  (the weights match, but the session was recorded with ninode_ros {recorded_text}: the model '
                   f'code may differ; verify with that version)')
     else:
         print('OK: the recorded commands are reproduced')

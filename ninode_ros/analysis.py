@@ -346,7 +346,7 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
         from ninode_ros.replay import verify_commands
 
         verification = verify_commands(record, controller.params)
-        cert = controllers.certificate(controller.params, _plant_eta(chain))
+        cert = controllers.certificate(controller.params, *_plant_constants(chain))
         certified = bool(cert is not None and cert.holds)
         rows, x2 = controller_states_at_measurements(record, controllers.initial_state(controller.params))
         w = storage_trace(controller.params, chain_arrays(chain), record.q[rows], record.v[rows], x2)
@@ -415,10 +415,11 @@ def analyze_record(record: SessionRecord, controller: SessionController | None) 
                            fit=fit)
 
 
-def _plant_eta(chain) -> float:
-    from plant_sim.dynamics import plant_eta
+def _plant_constants(chain) -> tuple:
+    """(eta, stiffness matrix) of the recorded plant: what controllers.certificate checks against."""
+    from plant_sim.dynamics import plant_eta, plant_stiffness
 
-    return plant_eta(chain)
+    return plant_eta(chain), plant_stiffness(chain)
 
 
 def analyze_session(path, controller_file=None, use_controller: bool = True) -> SessionAnalysis:

@@ -12,6 +12,11 @@ stable when
   DC-gain condition lambda_max(Gs(0)) < eta (linear_ni: condition (b) of §3.2; ppf: Gamma < eta I).
 * lstm: no guarantee, `certificate` returns None.
 
+The stiffness-scaled NINODE (math §1.8, config design_stiffness = K_c) is checked against
+eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) in place of eta, and so needs the plant's stiffness matrix K
+(plant_sim.dynamics.plant_stiffness): margin = 1 - mu_hi / (sqrt(eta_S) gamma). `Certificate.eta` is the constant the
+margin was computed with (eta_S for that variant, `constant` = 'eta_S').
+
 These functions read concrete weight values (numpy); they are not meant to be traced.
 """
 from __future__ import annotations
@@ -35,7 +40,8 @@ class CertificateError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Certificate:
     """eta: the plant constant checked against; (gamma, mu_hi): the controller's certified bounds;
-    margin = 1 - mu_hi / (sqrt(eta) gamma); holds: margin > 0 and every weight finite; kind: the controller family."""
+    margin = 1 - mu_hi / (sqrt(eta) gamma); holds: margin > 0 and every weight finite; kind: the controller family;
+    constant: 'eta', or 'eta_S' when eta is the stiffness-scaled NINODE's eta_S."""
 
     eta: float
     gamma: float
@@ -43,6 +49,7 @@ class Certificate:
     margin: float
     holds: bool
     kind: str
+    constant: str = 'eta'
 
 
 def _check_eta(eta) -> float:
@@ -62,8 +69,32 @@ def nonfinite_weight(params) -> str | None:
     return None
 
 
-def certificate(params, eta) -> Certificate | None:
-    """The certificate of `params` (a ControllerParams) against a plant with constant `eta`; None for lstm."""
+def stiffness_scaled(params) -> bool:
+    """Whether params is a stiffness-scaled NINODE (its certificate needs the plant's stiffness matrix)."""
+    return params.kind == 'ninode' and params.config.stiffness_scaled
+
+
+def checked_constant(params, eta, stiffness=None) -> float:
+    """The constant the certificate of params compares against: eta, or eta_S from the plant's stiffness matrix for a
+    stiffness-scaled NINODE (CertificateError when stiffness is not given for one)."""
+    eta = _check_eta(eta)
+    if not stiffness_scaled(params):
+        return eta
+    if stiffness is None:
+        raise CertificateError('certificate: a stiffness-scaled NINODE (config design_stiffness) is certified against the '
+                         "plant's stiffness matrix, not a scalar eta: give the plant (plant_params_file)")
+    return ninode.scaled_plant_constant(params.config.design_stiffness, stiffness)
+
+
+def certificate(params, eta, stiffness=None) -> Certificate | None:
+    """The certificate of `params` (a ControllerParams) against a plant with constant `eta` and stiffness matrix
+    `stiffness` (needed only by the stiffness-scaled NINODE); None for lstm."""
+    return certificate_for_constant(params, checked_constant(params, eta, stiffness))
+
+
+def certificate_for_constant(params, eta) -> Certificate | None:
+    """The certificate with the constant already computed (eta, or eta_S for a stiffness-scaled NINODE): what a
+    stored certificate is re-checked with."""
     eta = _check_eta(eta)
     if params.kind in UNCERTIFIED_KINDS:
         return None
@@ -77,23 +108,24 @@ def certificate(params, eta) -> Certificate | None:
     margin = 1.0 - mu_hi / (math.sqrt(eta) * gamma)
     holds = bool(finite and math.isfinite(margin) and margin > 0.0)
     return Certificate(eta=eta, gamma=float(gamma), mu_hi=float(mu_hi), margin=float(margin), holds=holds,
-                       kind=params.kind)
+                       kind=params.kind, constant='eta_S' if stiffness_scaled(params) else 'eta')
 
 
 def describe(cert: Certificate) -> str:
-    return (f'{cert.kind}: eta = {cert.eta:.6g}, gamma = {cert.gamma:.6g}, mu_hi = {cert.mu_hi:.6g}, '
-            f'mu_hi / (sqrt(eta) gamma) = {1.0 - cert.margin:.6g}, margin = {cert.margin:.6g}')
+    name = cert.constant
+    return (f'{cert.kind}: {name} = {cert.eta:.6g}, gamma = {cert.gamma:.6g}, mu_hi = {cert.mu_hi:.6g}, '
+            f'mu_hi / (sqrt({name}) gamma) = {1.0 - cert.margin:.6g}, margin = {cert.margin:.6g}')
 
 
-def check_certificate(params, eta) -> Certificate:
-    """The certificate, or CertificateError naming the numbers (or the non-finite weight) when it does not hold."""
-    eta = _check_eta(eta)
-    cert = certificate(params, eta)
+def check_certificate(params, eta, stiffness=None) -> Certificate:
+    """The certificate, or CertificateError naming the numbers (or the non-finite weight) when it does not hold.
+    stiffness: the plant's stiffness matrix, needed by the stiffness-scaled NINODE."""
+    cert = certificate(params, eta, stiffness)
     if cert is None:
         raise CertificateError(f'{params.kind}: this controller family has no stability certificate')
     bad = nonfinite_weight(params)
     if bad is not None:
         raise CertificateError(f'{params.kind}: weight {bad} is not finite, no certificate')
     if not cert.holds:
-        raise CertificateError(f'certificate violated: mu_hi >= sqrt(eta) gamma; {describe(cert)}')
+        raise CertificateError(f'certificate violated: mu_hi >= sqrt({cert.constant}) gamma; {describe(cert)}')
     return cert

@@ -22,7 +22,7 @@ def run(args) -> int:
     from ninode_ros.certificate import certificate, describe
     from ninode_ros.param_file import ControllerFileError, load_controller
     from plant_sim.chain import ChainDescriptionError, load_chain
-    from plant_sim.dynamics import plant_eta
+    from plant_sim.dynamics import plant_eta, plant_stiffness
 
     try:
         chain = load_chain(args.plant)
@@ -35,7 +35,7 @@ def run(args) -> int:
               file=sys.stderr)
         return EXIT_BAD_FILE
     eta = plant_eta(chain)
-    cert = certificate(params, eta)
+    cert = certificate(params, eta, plant_stiffness(chain))
     print(f'controller: {args.controller} (kind {params.kind}, content hash {metadata["content_hash"][:16]})')
     same_plant = metadata['plant_hash'] == chain.content_hash()
     print(f'plant:      {args.plant} (content hash {chain.content_hash()[:16]}; '
@@ -44,13 +44,16 @@ def run(args) -> int:
         print(f'eta = {eta:.6f}')
         print(f'no certificate: a {params.kind} controller has no stability guarantee')
         return EXIT_FAILS
-    print(f'eta    = {cert.eta:.6f}')
+    name = cert.constant
+    if name != 'eta':
+        print(f'eta    = {eta:.6f}   (the plant\'s; this stiffness-scaled NINODE is checked against {name})')
+    print(f'{name:<6} = {cert.eta:.6f}')
     print(f'gamma  = {cert.gamma:.6f}')
     print(f'mu_hi  = {cert.mu_hi:.6f}')
-    print(f'margin = {cert.margin:.6f}   (1 - mu_hi / (sqrt(eta) gamma))')
+    print(f'margin = {cert.margin:.6f}   (1 - mu_hi / (sqrt({name}) gamma))')
     if cert.holds:
         print('certificate holds: the closed loop is globally asymptotically stable')
         return EXIT_HOLDS
-    print(f'certificate FAILS: mu_hi >= sqrt(eta) gamma ({describe(cert)})', file=sys.stderr)
+    print(f'certificate FAILS: mu_hi >= sqrt({name}) gamma ({describe(cert)})', file=sys.stderr)
     print('certificate fails')
     return EXIT_FAILS

@@ -15,7 +15,9 @@ Parameters
   plant_params_file     the plant's parameter file: the certificate is checked against its eta, its content hash
                         against the one recorded in the controller file, its n and timestep against the controller
   plant_eta             the plant constant when there is no plant file (0 = unset); without either, the eta recorded
-                        in the controller file (`controller.plant.eta`) is used, with a warning
+                        in the controller file (`controller.plant.eta`) is used, with a warning. A stiffness-scaled
+                        NINODE (config.design_stiffness, math §1.8) is certified against the plant's stiffness matrix:
+                        from plant_params_file, else the recorded `controller.plant.stiffness`; plant_eta is refused
   strict                refuse a plant whose content hash differs from the recorded one (default false: warn)
   require_certificate   refuse a controller without a certificate, i.e. lstm (default true)
   mode                  'realtime' (default): tick at rate_hz from the latest measurement held over the step, on
@@ -113,7 +115,7 @@ def controller_file_from_args(argv) -> str:
 
 def declared_config_parameters(params, metadata, section_extra: dict) -> dict:
     """The read-only parameters that describe the running controller: name -> value (as the file stores them)."""
-    from ninode_ros import controllers, param_file
+    from ninode_ros import controllers
     out = {'controller.format_version': section_extra['format_version'], 'controller.type': params.kind,
            'controller.content_hash': metadata['content_hash']}
     for name, value in controllers.config_dict(params.config).items():
@@ -139,7 +141,7 @@ class ControllerNode(Node):
         from ninode_ros.jax_config import configure_jax
         configure_jax()
         from ninode_ros import controllers
-        from ninode_ros.certificate import describe
+        from ninode_ros.certificate import describe, stiffness_scaled
         from ninode_ros.param_file import ControllerFileError, load_controller
         from plant_sim.chain import ChainDescriptionError, load_chain, load_yaml, ros_parameters
         from plant_sim.dynamics import plant_eta
@@ -183,6 +185,7 @@ class ControllerNode(Node):
             raise ControllerStartError(str(e)) from None
         section = ros_parameters(load_yaml(controller_file), NODE_NAME, controller_file)['controller']
         cert = metadata['certificate']
+        stiffness = None          # the plant's stiffness matrix when there is no plant file (stiffness-scaled NINODE)
         if chain is not None:
             eta, eta_source = plant_eta(chain), f'plant_params_file {plant_file}'
             recorded = metadata['plant_hash']
@@ -194,6 +197,16 @@ class ControllerNode(Node):
                 log.warn(message)
             elif recorded is None and strict:
                 raise ControllerStartError(f'strict: {controller_file} records no plant hash to compare with')
+        elif stiffness_scaled(params):
+            if eta_param > 0:
+                raise ControllerStartError(f'{controller_file}: a stiffness-scaled NINODE is certified against the '
+                                           "plant's stiffness matrix, not plant_eta: set plant_params_file")
+            if metadata['plant_stiffness'] is None:
+                raise ControllerStartError(f'{controller_file}: a stiffness-scaled NINODE needs the plant\'s '
+                                           'stiffness matrix: set plant_params_file (the file records none)')
+            eta, stiffness = metadata['plant_eta'], metadata['plant_stiffness']
+            eta_source = f'controller.plant.stiffness recorded in {controller_file}'
+            log.warn('no plant_params_file: checking the certificate against the recorded plant stiffness matrix')
         elif eta_param > 0:
             eta, eta_source = eta_param, 'parameter plant_eta'
         elif metadata['plant_eta'] is not None:
@@ -209,7 +222,7 @@ class ControllerNode(Node):
             if chain is not None:      # load_controller checked it against plant_eta(chain) already
                 log.info(f'certificate holds: {describe(cert)} ({eta_source})')
             else:
-                cert = self._check_certificate(params, eta, eta_source)
+                cert = self._check_certificate(params, eta, eta_source, stiffness)
         elif require_certificate:
 
             raise ControllerStartError(f'{controller_file}: a {params.kind} controller has no stability certificate; '
@@ -283,12 +296,13 @@ class ControllerNode(Node):
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # -- parameters ------------------------------------------------------------------------------------------------
-    def _check_certificate(self, params, eta, eta_source):
+    def _check_certificate(self, params, eta, eta_source, stiffness=None):
         from ninode_ros.certificate import CertificateError, check_certificate, describe
         try:
-            cert = check_certificate(params, eta)
+            cert = check_certificate(params, eta, stiffness)
         except CertificateError as e:
-            raise ControllerStartError(f'{self.controller_file}: certificate against eta = {eta} ({eta_source}) '
+            against = f'eta = {eta}' if stiffness is None else 'the plant stiffness matrix'
+            raise ControllerStartError(f'{self.controller_file}: certificate against {against} ({eta_source}) '
                                        f'fails: {e}') from None
         self.get_logger().info(f'certificate holds: {describe(cert)} ({eta_source})')
         return cert

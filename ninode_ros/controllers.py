@@ -16,6 +16,7 @@ import typing
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ninode_ros import certificate as certificate_module
 from ninode_ros import linear_ni, lstm, ninode, ppf
@@ -73,10 +74,18 @@ def _family(kind: str):
     return FAMILIES[kind]
 
 
+def _optional_field(field) -> bool:
+    """A field whose default is the empty list: left out of files and hashes while empty (ROS parameter files cannot
+    hold empty arrays, and files written before the field existed keep their hash)."""
+    return field.default == ()
+
+
 def config_dict(config) -> dict:
-    """A config as a plain dict (tuples as lists), the layout of the parameter file's `config` namespace."""
+    """A config as a plain dict (tuples as lists), the layout of the parameter file's `config` namespace; a field
+    whose default is empty and that is empty (the NINODE's design_stiffness) is left out."""
     return {f.name: (list(v) if isinstance(v, tuple) else v)
-            for f in dataclasses.fields(config) for v in [getattr(config, f.name)]}
+            for f in dataclasses.fields(config) for v in [getattr(config, f.name)]
+            if not (_optional_field(f) and v == ())}
 
 
 def _convert(kind: str, name: str, value, annotation, strict: bool):
@@ -107,10 +116,11 @@ def _convert(kind: str, name: str, value, annotation, strict: bool):
     raise TypeError(f'{where}: unsupported config field type {annotation}')
 
 
-def make_config(kind: str, values: dict, eta=None, strict: bool = False):
+def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffness=None):
     """The family's validated config from a dict. strict=True (parameter files): every field present with its exact
-    type. strict=False (init): missing fields take their defaults and `eta` becomes eta_design.
-    Raises ValueError naming the field."""
+    type (an empty optional list may be absent). strict=False (init): missing fields take their defaults and `eta`
+    becomes eta_design; for the NINODE, design_stiffness = 'plant' takes the plant's stiffness matrix `stiffness`, and
+    with a design stiffness eta_design is the plant's eta_S (1 for 'plant'). Raises ValueError naming the field."""
     _family(kind)
     cls = CONFIG_TYPES[kind]
     if not isinstance(values, dict):
@@ -128,8 +138,20 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False):
         if eta is None:
             raise ValueError(f'{kind}: init_controller needs the plant eta (plant_sim.dynamics.plant_eta)')
         values['eta_design'] = float(eta)
+        design = values.get('design_stiffness')
+        if design is not None and not (isinstance(design, (list, tuple)) and len(design) == 0):
+            if stiffness is None:
+                raise ValueError(f'{kind} config.design_stiffness: the stiffness-scaled variant needs the plant '
+                                 'stiffness matrix (plant_sim.dynamics.plant_stiffness)')
+            if isinstance(design, str):
+                if design != 'plant':
+                    raise ValueError(f"{kind} config.design_stiffness = {design!r}: 'plant' or a list of n * n numbers")
+                design = [float(v) for v in np.asarray(stiffness, dtype=float).ravel()]
+            values['design_stiffness'] = design
+            values['eta_design'] = ninode.scaled_plant_constant(design, stiffness)
     required = [f.name for f in dataclasses.fields(cls)
-                if strict or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)]
+                if (strict and not _optional_field(f))
+                or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)]
     missing = [name for name in required if name not in values]
     if missing:
         raise ValueError(f'{kind} config: missing field(s) {missing}')
@@ -137,12 +159,13 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False):
     return cls(**converted)
 
 
-def init_controller(kind: str, config: dict, key, eta: float | None) -> ControllerParams:
+def init_controller(kind: str, config: dict, key, eta: float | None, stiffness=None) -> ControllerParams:
     """Randomly initialised controller of `kind` whose certificate holds for plants with constant >= rho^2 eta
     (certified kinds; in particular for the plant with this eta). config: dict of the family's config fields
-    (at least 'n'); key: a jax PRNG key or an int seed; eta: the plant constant (unused by lstm)."""
+    (at least 'n'); key: a jax PRNG key or an int seed; eta: the plant constant (unused by lstm); stiffness: the
+    plant's stiffness matrix (plant_sim.dynamics.plant_stiffness), needed for a NINODE with design_stiffness."""
     family = _family(kind)
-    cfg = config if isinstance(config, CONFIG_TYPES[kind]) else make_config(kind, config, eta)
+    cfg = config if isinstance(config, CONFIG_TYPES[kind]) else make_config(kind, config, eta, stiffness=stiffness)
     if isinstance(key, int):
         key = jax.random.PRNGKey(key)
     return ControllerParams(kind, cfg, family.init(key, cfg))
@@ -198,9 +221,10 @@ def vector_field(params, x2, q, z=None):
                                              jnp.asarray(q), z)
 
 
-def certificate(params: ControllerParams, eta: float) -> Certificate | None:
-    """The certificate against a plant with constant eta (None for lstm); see ninode_ros.certificate."""
-    return certificate_module.certificate(params, eta)
+def certificate(params: ControllerParams, eta: float, stiffness=None) -> Certificate | None:
+    """The certificate against a plant with constant eta and stiffness matrix `stiffness` (needed by the
+    stiffness-scaled NINODE only); None for lstm. See ninode_ros.certificate."""
+    return certificate_module.certificate(params, eta, stiffness)
 
 
 def compile_tick(params: ControllerParams, h: float, z=None):
@@ -211,7 +235,6 @@ def compile_tick(params: ControllerParams, h: float, z=None):
     The ROS controller node and `ninode replay --verify` both run this function, so a replay reproduces the node's
     commands bit for bit.
     """
-    import numpy as np
     prepared = prepare(params)
 
     def tick(x2, q):

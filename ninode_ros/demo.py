@@ -1,8 +1,9 @@
 """`ninode demo` (what `make demo` runs): the package end to end on the paper's 3-mass chain.
 
 1. The plant and its certificate constant eta.
-2. Offline, on MuJoCo C: the committed trained NINODE and PPF controllers (or, if a file is missing, a randomly
-   initialised certified one), each for 10 s from q0 = (1, 2, 3): certificate, cost J, final |q|.
+2. Offline, on MuJoCo C: the committed trained NINODE (the paper's and the stiffness-scaled one) and PPF
+   controllers (or, if a file is missing, a randomly initialised certified one), each for 10 s from q0 = (1, 2, 3):
+   certificate, cost J, final |q|.
 3. A full ROS 2 session (plant, controller and recorder as three processes, lockstep) with the trained NINODE,
    recorded to MCAP, then `ninode replay --verify` of that recording: the logged commands are reproduced offline
    from the controller file the session names.
@@ -18,6 +19,9 @@ import numpy as np
 from ninode_ros.jax_config import configure_jax
 
 PARAMS = Path(__file__).resolve().parents[1] / 'params'
+# name in params/<name>_3mass_r1.yaml -> (controller family, config of the random fallback)
+DEMO_CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', {'design_stiffness': 'plant'}),
+                    'ppf': ('ppf', {})}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,16 +39,19 @@ def params_dir() -> Path:
     return Path(get_package_share_directory('ninode_ros')) / 'params'
 
 
-def controller_for(kind: str, chain, directory: Path, seed: int = 0):
-    """(params, description): the committed trained file params/<kind>_3mass_r1.yaml, else a random certified one."""
+def controller_for(name: str, chain, directory: Path, seed: int = 0):
+    """(params, description, path): the committed trained file params/<name>_3mass_r1.yaml, else a random certified
+    controller of DEMO_CONTROLLERS[name] (path None)."""
     import jax
     from ninode_ros import controllers, param_file
-    from plant_sim.dynamics import plant_eta
-    path = directory / f'{kind}_3mass_r1.yaml'
+    from plant_sim.dynamics import plant_eta, plant_stiffness
+    path = directory / f'{name}_3mass_r1.yaml'
     if path.is_file():
         params, _ = param_file.load_controller(path, plant=chain)
         return params, f'trained ({path.name})', path
-    params = controllers.init_controller(kind, {'n': chain.n}, jax.random.PRNGKey(seed), plant_eta(chain))
+    kind, config = DEMO_CONTROLLERS[name]
+    params = controllers.init_controller(kind, {'n': chain.n, **config}, jax.random.PRNGKey(seed), plant_eta(chain),
+                                         plant_stiffness(chain))
     return params, 'randomly initialised (no trained file found)', None
 
 
@@ -72,7 +79,7 @@ def run(args) -> int:
     configure_jax()
     from ninode_ros import controllers
     from plant_sim.chain import load_chain
-    from plant_sim.dynamics import plant_eta
+    from plant_sim.dynamics import plant_eta, plant_stiffness
     directory = params_dir()
     plant_file = args.plant or directory / 'plant_3mass.yaml'
     chain = load_chain(plant_file)
@@ -80,14 +87,14 @@ def run(args) -> int:
     print(f'plant {plant_file}: {chain.n} masses {list(chain.masses)} kg, k_linear {list(chain.k_linear)}, '
           f'k_cubic {list(chain.k_cubic)}, eta = lambda_min(K) = {eta:.6f}, q0 = {list(chain.initial_positions)}')
     ninode_file = None
-    for kind in ('ninode', 'ppf'):
-        params, how, path = controller_for(kind, chain, directory)
-        ninode_file = path if kind == 'ninode' else ninode_file
-        cert = controllers.certificate(params, eta)
+    for name in DEMO_CONTROLLERS:
+        params, how, path = controller_for(name, chain, directory)
+        ninode_file = path if name == 'ninode' else ninode_file
+        cert = controllers.certificate(params, eta, plant_stiffness(chain))
         t0 = time.perf_counter()
         J, ratio = run_on_mujoco(params, chain, args.duration)
-        print(f'{kind:6s} {how}: certificate gamma = {cert.gamma:.4g}, mu_hi = {cert.mu_hi:.4g}, '
-              f'margin 1 - mu_hi/(sqrt(eta) gamma) = {cert.margin:.4f} ({"holds" if cert.holds else "FAILS"}); '
+        print(f'{name:13s} {how}: certificate gamma = {cert.gamma:.4g}, mu_hi = {cert.mu_hi:.4g}, '
+              f'margin 1 - mu_hi/(sqrt({cert.constant}) gamma) = {cert.margin:.4f} ({"holds" if cert.holds else "FAILS"}); '
               f'MuJoCo {args.duration:g} s: J = {J:.6g}, |q(T)|/|q0| = {ratio:.3g} '
               f'({time.perf_counter() - t0:.1f} s wall)', flush=True)
     if args.no_ros:

@@ -12,6 +12,8 @@ J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
 Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
 trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
 `--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
+`--stiffness-scaled` trains the stiffness-scaled NINODE (math §1.8, certified against the plant's stiffness matrix)
+in place of the paper's; results/paper_stiffness_scaled/ holds that full run.
 """
 from __future__ import annotations
 
@@ -38,7 +40,8 @@ REFERENCE_ROWS = ('lqr_full_state', 'open_loop_optimum', 'zero')
 class Plan:
     """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
     training.DEFAULT_TRAIN_CONFIGS), the initialisations per r (seed, NINODE initial log_scale: None = the default
-    training.INITIAL_LOG_SCALE; ignored by the other kinds), and the open-loop optimiser's iteration cap."""
+    training.INITIAL_LOG_SCALE; ignored by the other kinds), the open-loop optimiser's iteration cap, and whether the
+    NINODE is the stiffness-scaled variant (math §1.8; controller config design_stiffness = the plant's K)."""
 
     r_values: tuple[float, ...] = PAPER_R
     kinds: tuple[str, ...] = TRAINED_KINDS
@@ -47,6 +50,7 @@ class Plan:
     open_loop_iterations: int = 3000
     trajectory_r: float = 1.0
     substep_check: int = 16
+    stiffness_scaled: bool = False
 
     def train_values(self, kind: str) -> dict:
         from ninode_ros import training
@@ -54,6 +58,9 @@ class Plan:
         values = training.train_config_values(kind)
         values.update(dict(dict(self.train_overrides).get(kind, ())))
         return values
+
+    def controller_overrides(self, kind: str) -> dict:
+        return {'design_stiffness': 'plant'} if kind == 'ninode' and self.stiffness_scaled else {}
 
 
 FULL_PLAN = Plan()
@@ -75,6 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--r', type=float, nargs='+', default=None, help='override the r values')
     parser.add_argument('--kinds', nargs='+', choices=TRAINED_KINDS, default=None, help='trained kinds to run')
     parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='train the stiffness-scaled NINODE (math §1.8) in place of the paper\'s')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
@@ -89,14 +98,14 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
 
     from ninode_ros import closed_loop, controllers, lqr, open_loop, param_file, training
     from plant_sim.chain import paper_chain
-    from plant_sim.dynamics import chain_arrays, plant_eta
+    from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
     (out_dir / 'params').mkdir(parents=True, exist_ok=True)
     chain = paper_chain() if chain is None else chain
     arrays = chain_arrays(chain)
-    eta = plant_eta(chain)
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     n = chain.n
     direction = training.paper_direction(n)
     rows: list[dict] = []
@@ -130,11 +139,11 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     # trained controllers: one population per kind (every r x every initialisation, trained side by side)
     for kind in plan.kinds:
         config = training.TrainConfig.from_dict(plan.train_values(kind))
-        controller_config = training.controller_config(kind, n)
+        controller_config = training.controller_config(kind, n, plan.controller_overrides(kind))
         uses_log_scale = kind in training.INITIAL_LOG_SCALE
         members = [(r, seed, log_scale if uses_log_scale else None) for r in plan.r_values
                    for seed, log_scale in plan.inits]
-        initial = [training.initial_controller(kind, controller_config, seed, eta, log_scale)
+        initial = [training.initial_controller(kind, controller_config, seed, eta, log_scale, stiffness)
                    for _, seed, log_scale in members]
         # families with a deterministic initialisation (ppf) give identical members: train each distinct one once
         distinct = {}
@@ -158,7 +167,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
                     candidates.append((j if np.isfinite(j) else np.inf, index, seed, log_scale, params, ratio, traj,
                                        history))
             j, _, seed, log_scale, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
-            cert = controllers.certificate(params, eta)
+            cert = controllers.certificate(params, eta, stiffness)
             extra = {}
             if plan.substep_check > 1 and cert is not None:
                 # the same controller integrated with plan.substep_check steps per sample (q still held): J should
@@ -197,8 +206,12 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     r_values = sorted({row['r'] for row in rows})
     names = [k for k in TRAINED_KINDS if any(row['controller'] == k for row in rows)] + list(REFERENCE_ROWS)
     by = {(row['r'], row['controller']): row for row in rows}
-    lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '',
-             '## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
+    if plan.stiffness_scaled:
+        lines += ['NINODE: the stiffness-scaled variant (math §1.8): C2 = K_c^{1/2} C_bar2 with K_c = K, the plant\'s '
+                  'stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) '
+                  '(= 1 on this plant).', '']
+    lines += ['## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
     for r in r_values:
         lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"]:.5g}' if (r, k) in by else '-' for k in names)
                      + ' |')
@@ -214,7 +227,8 @@ def results_markdown(rows, timings, plan: Plan) -> str:
                                                  for k in names) + ' |')
     certified = [row for row in rows if row.get('certified') is not None]
     substep_key = f'J_controller_substeps_{plan.substep_check}'
-    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0)', '']
+    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0'
+              + (', with eta_S for the NINODE)' if plan.stiffness_scaled else ')'), '']
     if plan.substep_check > 1:
         lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample '
                   '(q held): a check that the trained performance is that of the continuous-time controller, not a '
@@ -263,6 +277,8 @@ def run(args) -> int:
                                    trajectory_r=1.0 if 1.0 in args.r else float(args.r[0]))
     if args.kinds is not None:
         plan = dataclasses.replace(plan, kinds=tuple(args.kinds))
+    if args.stiffness_scaled:
+        plan = dataclasses.replace(plan, stiffness_scaled=True)
     if args.steps is not None:
         overrides = {kind: dict(dict(plan.train_overrides).get(kind, ())) for kind in TRAINED_KINDS}
         for kind in overrides:

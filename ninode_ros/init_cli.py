@@ -1,5 +1,5 @@
-"""`ninode init --plant PLANT.yaml --out CONTROLLER.yaml [--kind K] [--seed N] [--m M]`: write a randomly initialised
-controller, certified for the plant (margin 1 - rho for the certified kinds)."""
+"""`ninode init --plant PLANT.yaml --out CONTROLLER.yaml [--kind K] [--seed N] [--m M] [--stiffness-scaled]`: write a
+randomly initialised controller, certified for the plant (margin 1 - rho for the certified kinds)."""
 from __future__ import annotations
 
 import sys
@@ -17,6 +17,8 @@ def add_arguments(parser) -> None:
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--m', type=int, default=None,
                         help='controller state size m >= n (ninode, linear_ni; default 6)')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='ninode: the stiffness-scaled variant (math §1.8; design_stiffness = the plant\'s K)')
 
 
 def run(args) -> int:
@@ -25,7 +27,7 @@ def run(args) -> int:
     from ninode_ros.controllers import init_controller
     from ninode_ros.param_file import ControllerFileError, save_controller
     from plant_sim.chain import ChainDescriptionError, load_chain
-    from plant_sim.dynamics import plant_eta
+    from plant_sim.dynamics import plant_eta, plant_stiffness
 
     try:
         chain = load_chain(args.plant)
@@ -39,9 +41,14 @@ def run(args) -> int:
                   file=sys.stderr)
             return 2
         config['m'] = args.m
-    eta = plant_eta(chain)
+    if args.stiffness_scaled:
+        if args.kind != 'ninode':
+            print(f'ninode init: --stiffness-scaled is for --kind ninode, not {args.kind}', file=sys.stderr)
+            return 2
+        config['design_stiffness'] = 'plant'
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     try:
-        params = init_controller(args.kind, config, args.seed, eta)
+        params = init_controller(args.kind, config, args.seed, eta, stiffness)
         save_controller(args.out, params, plant=chain, metadata={'created_by': 'ninode init', 'seed': args.seed})
     except (ValueError, ControllerFileError) as e:
         print(f'ninode init: {e}', file=sys.stderr)
@@ -49,8 +56,8 @@ def run(args) -> int:
     except OSError as e:
         print(f'ninode init: cannot write {args.out} ({e.strerror})', file=sys.stderr)
         return 2
-    cert = certificate(params, eta)
+    cert = certificate(params, eta, stiffness)
     summary = 'no certificate (no stability guarantee)' if cert is None else \
-        f'eta = {cert.eta:.6f}, gamma = {cert.gamma:.6f}, mu_hi = {cert.mu_hi:.6f}, margin = {cert.margin:.6f}'
+        f'{cert.constant} = {cert.eta:.6f}, gamma = {cert.gamma:.6f}, mu_hi = {cert.mu_hi:.6f}, margin = {cert.margin:.6f}'
     print(f'wrote {args.out}: {args.kind} controller (seed {args.seed}); {summary}')
     return 0

@@ -12,14 +12,22 @@
 Guarantees for every weight value: G(0) = 0 and C2(0) = 0 exactly, J2 skew, R2 >= eps I, gamma = s gamma0 and
 mu_hi = s mu_hi0 are certified bounds, so mu_hi / (sqrt(eta) gamma) = rho sqrt(eta_design / eta), which is < 1 on every
 plant with eta >= rho^2 eta_design (Theorem 2: the closed loop is globally asymptotically stable).
+
+Stiffness-scaled variant (math §1.8, not in the paper; off by default): with a design stiffness K_c (config
+`design_stiffness`, n x n, symmetric positive definite) the output is C2(x2) = K_c^{1/2} [first n rows of
+s (B_C - B_C(0))](x2), and the certificate compares against eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) of the plant's
+stiffness matrix K (V >= q^T K q / 2, q^T grad V >= q^T K q) in place of eta: mu_hi < sqrt(eta_S) gamma. With K_c = K
+(eta_S = 1) the force bound grows in the stiff directions instead of being capped everywhere by the softest mode.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ninode_ros import bilipnet, mlp, plnet
 from ninode_ros.bilipnet import BiLipConfig
@@ -56,6 +64,9 @@ class NinodeConfig:
     gamma0, tau_g: B_G bounds (gamma0, tau_g gamma0); tau_c: B_C bounds (mu_hi0 / tau_c, mu_hi0); jr_hidden: the J/R
     MLP's hidden widths; eps: R2 floor; j_bound, r_bound: bounds on the entries of U and L; z_dim: extra input size;
     integrator: 'rk4' or 'discrete_gradient'; dg_iterations: fixed-point sweeps of the discrete-gradient step.
+    design_stiffness: K_c row-major (n * n values) for the stiffness-scaled variant (math §1.8), empty for the
+    paper's version; with it, eta_design is the design value of eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (1 when K_c is
+    the plant's K).
     """
 
     n: int
@@ -75,6 +86,7 @@ class NinodeConfig:
     z_dim: int = 0
     integrator: str = 'rk4'
     dg_iterations: int = 12
+    design_stiffness: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.n < 1:
@@ -100,6 +112,20 @@ class NinodeConfig:
         check_integrator(self.integrator, 'ninode')
         activation_function(self.activation)
         self.g_config(), self.c_config(), self.jr_config()   # validate the sub-network shapes
+        if self.design_stiffness:
+            check_stiffness(self.design_stiffness, self.n, 'ninode config: design_stiffness')
+
+    @property
+    def stiffness_scaled(self) -> bool:
+        return bool(self.design_stiffness)
+
+    @functools.cached_property
+    def output_matrix(self) -> np.ndarray | None:
+        """K_c^{1/2} (symmetric square root) for the stiffness-scaled variant, None for the paper's version."""
+        if not self.design_stiffness:
+            return None
+        values, vectors = np.linalg.eigh(np.asarray(self.design_stiffness).reshape(self.n, self.n))
+        return (vectors * np.sqrt(values)) @ vectors.T
 
     @property
     def mu_hi0(self) -> float:
@@ -119,6 +145,32 @@ class NinodeConfig:
     @property
     def state_dim(self) -> int:
         return self.m
+
+
+def check_stiffness(stiffness, n: int, where: str) -> np.ndarray:
+    """stiffness (n * n values or an n x n array) as a symmetric positive definite n x n array; ValueError otherwise."""
+    matrix = np.asarray(stiffness, dtype=float)
+    if matrix.size != n * n:
+        raise ValueError(f'{where}: {matrix.size} values, an n x n = {n} x {n} matrix needs {n * n}')
+    matrix = matrix.reshape(n, n)
+    if not np.all(np.isfinite(matrix)):
+        raise ValueError(f'{where}: not finite')
+    if not np.allclose(matrix, matrix.T, rtol=1e-12, atol=0.0):
+        raise ValueError(f'{where}: not symmetric')
+    smallest = float(np.linalg.eigvalsh(matrix)[0])
+    if not smallest > 0:
+        raise ValueError(f'{where}: not positive definite (smallest eigenvalue {smallest:.6g})')
+    return matrix
+
+
+def scaled_plant_constant(design_stiffness, stiffness) -> float:
+    """eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}): the largest c with K >= c K_c (both n x n, positive definite)."""
+    design = np.asarray(design_stiffness, dtype=float)
+    n = int(round(math.sqrt(design.size)))
+    design = check_stiffness(design, n, 'design stiffness')
+    plant = check_stiffness(stiffness, n, 'plant stiffness')
+    inverse_root = np.linalg.inv(np.linalg.cholesky(design))      # L^-1 with K_c = L L^T
+    return float(np.linalg.eigvalsh(inverse_root @ plant @ inverse_root.T)[0])
 
 
 def init(key, config: NinodeConfig) -> dict:
@@ -148,8 +200,10 @@ def storage(config: NinodeConfig, explicit: dict, x2):
 
 
 def output(config: NinodeConfig, explicit: dict, x2):
-    """y2 = C2(x2) = first n rows of s (B_C(x2) - B_C(0)): |C2(x2)| <= mu_hi |x2| and C2(0) = 0."""
-    return explicit['scale'] * bilipnet.centered_explicit(config.c_config(), explicit['c'], x2)[:config.n]
+    """y2 = C2(x2) = first n rows of s (B_C(x2) - B_C(0)) (C_bar2), left-multiplied by K_c^{1/2} in the
+    stiffness-scaled variant: |C_bar2(x2)| <= mu_hi |x2| and C2(0) = 0."""
+    c_bar = explicit['scale'] * bilipnet.centered_explicit(config.c_config(), explicit['c'], x2)[:config.n]
+    return c_bar if config.output_matrix is None else jnp.asarray(config.output_matrix) @ c_bar
 
 
 def potential(config: NinodeConfig, explicit: dict, x2, q):

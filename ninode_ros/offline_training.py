@@ -5,7 +5,8 @@
 2. Start from the controller the (first) session ran -- the parameter file its metadata names -- or a given file.
    For the certified kinds the design constant is re-targeted to the identified plant: the same weights with
    config.eta_design = eta_identified (every certified family bounds its gain by rho * eta_design, so the controller
-   is certified, with margin 1 - rho, for the identified plant whatever the recorded one was).
+   is certified, with margin 1 - rho, for the identified plant whatever the recorded one was); for the
+   stiffness-scaled NINODE, eta_design = eta_S of the identified stiffness matrix against its design stiffness.
 3. Train (`training.train`, the training cost and optimiser) on the identified chain from the initial states found
    in the recordings (the first measurement of each session).
 4. Write the parameter file with the identified plant (`param_file.save_controller(plant=identified)`): its
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ninode_ros.identification import Identification, IdentificationError, format_identification, identify_sessions
+from plant_sim.dynamics import plant_stiffness
 
 
 class OfflineTrainingError(ValueError):
@@ -45,14 +47,17 @@ class FineTuneResult:
     recorded_plant: object
 
 
-def retarget(params, eta: float):
-    """The same weights designed for a plant constant `eta` (config.eta_design = eta) for the certified kinds;
+def retarget(params, eta: float, stiffness=None):
+    """The same weights designed for a plant constant `eta` (config.eta_design = eta) for the certified kinds, or for
+    the stiffness-scaled NINODE the plant's eta_S against its design stiffness (needs the plant's stiffness matrix);
     unchanged for kinds without a design constant (lstm)."""
+    from ninode_ros.certificate import checked_constant
     from ninode_ros.controllers import ControllerParams
 
     if not hasattr(params.config, 'eta_design'):
         return params
-    return ControllerParams(params.kind, dataclasses.replace(params.config, eta_design=float(eta)), params.weights)
+    design = checked_constant(params, eta, stiffness)
+    return ControllerParams(params.kind, dataclasses.replace(params.config, eta_design=float(design)), params.weights)
 
 
 def recorded_initial_states(records) -> tuple[np.ndarray, np.ndarray]:
@@ -111,7 +116,7 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
             raise OfflineTrainingError(str(e)) from None
     elif train_overrides:
         raise OfflineTrainingError('give either a TrainConfig or train_overrides, not both')
-    start = retarget(controller.params, identification.eta)
+    start = retarget(controller.params, identification.eta, plant_stiffness(identification.chain))
     q0s, v0s = recorded_initial_states(records)
     params, history = training.train(start, identified, (q0s, v0s), config, progress=progress,
                                      description='fine-tune')
@@ -174,7 +179,7 @@ def run_from_mcap(sessions, out, config=None, start_controller=None, with_dampin
     print(f'training cost on the identified plant: {result.cost_before:.6g} (start) -> {result.cost_after:.6g}')
     save_result(result, out, plant_out)
     from ninode_ros import controllers
-    cert = controllers.certificate(result.params, ident.eta)
+    cert = controllers.certificate(result.params, ident.eta, plant_stiffness(ident.chain))
     print(f'wrote {out}' + (f': certificate {describe(cert)}' if cert is not None else ' (no certificate: lstm)'))
     if plant_out is not None:
         print(f'wrote {plant_out} (identified plant)')

@@ -12,13 +12,17 @@ Layout (every name under `controller`):
           weights:                     # the weights' nested names; each leaf array:
             g: {orthogonal_0: {weight: {shape: [6, 6], values: [0.1, ...]}, scale: {values: [1.7]}, ...}}
           certificate: {eta: 2.57904, gamma: 1.0, mu_hi: 1.445, margin: 0.1, holds: true}   # not for lstm
-          plant: {eta: 2.57904, content_hash: '...', n: 3}                                 # when saved with a plant
+          plant: {eta: 2.57904, content_hash: '...', n: 3, stiffness: [25.0, -10.0, ...]}  # when saved with a plant
           metadata: {...}              # the caller's extra entries
 
 Every value is a ROS parameter type (bool, integer, double, string, or a non-empty homogeneous array of one of them):
 doubles are always written with a decimal point (repr, so they round-trip exactly), strings are quoted, scalars
 (0-d weights) have `values` of length 1 and no `shape`, and arrays longer than CHUNK values are split into
 `values_0`, `values_1`, ... (rcl's YAML parser is slow on long arrays).
+
+`plant.stiffness` (the plant's stiffness matrix K, row-major; files written before it existed lack it) is what a
+stiffness-scaled NINODE (config.design_stiffness, math §1.8) is certified against when no plant is given; its stored
+`certificate.eta` is then eta_S = lambda_min(K_c^-1/2 K K_c^-1/2).
 """
 from __future__ import annotations
 
@@ -32,10 +36,10 @@ import jax
 import numpy as np
 import yaml
 
-from ninode_ros import controllers
-from ninode_ros.certificate import CertificateError, certificate, check_certificate
+from ninode_ros import controllers, ninode
+from ninode_ros.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
 from plant_sim.chain import ChainDescription, ChainDescriptionError, ros_parameters
-from plant_sim.dynamics import plant_eta
+from plant_sim.dynamics import plant_eta, plant_stiffness
 
 NODE_NAME = 'ninode_controller'
 FORMAT_VERSION = 2
@@ -144,15 +148,19 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
     section = {'format_version': FORMAT_VERSION, FAMILY_KEY[FORMAT_VERSION]: params.kind,
                'content_hash': content_hash(params), 'config': controllers.config_dict(params.config),
                'weights': weights}
-    eta = plant_eta(plant) if plant is not None else getattr(params.config, 'eta_design', None)
-    cert = certificate(params, eta) if eta is not None else None
+    if plant is not None:
+        if plant.n != params.config.n:
+            raise ControllerFileError(f'plant has {plant.n} masses but the controller is for n = {params.config.n}')
+        cert = certificate(params, plant_eta(plant), plant_stiffness(plant))
+    else:   # the design constant (eta, or eta_S for the stiffness-scaled NINODE)
+        eta_design = getattr(params.config, 'eta_design', None)
+        cert = certificate_for_constant(params, eta_design) if eta_design is not None else None
     if cert is not None:
         section['certificate'] = {'eta': cert.eta, 'gamma': cert.gamma, 'mu_hi': cert.mu_hi, 'margin': cert.margin,
                                   'holds': cert.holds}
     if plant is not None:
-        if plant.n != params.config.n:
-            raise ControllerFileError(f'plant has {plant.n} masses but the controller is for n = {params.config.n}')
-        section['plant'] = {'eta': plant_eta(plant), 'content_hash': plant.content_hash(), 'n': plant.n}
+        section['plant'] = {'eta': plant_eta(plant), 'content_hash': plant.content_hash(), 'n': plant.n,
+                            'stiffness': [float(v) for v in plant_stiffness(plant).ravel()]}
     if metadata:
         section['metadata'] = {str(k): _check_metadata_value(str(k), v) for k, v in metadata.items()}
     return {NODE_NAME: {'ros__parameters': {'controller': section}}}
@@ -160,8 +168,9 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
 
 def save_controller(path, params: controllers.ControllerParams, plant: ChainDescription | None = None,
                     metadata: dict | None = None) -> None:
-    """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against plant_eta(plant)
-    and the plant's eta and content hash are recorded; without one, against the config's eta_design."""
+    """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against the plant (its eta,
+    or its stiffness matrix for the stiffness-scaled NINODE) and the plant's eta, stiffness matrix and content hash
+    are recorded; without one, against the config's eta_design."""
     text = yaml.dump(controller_document(params, plant, metadata), Dumper=_Dumper, sort_keys=False,
                      default_flow_style=None, width=120)
     Path(path).write_text(text)
@@ -258,7 +267,7 @@ def _stored_certificate_check(section: dict, params, path):
     holds = _get(cert_section, 'holds', where, bool, path)
     if stored['eta'] <= 0:
         raise ControllerFileError(f'{path}: {where}.eta = {stored["eta"]} must be positive')
-    cert = certificate(params, stored['eta'])
+    cert = certificate_for_constant(params, stored['eta'])
     for name, value in stored.items():
         actual = getattr(cert, name)
         if not abs(actual - value) <= CERTIFICATE_TOLERANCE * max(1.0, abs(actual)):
@@ -270,11 +279,12 @@ def _stored_certificate_check(section: dict, params, path):
 
 def load_controller(path, plant: ChainDescription | None = None):
     """Read a controller file: returns (params, metadata), metadata = {'content_hash', 'certificate' (Certificate or
-    None), 'plant_eta', 'plant_hash' (None when saved without a plant), 'extra' (the caller's metadata)}.
+    None), 'plant_eta', 'plant_hash', 'plant_stiffness' (n x n array; None when saved without a plant or before the
+    file format recorded it), 'extra' (the caller's metadata)}.
 
     Refuses (ControllerFileError naming the key) a missing or mistyped key, a weight of the wrong shape or with NaN/inf,
     a content hash or stored certificate that does not match the weights, and, when `plant` is given, a controller for
-    another n or whose certificate does not hold against plant_eta(plant).
+    another n or whose certificate does not hold against the plant.
     """
     try:
         with open(path) as f:
@@ -311,11 +321,19 @@ def load_controller(path, plant: ChainDescription | None = None):
                                   f'hash to {actual_hash} (the file was changed after it was written)')
     cert = _stored_certificate_check(section, params, path)
     plant_section = section.get('plant')
-    plant_eta_stored = plant_hash = None
+    plant_eta_stored = plant_hash = plant_stiffness_stored = None
     if plant_section is not None:
         plant_eta_stored = _get(plant_section, 'eta', 'controller.plant', float, path)
         plant_hash = _get(plant_section, 'content_hash', 'controller.plant', str, path)
-        _get(plant_section, 'n', 'controller.plant', int, path)
+        plant_n = _get(plant_section, 'n', 'controller.plant', int, path)
+        if 'stiffness' in plant_section:
+            entries = _get(plant_section, 'stiffness', 'controller.plant', list, path)
+            if not all(isinstance(v, float) for v in entries):
+                raise ControllerFileError(f'{path}: controller.plant.stiffness must be a list of doubles')
+            try:
+                plant_stiffness_stored = ninode.check_stiffness(entries, plant_n, 'controller.plant.stiffness')
+            except ValueError as e:
+                raise ControllerFileError(f'{path}: {e}') from None
     extra = section.get('metadata', {})
     if not isinstance(extra, dict):
         raise ControllerFileError(f'{path}: controller.metadata must be a mapping')
@@ -324,10 +342,10 @@ def load_controller(path, plant: ChainDescription | None = None):
             raise ControllerFileError(f'{path}: controller.config.n = {config.n} but the plant has {plant.n} masses')
         if kind in controllers.certificate_module.CERTIFIED_FAMILIES:
             try:
-                cert = check_certificate(params, plant_eta(plant))
+                cert = check_certificate(params, plant_eta(plant), plant_stiffness(plant))
             except CertificateError as e:
                 raise ControllerFileError(f'{path}: certificate against the plant (hash {plant.content_hash()[:12]}) '
                                           f'fails: {e}') from None
     metadata = {'content_hash': actual_hash, 'certificate': cert, 'plant_eta': plant_eta_stored,
-                'plant_hash': plant_hash, 'extra': extra}
+                'plant_hash': plant_hash, 'plant_stiffness': plant_stiffness_stored, 'extra': extra}
     return params, metadata

@@ -8,6 +8,8 @@ plant file's initial state when --r is not given. CONFIG.yaml may hold `controll
 merged over the defaults of training.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
 training.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
 weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
+--stiffness-scaled (ninode only) trains the stiffness-scaled variant (math §1.8): controller config
+`design_stiffness: plant`, the plant's stiffness matrix as the design stiffness.
 """
 from __future__ import annotations
 
@@ -36,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--lr', type=float, default=None, help='peak learning rate (overrides the config)')
     parser.add_argument('--horizon', type=int, default=None, help='rollout length in steps (default 5000 = 10 s)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the initial weights')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='ninode: the stiffness-scaled variant (math §1.8), certified against the plant\'s '
+                        'stiffness matrix (design_stiffness: plant)')
     parser.add_argument('--out', required=True, help='output controller parameter file')
     parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')
     parser.add_argument('--resume', action='store_true', help='continue from the checkpoint in --checkpoint-dir')
@@ -68,10 +73,15 @@ def run(args) -> int:
     from ninode_ros import controllers, param_file, training
     from ninode_ros.certificate import describe
     from plant_sim.chain import load_chain
-    from plant_sim.dynamics import chain_arrays, plant_eta
+    from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
 
     chain = load_chain(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
+    if args.stiffness_scaled:
+        if args.kind != 'ninode':
+            print('ninode train: --stiffness-scaled is for --kind ninode', file=sys.stderr)
+            return 2
+        controller_overrides = {**controller_overrides, 'design_stiffness': 'plant'}
     controller_config = training.controller_config(args.kind, chain.n, controller_overrides)
     train_values = {**training.train_config_values(args.kind), **training_overrides}
     for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):
@@ -86,7 +96,8 @@ def run(args) -> int:
         q0s = np.array([r * training.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
     arrays = chain_arrays(chain)
-    params = training.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain))
+    params = training.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain),
+                                         stiffness=plant_stiffness(chain))
     start = time.perf_counter()
     params, history = training.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
                                      resume=args.resume, progress=not args.quiet,
@@ -102,7 +113,7 @@ def run(args) -> int:
     if args.r is not None:
         metadata['r'] = [float(r) for r in args.r]
     param_file.save_controller(args.out, params, plant=chain, metadata=metadata)
-    cert = controllers.certificate(params, plant_eta(chain))
+    cert = controllers.certificate(params, plant_eta(chain), plant_stiffness(chain))
     for q0, (j, ratio, _) in zip(q0s, results):
         print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
     print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')

@@ -36,7 +36,7 @@ import numpy as np
 import optax
 
 from ninode_ros import closed_loop
-from plant_sim.dynamics import ChainArrays, stiffness_matrix
+from plant_sim.dynamics import ChainArrays, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
 CHECKPOINT_NAME = 'checkpoint.npz'
@@ -117,12 +117,14 @@ def train_config_values(kind: str) -> dict:
     return dict(DEFAULT_TRAIN_CONFIGS[kind])
 
 
-def initial_controller(kind: str, config: dict, seed: int, eta: float, log_scale: float | None = None):
+def initial_controller(kind: str, config: dict, seed: int, eta: float, log_scale: float | None = None,
+                       stiffness=None):
     """controllers.init_controller with seed `seed`, and for the NINODE the initial scale log_scale (default
-    INITIAL_LOG_SCALE; the certificate does not depend on it: gamma and mu_hi scale together)."""
+    INITIAL_LOG_SCALE; the certificate does not depend on it: gamma and mu_hi scale together). stiffness: the plant's
+    stiffness matrix, for a config with design_stiffness."""
     from ninode_ros import controllers
 
-    params = controllers.init_controller(kind, config, seed, eta)
+    params = controllers.init_controller(kind, config, seed, eta, stiffness)
     if log_scale is None:
         log_scale = INITIAL_LOG_SCALE.get(kind)
     if log_scale is not None:
@@ -377,17 +379,17 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
 
 def chain_eta(chain: ChainArrays) -> float:
     """The plant constant eta = lambda_min(K) of plant_sim.dynamics.plant_eta, from the chain's arrays."""
-    return float(np.linalg.eigvalsh(stiffness_matrix(np.asarray(chain.k_linear)))[0])
+    return float(np.linalg.eigvalsh(plant_stiffness(chain))[0])
 
 
 def check_certificates(members, chain: ChainArrays) -> None:
     """Raise certificate.CertificateError if a trained controller of a certified kind is not certified."""
     from ninode_ros import certificate
 
-    eta = chain_eta(chain)
+    eta, stiffness = chain_eta(chain), plant_stiffness(chain)
     for params in members:
         if params.kind not in certificate.UNCERTIFIED_KINDS:
-            certificate.check_certificate(params, eta)
+            certificate.check_certificate(params, eta, stiffness)
 
 
 def train(params, chain: ChainArrays, initial_states, config: TrainConfig = TrainConfig(), checkpoint_dir=None,

@@ -23,14 +23,14 @@ from std_msgs.msg import Float64, Float64MultiArray
 from ninode_ros import controllers, param_file
 from ninode_ros.ros_env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain, save_chain
-from plant_sim.dynamics import plant_eta
+from plant_sim.dynamics import plant_eta, plant_stiffness
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @pytest.fixture(scope='module')
 def files(tmp_path_factory):
-    """Controller files for the paper's plant: ninode, linear_ni and lstm."""
+    """Controller files for the paper's plant: ninode, linear_ni, lstm and the stiffness-scaled ninode."""
     folder = tmp_path_factory.mktemp('controllers')
     plant = Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml'
     chain = load_chain(plant)
@@ -40,6 +40,10 @@ def files(tmp_path_factory):
         param_file.save_controller(folder / f'{kind}.yaml', params, plant=chain)
         out[kind] = folder / f'{kind}.yaml'
         out[kind + '_params'] = params
+    scaled = controllers.init_controller('ninode', {'n': 3, 'design_stiffness': 'plant'}, 0, plant_eta(chain),
+                                         plant_stiffness(chain))
+    param_file.save_controller(folder / 'ninode_scaled.yaml', scaled, plant=chain)
+    out['ninode_scaled'] = folder / 'ninode_scaled.yaml'
     return out
 
 
@@ -98,6 +102,15 @@ def test_bad_controller_files_are_refused_with_a_clear_message(ros_env, files, t
         'uncertified lstm': (files['lstm'], [], files['plant'], 'has no stability certificate'),
         'no controller file': (None, [], files['plant'], 'no controller file'),
         'bad mode': (ninode, ['mode:=fast'], files['plant'], "mode = 'fast'"),
+        'stiffness-scaled vs plant_eta': (files['ninode_scaled'], ['plant_eta:=2.5'], None,
+                                          "stiffness matrix, not plant_eta: set plant_params_file"),
+        'stiffness-scaled vs weak plant': (files['ninode_scaled'], [], weak_plant,
+                                           'certificate violated: mu_hi >= sqrt(eta_S) gamma'),
+        'stiffness-scaled vs recorded weak stiffness': (
+            edited(files['ninode_scaled'], tmp_path, 'weak_stiffness.yaml', '\n        stiffness: [25.0, -10.0, 0.0, '
+                   '-10.0, 30.0, -20.0, 0.0, -20.0, 20.0]', '\n        stiffness: [2.5, -1.0, 0.0, -1.0, 3.0, -2.0, '
+                   '0.0, -2.0, 2.0]'), [], None,
+            'certificate against the plant stiffness matrix (controller.plant.stiffness recorded in'),
     }
     procs = {name: subprocess.Popen(controller_cmd(ros_env, f, *o, plant=p), env=ros_env, stdout=subprocess.PIPE,
                                     stderr=subprocess.STDOUT, text=True)
@@ -245,3 +258,26 @@ def test_configuration_is_visible_as_ros_parameters(ros_env, files):
     cert = controllers.certificate(params, plant_eta(files['chain']))
     assert values['controller.certificate.margin'].double_value == pytest.approx(cert.margin, rel=1e-12)
     assert values['mode'].string_value == 'realtime' and values['rate_hz'].double_value == 500.0
+
+
+def test_stiffness_scaled_controller_runs_on_the_recorded_plant_stiffness(ros_env, files):
+    """Without a plant file, a stiffness-scaled NINODE is certified against controller.plant.stiffness and runs;
+    both stiffness matrices are visible as parameters."""
+    names = ['controller.config.design_stiffness', 'controller.plant.stiffness', 'controller.certificate.eta',
+             'controller.certificate.margin']
+    with Participant('probe', ros_env) as probe:
+        proc = start_controller(ros_env, files['ninode_scaled'])
+        try:
+            response = probe.call(GetParameters, '/ninode_controller/get_parameters',
+                                  GetParameters.Request(names=names), timeout=240)
+        finally:
+            code = stop_process(proc)
+    out = proc.stdout.read()
+    assert code == 0, out[-2000:]
+    values = dict(zip(names, response.values))
+    stiffness = [float(v) for v in plant_stiffness(files['chain']).ravel()]
+    assert list(values['controller.config.design_stiffness'].double_array_value) == stiffness
+    assert list(values['controller.plant.stiffness'].double_array_value) == stiffness
+    assert values['controller.certificate.eta'].double_value == pytest.approx(1.0, rel=1e-12)
+    assert values['controller.certificate.margin'].double_value == pytest.approx(0.1, rel=1e-9)
+    assert 'certificate holds: ninode: eta_S = 1' in out, out[-2000:]

@@ -1,11 +1,12 @@
 """Training speed: gradient steps per second through the 5000-step closed loop, for every controller kind.
 
-For each kind (the experiment's configuration, training.DEFAULT_CONTROLLER_CONFIGS) it times the jitted training
+For each kind (the experiment's configuration, training.DEFAULT_CONTROLLER_CONFIGS; `ninode_scaled` = the
+stiffness-scaled NINODE of `--stiffness-scaled`) it times the jitted training
 update (value and gradient of J through the 5000-step rollout, clipping, Adam) for one controller and for a
 population of P controllers trained side by side (the experiment trains 6 r x k initialisations per kind), after
 one warm-up call (compile time reported separately). Then it prints the wall time of the full experiment as recorded
-in results/paper/timings.json (`ninode experiment paper --out results/paper`), or times the quick experiment with
---quick-experiment.
+in results/paper/timings.json and results/paper_stiffness_scaled/timings.json (the two committed runs of
+`ninode experiment paper`), or times the quick experiment with --quick-experiment.
 
     .venv/bin/python benchmarks/bench_training.py [--population 6] [--repeats 3] [--kinds ninode lstm] [--quick-experiment]
 """
@@ -31,15 +32,21 @@ import numpy as np  # noqa: E402
 
 from ninode_ros import training  # noqa: E402
 from plant_sim.chain import paper_chain  # noqa: E402
-from plant_sim.dynamics import chain_arrays, plant_eta  # noqa: E402
+from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness  # noqa: E402
+
+# benchmark name -> (controller family, controller config overrides)
+CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', {'design_stiffness': 'plant'}),
+               'linear_ni': ('linear_ni', {}), 'ppf': ('ppf', {}), 'lstm': ('lstm', {})}
 
 
-def time_updates(kind: str, population: int, repeats: int) -> tuple[float, float]:
+def time_updates(name: str, population: int, repeats: int) -> tuple[float, float]:
     """(compile + first call seconds, seconds per update) of the vmapped training update for `population` members."""
+    kind, overrides = CONTROLLERS[name]
     chain = paper_chain()
     arrays, eta = chain_arrays(chain), plant_eta(chain)
     config = training.TrainConfig.from_dict(training.train_config_values(kind))
-    members = [training.initial_controller(kind, training.controller_config(kind, chain.n), seed, eta)
+    members = [training.initial_controller(kind, training.controller_config(kind, chain.n, overrides), seed, eta,
+                                           stiffness=plant_stiffness(chain))
                for seed in range(population)]
     state = jax.vmap(lambda p: training.initial_member_state(p, config))(training.stack(members))
     q0s = np.stack([[[1.0, 2.0, 3.0]]] * population)
@@ -60,24 +67,25 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--population', type=int, default=6)
     parser.add_argument('--repeats', type=int, default=3)
-    parser.add_argument('--kinds', nargs='+', default=['ninode', 'linear_ni', 'ppf', 'lstm'])
+    parser.add_argument('--kinds', nargs='+', choices=list(CONTROLLERS), default=list(CONTROLLERS))
     parser.add_argument('--quick-experiment', action='store_true', help='also time `ninode experiment paper --quick`')
     args = parser.parse_args()
     print(f'gradient steps through the 5000-step closed loop (h = 2 ms), float64, {os.cpu_count()} CPU(s), '
           f'load average {os.getloadavg()[0]:.1f}')
-    print(f'{"kind":10s} {"compile s":>10s} {"1 ctrl: steps/s":>16s} '
+    print(f'{"kind":13s} {"compile s":>10s} {"1 ctrl: steps/s":>16s} '
           f'{f"{args.population} ctrls: steps/s":>18s} {"ctrl-steps/s":>13s}')
     for kind in args.kinds:
         first, single = time_updates(kind, 1, args.repeats)
         _, batch = time_updates(kind, args.population, args.repeats)
-        print(f'{kind:10s} {first:10.1f} {1 / single:16.3f} {1 / batch:18.3f} {args.population / batch:13.3f}',
+        print(f'{kind:13s} {first:10.1f} {1 / single:16.3f} {1 / batch:18.3f} {args.population / batch:13.3f}',
               flush=True)
-    timings_file = REPO / 'results' / 'paper' / 'timings.json'
-    if timings_file.exists():
-        timings = json.loads(timings_file.read_text())
-        print(f'full experiment (results/paper/timings.json): {timings["total_seconds"]:.0f} s wall time')
-    else:
-        print('full experiment: no results/paper/timings.json (run `ninode experiment paper --out results/paper`)')
+    for folder in ('paper', 'paper_stiffness_scaled'):
+        timings_file = REPO / 'results' / folder / 'timings.json'
+        if timings_file.exists():
+            timings = json.loads(timings_file.read_text())
+            print(f'full experiment (results/{folder}/timings.json): {timings["total_seconds"]:.0f} s wall time')
+        else:
+            print(f'full experiment: no results/{folder}/timings.json')
     if args.quick_experiment:
         from ninode_ros import cli
 

@@ -211,3 +211,19 @@ def test_committed_scaled_controller_is_certified_and_reproduces_its_cost():
     j, ratio, _ = training.evaluate(params, chain_arrays(chain), training.paper_direction(3), None,
                                     training.TrainConfig())
     assert j == pytest.approx(metadata['extra']['J'], rel=1e-9) and ratio < 1e-3
+
+
+def test_offline_retarget_keeps_the_design_stiffness_and_certifies_on_the_identified_plant():
+    """`ninode train --from-mcap` re-targets the design constant: for the stiffness-scaled NINODE, eta_design becomes
+    eta_S of the identified stiffness against the (unchanged) design stiffness, so the margin is 1 - rho there."""
+    from ninode_ros.offline_training import retarget
+    params = scaled_ninode(4, 0.3)
+    identified = dataclasses.replace(CHAIN, k_linear=(12.0, 11.0, 19.0))
+    eta_id, k_id = plant_eta(identified), plant_stiffness(identified)
+    moved = retarget(params, eta_id, k_id)
+    assert moved.config.design_stiffness == params.config.design_stiffness
+    assert moved.config.eta_design == pytest.approx(ninode.scaled_plant_constant(K.ravel(), k_id), rel=1e-12)
+    cert = certificate(moved, eta_id, k_id)
+    assert cert.holds and cert.margin == pytest.approx(1 - params.config.rho, abs=1e-12)
+    with pytest.raises(CertificateError, match='stiffness matrix'):
+        retarget(params, eta_id)

@@ -219,7 +219,7 @@ class ControllerNode(Node):
         if strict and chain is None:
             raise ControllerStartError('strict needs plant_params_file (to compare the plant hash)')
         if params.kind in ('ninode', 'linear_ni', 'ppf'):
-            if chain is not None:      # load_controller checked it against plant_eta(chain) already
+            if chain is not None:      # load_controller checked it against the plant already
                 log.info(f'certificate holds: {describe(cert)} ({eta_source})')
             else:
                 cert = self._check_certificate(params, eta, eta_source, stiffness)

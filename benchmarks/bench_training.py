@@ -34,14 +34,10 @@ from ninode_ros import training  # noqa: E402
 from plant_sim.chain import paper_chain  # noqa: E402
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness  # noqa: E402
 
-# benchmark name -> (controller family, controller config overrides)
-CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', {'design_stiffness': 'plant'}),
-               'linear_ni': ('linear_ni', {}), 'ppf': ('ppf', {}), 'lstm': ('lstm', {})}
-
 
 def time_updates(name: str, population: int, repeats: int) -> tuple[float, float]:
     """(compile + first call seconds, seconds per update) of the vmapped training update for `population` members."""
-    kind, overrides = CONTROLLERS[name]
+    kind, overrides = training.NAMED_CONTROLLERS[name]
     chain = paper_chain()
     arrays, eta = chain_arrays(chain), plant_eta(chain)
     config = training.TrainConfig.from_dict(training.train_config_values(kind))
@@ -67,7 +63,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--population', type=int, default=6)
     parser.add_argument('--repeats', type=int, default=3)
-    parser.add_argument('--kinds', nargs='+', choices=list(CONTROLLERS), default=list(CONTROLLERS))
+    parser.add_argument('--kinds', nargs='+', choices=list(training.NAMED_CONTROLLERS),
+                        default=list(training.NAMED_CONTROLLERS))
     parser.add_argument('--quick-experiment', action='store_true', help='also time `ninode experiment paper --quick`')
     args = parser.parse_args()
     print(f'gradient steps through the 5000-step closed loop (h = 2 ms), float64, {os.cpu_count()} CPU(s), '

@@ -81,8 +81,8 @@ def checked_constant(params, eta, stiffness=None) -> float:
     if not stiffness_scaled(params):
         return eta
     if stiffness is None:
-        raise CertificateError('certificate: a stiffness-scaled NINODE (config design_stiffness) is certified against the '
-                         "plant's stiffness matrix, not a scalar eta: give the plant (plant_params_file)")
+        raise CertificateError('certificate: a stiffness-scaled NINODE (config design_stiffness) is certified against '
+                               "the plant's stiffness matrix, not a scalar eta: give the plant (plant_params_file)")
     return ninode.scaled_plant_constant(params.config.design_stiffness, stiffness)
 
 

@@ -19,9 +19,8 @@ import numpy as np
 from ninode_ros.jax_config import configure_jax
 
 PARAMS = Path(__file__).resolve().parents[1] / 'params'
-# name in params/<name>_3mass_r1.yaml -> (controller family, config of the random fallback)
-DEMO_CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', {'design_stiffness': 'plant'}),
-                    'ppf': ('ppf', {})}
+# run in this order, each from params/<name>_3mass_r1.yaml (else a random training.NAMED_CONTROLLERS[name])
+DEMO_CONTROLLERS = ('ninode', 'ninode_scaled', 'ppf')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,15 +40,15 @@ def params_dir() -> Path:
 
 def controller_for(name: str, chain, directory: Path, seed: int = 0):
     """(params, description, path): the committed trained file params/<name>_3mass_r1.yaml, else a random certified
-    controller of DEMO_CONTROLLERS[name] (path None)."""
+    controller of training.NAMED_CONTROLLERS[name] (path None)."""
     import jax
-    from ninode_ros import controllers, param_file
+    from ninode_ros import controllers, param_file, training
     from plant_sim.dynamics import plant_eta, plant_stiffness
     path = directory / f'{name}_3mass_r1.yaml'
     if path.is_file():
         params, _ = param_file.load_controller(path, plant=chain)
         return params, f'trained ({path.name})', path
-    kind, config = DEMO_CONTROLLERS[name]
+    kind, config = training.NAMED_CONTROLLERS[name]
     params = controllers.init_controller(kind, {'n': chain.n, **config}, jax.random.PRNGKey(seed), plant_eta(chain),
                                          plant_stiffness(chain))
     return params, 'randomly initialised (no trained file found)', None
@@ -94,7 +93,8 @@ def run(args) -> int:
         t0 = time.perf_counter()
         J, ratio = run_on_mujoco(params, chain, args.duration)
         print(f'{name:13s} {how}: certificate gamma = {cert.gamma:.4g}, mu_hi = {cert.mu_hi:.4g}, '
-              f'margin 1 - mu_hi/(sqrt({cert.constant}) gamma) = {cert.margin:.4f} ({"holds" if cert.holds else "FAILS"}); '
+              f'margin 1 - mu_hi/(sqrt({cert.constant}) gamma) = {cert.margin:.4f} '
+              f'({"holds" if cert.holds else "FAILS"}); '
               f'MuJoCo {args.duration:g} s: J = {J:.6g}, |q(T)|/|q0| = {ratio:.3g} '
               f'({time.perf_counter() - t0:.1f} s wall)', flush=True)
     if args.no_ros:

@@ -60,7 +60,9 @@ class Plan:
         return values
 
     def controller_overrides(self, kind: str) -> dict:
-        return {'design_stiffness': 'plant'} if kind == 'ninode' and self.stiffness_scaled else {}
+        from ninode_ros.ninode import STIFFNESS_SCALED
+
+        return dict(STIFFNESS_SCALED) if kind == 'ninode' and self.stiffness_scaled else {}
 
 
 FULL_PLAN = Plan()

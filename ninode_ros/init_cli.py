@@ -25,6 +25,7 @@ def run(args) -> int:
     configure_jax()
     from ninode_ros.certificate import certificate
     from ninode_ros.controllers import init_controller
+    from ninode_ros.ninode import STIFFNESS_SCALED
     from ninode_ros.param_file import ControllerFileError, save_controller
     from plant_sim.chain import ChainDescriptionError, load_chain
     from plant_sim.dynamics import plant_eta, plant_stiffness
@@ -45,7 +46,7 @@ def run(args) -> int:
         if args.kind != 'ninode':
             print(f'ninode init: --stiffness-scaled is for --kind ninode, not {args.kind}', file=sys.stderr)
             return 2
-        config['design_stiffness'] = 'plant'
+        config.update(STIFFNESS_SCALED)
     eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     try:
         params = init_controller(args.kind, config, args.seed, eta, stiffness)
@@ -58,6 +59,7 @@ def run(args) -> int:
         return 2
     cert = certificate(params, eta, stiffness)
     summary = 'no certificate (no stability guarantee)' if cert is None else \
-        f'{cert.constant} = {cert.eta:.6f}, gamma = {cert.gamma:.6f}, mu_hi = {cert.mu_hi:.6f}, margin = {cert.margin:.6f}'
+        (f'{cert.constant} = {cert.eta:.6f}, gamma = {cert.gamma:.6f}, mu_hi = {cert.mu_hi:.6f}, '
+         f'margin = {cert.margin:.6f}')
     print(f'wrote {args.out}: {args.kind} controller (seed {args.seed}); {summary}')
     return 0

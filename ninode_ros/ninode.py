@@ -36,6 +36,9 @@ from ninode_ros.mlp import MLPConfig
 from ninode_ros.monlipnet import activation_function
 
 INTEGRATORS = ('rk4', 'discrete_gradient')
+# The config entry of the stiffness-scaled variant designed for the plant at hand (its K as K_c): what
+# `--stiffness-scaled` adds to a NINODE config (controllers.make_config resolves 'plant').
+STIFFNESS_SCALED = {'design_stiffness': 'plant'}
 
 
 def extra_input(z, z_dim: int, kind: str):

@@ -70,7 +70,7 @@ def run(args) -> int:
         print('ninode train: --plant and --kind are required (or train from recordings with --from-mcap)',
               file=sys.stderr)
         return 2
-    from ninode_ros import controllers, param_file, training
+    from ninode_ros import controllers, ninode, param_file, training
     from ninode_ros.certificate import describe
     from plant_sim.chain import load_chain
     from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
@@ -81,7 +81,7 @@ def run(args) -> int:
         if args.kind != 'ninode':
             print('ninode train: --stiffness-scaled is for --kind ninode', file=sys.stderr)
             return 2
-        controller_overrides = {**controller_overrides, 'design_stiffness': 'plant'}
+        controller_overrides = {**controller_overrides, **ninode.STIFFNESS_SCALED}
     controller_config = training.controller_config(args.kind, chain.n, controller_overrides)
     train_values = {**training.train_config_values(args.kind), **training_overrides}
     for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):

@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ninode_ros import closed_loop
-from plant_sim.dynamics import ChainArrays, plant_stiffness
+from ninode_ros import closed_loop, ninode
+from plant_sim.dynamics import ChainArrays, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
 CHECKPOINT_NAME = 'checkpoint.npz'
@@ -94,6 +94,9 @@ DEFAULT_CONTROLLER_CONFIGS = {
 # Initial NINODE scale s = exp(log_scale) (a weight: every value is certified). It sets the controller's bandwidth
 # (x2' scales with s^2); from s = 1 training spends most of its steps speeding the controller up (at r = 1 after 100
 # steps: J = 1.8e5 from log_scale 0, 4.4e4 from 1, 2.8e4 from 2, 1.8e4 from 3; log_scale 4 diverged).
+# Named controllers (benchmarks, demo): name -> (family, config overrides merged over DEFAULT_CONTROLLER_CONFIGS).
+NAMED_CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', dict(ninode.STIFFNESS_SCALED)),
+                     'linear_ni': ('linear_ni', {}), 'ppf': ('ppf', {}), 'lstm': ('lstm', {})}
 INITIAL_LOG_SCALE = {'ninode': 2.5}
 DEFAULT_TRAIN_CONFIGS = {
     'ninode': {'steps': 500, 'learning_rate': 0.04, 'warmup_steps': 20},
@@ -377,16 +380,11 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     return members, histories
 
 
-def chain_eta(chain: ChainArrays) -> float:
-    """The plant constant eta = lambda_min(K) of plant_sim.dynamics.plant_eta, from the chain's arrays."""
-    return float(np.linalg.eigvalsh(plant_stiffness(chain))[0])
-
-
 def check_certificates(members, chain: ChainArrays) -> None:
     """Raise certificate.CertificateError if a trained controller of a certified kind is not certified."""
     from ninode_ros import certificate
 
-    eta, stiffness = chain_eta(chain), plant_stiffness(chain)
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     for params in members:
         if params.kind not in certificate.UNCERTIFIED_KINDS:
             certificate.check_certificate(params, eta, stiffness)

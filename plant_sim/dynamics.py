@@ -77,15 +77,17 @@ def stiffness_matrix(k_linear) -> np.ndarray:
     return d.T @ np.diag(k) @ d
 
 
-def plant_eta(chain: ChainDescription) -> float:
-    """The certificate constant eta = lambda_min(K): V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V(q) for all q."""
+def plant_eta(chain) -> float:
+    """The certificate constant eta = lambda_min(K): V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V(q) for all q.
+    chain: ChainDescription or ChainArrays."""
     return float(np.linalg.eigvalsh(plant_stiffness(chain))[0])
 
 
 def plant_stiffness(chain) -> np.ndarray:
     """The certificate's stiffness matrix K = stiffness_matrix(k_linear) (n x n, positive definite): the springs
-    harden (k_cubic >= 0), so V(q) >= q^T K q / 2 and q^T grad V(q) >= q^T K q for all q. The stiffness-scaled NINODE
-    (math §1.8) is certified against it; plant_eta is its smallest eigenvalue. chain: ChainDescription or ChainArrays."""
+    harden (k_cubic >= 0), so V(q) >= q^T K q / 2 and q^T grad V(q) >= q^T K q for all q. The stiffness-scaled
+    NINODE (math §1.8) is certified against it; plant_eta is its smallest eigenvalue. chain: ChainDescription or
+    ChainArrays."""
     return stiffness_matrix(np.asarray(chain.k_linear))
 
 

@@ -4,6 +4,7 @@ stiffness matrix), positive definite W and a Hurwitz closed loop for random weig
 plant stiffness recorded, stored eta_S re-checked), and that paper-version files are unchanged."""
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,7 @@ import pytest
 from ninode_ros import certified_loop, controllers, ninode, param_file, training
 from ninode_ros.certificate import CertificateError, certificate, check_certificate, checked_constant
 from ninode_ros.cli import main
-from plant_sim.chain import paper_chain, save_chain
+from plant_sim.chain import load_chain, paper_chain, save_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness, potential_energy
 from test_layers import randomized
 
@@ -21,6 +22,7 @@ CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)
 K = plant_stiffness(CHAIN)
 ARRAYS = chain_arrays(CHAIN)
+PARAMS = Path(__file__).resolve().parents[1] / 'params'
 SMALL = {'widths': (8,), 'jr_hidden': (8,)}
 SCALED = {**SMALL, 'design_stiffness': 'plant'}
 
@@ -166,8 +168,7 @@ def test_paper_version_files_do_not_carry_the_field(tmp_path):
     variant existed keep their hash, and the committed trained file still loads."""
     paper = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
     assert 'design_stiffness' not in controllers.config_dict(paper.config)
-    committed = param_file.Path(__file__).resolve().parents[1] / 'params' / 'ninode_3mass_r1.yaml'
-    loaded, metadata = param_file.load_controller(committed, plant=CHAIN)
+    loaded, metadata = param_file.load_controller(PARAMS / 'ninode_3mass_r1.yaml', plant=CHAIN)
     assert not loaded.config.stiffness_scaled and metadata['certificate'].constant == 'eta'
 
 
@@ -202,10 +203,8 @@ def test_train_command_with_stiffness_scaled(tmp_path, capsys):
 def test_committed_scaled_controller_is_certified_and_reproduces_its_cost():
     """params/ninode_scaled_3mass_r1.yaml (the r = 1 NINODE of results/paper_stiffness_scaled): certified against the
     plant file, and its 10 s closed loop gives the J recorded at training."""
-    root = param_file.Path(__file__).resolve().parents[1]
-    from plant_sim.chain import load_chain
-    chain = load_chain(root / 'params' / 'plant_3mass.yaml')
-    params, metadata = param_file.load_controller(root / 'params' / 'ninode_scaled_3mass_r1.yaml', plant=chain)
+    chain = load_chain(PARAMS / 'plant_3mass.yaml')
+    params, metadata = param_file.load_controller(PARAMS / 'ninode_scaled_3mass_r1.yaml', plant=chain)
     assert params.config.stiffness_scaled and metadata['certificate'].holds
     assert metadata['certificate'].constant == 'eta_S' and metadata['certificate'].margin == pytest.approx(0.1)
     j, ratio, _ = training.evaluate(params, chain_arrays(chain), training.paper_direction(3), None,

@@ -326,6 +326,8 @@ def load_controller(path, plant: ChainDescription | None = None):
         plant_eta_stored = _get(plant_section, 'eta', 'controller.plant', float, path)
         plant_hash = _get(plant_section, 'content_hash', 'controller.plant', str, path)
         plant_n = _get(plant_section, 'n', 'controller.plant', int, path)
+        if plant_n != config.n:
+            raise ControllerFileError(f'{path}: controller.plant.n = {plant_n} but controller.config.n = {config.n}')
         if 'stiffness' in plant_section:
             entries = _get(plant_section, 'stiffness', 'controller.plant', list, path)
             if not all(isinstance(v, float) for v in entries):

@@ -161,6 +161,11 @@ def test_parameter_file_records_both_stiffness_matrices(tmp_path):
     assert bad.read_text() != text
     with pytest.raises(param_file.ControllerFileError, match='controller.plant.stiffness: not positive definite'):
         param_file.load_controller(bad)
+    # a recorded plant of another size than the controller is refused before its stiffness is used
+    bad.write_text(text.replace("\n        'n': 3\n        stiffness:", "\n        'n': 2\n        stiffness:", 1))
+    assert bad.read_text() != text
+    with pytest.raises(param_file.ControllerFileError, match=r'controller.plant.n = 2 but controller.config.n = 3'):
+        param_file.load_controller(bad)
 
 
 def test_paper_version_files_do_not_carry_the_field(tmp_path):

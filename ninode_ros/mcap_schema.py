@@ -26,7 +26,8 @@ from typing import Iterable, Sequence
 
 import yaml
 
-from plant_sim.chain import ChainDescriptionError, load_chain, ros_parameters
+from plant_sim.chain import MAX_PLANT_FILE_BYTES, ChainDescriptionError, load_chain
+from plant_sim.parameter_file import ParameterFileError, nested, read_file_bytes, read_parameters
 
 BAG_METADATA_VERSION = 9
 SCHEMA_ENCODING = 'ros2msg'
@@ -243,6 +244,7 @@ DEFAULT_SESSION_TOPICS = (
     '/ninode_controller/state:std_msgs/msg/Float64MultiArray',
     '/ninode_controller/storage:std_msgs/msg/Float64',
     '/ninode_controller/tick_time:std_msgs/msg/Float64',
+    '/plant/description:std_msgs/msg/String',
 )
 # Name of the metadata record the recorder writes when it starts (so a killed recording keeps it); the `rosbag2`
 # record written on close carries the same custom_data.
@@ -293,10 +295,10 @@ def plant_description(path) -> dict[str, str]:
     """custom_data entries describing the plant parameter file: path, text, chain fields, content hash."""
     path = Path(path)
     try:
-        text = path.read_text()
-        chain = load_chain(path)
-    except OSError as e:
-        raise SessionDescriptionError(f'plant_params_file {path}: cannot read ({e.strerror})') from None
+        chain = load_chain(path)       # bounded: at most MAX_PLANT_FILE_BYTES, UTF-8
+        text = read_file_bytes(path, MAX_PLANT_FILE_BYTES).decode('utf-8')
+    except (ParameterFileError, UnicodeDecodeError) as e:
+        raise SessionDescriptionError(f'plant_params_file {path}: {e}') from None
     except ChainDescriptionError as e:
         raise SessionDescriptionError(f'plant_params_file: {e}') from None
     return {KEY_PLANT_FILE: str(path.resolve()), KEY_PLANT_YAML: text,
@@ -310,13 +312,13 @@ def controller_description(path) -> dict[str, str]:
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise SessionDescriptionError(f'controller_params_file {path}: cannot read ({e.strerror})') from None
+        data = read_file_bytes(path)
+    except ParameterFileError as e:
+        raise SessionDescriptionError(f'controller_params_file {e}') from None
     out = {KEY_CONTROLLER_FILE: str(path.resolve()), KEY_CONTROLLER_SHA256: hashlib.sha256(data).hexdigest()}
-    try:
-        params = ros_parameters(yaml.safe_load(data), CONTROLLER_NODE_NAME, str(path))
-    except (yaml.YAMLError, ChainDescriptionError, UnicodeDecodeError):
+    try:      # read as the controller node reads it (rcl), never by a second parser
+        params = nested(read_parameters(path, '/' + CONTROLLER_NODE_NAME))
+    except ParameterFileError:
         return out
     controller = params.get('controller') if isinstance(params.get('controller'), dict) else params
     for field, key in (('certificate', KEY_CONTROLLER_CERTIFICATE), ('metadata', KEY_CONTROLLER_METADATA)):

@@ -38,7 +38,8 @@ import yaml
 
 from ninode_ros import controllers, ninode
 from ninode_ros.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
-from plant_sim.chain import ChainDescription, ChainDescriptionError, ros_parameters
+from plant_sim.chain import ChainDescription
+from plant_sim.parameter_file import ParameterFileError, nested, read_parameters
 from plant_sim.dynamics import plant_eta, plant_stiffness
 
 NODE_NAME = 'ninode_controller'
@@ -277,6 +278,17 @@ def _stored_certificate_check(section: dict, params, path):
     return cert
 
 
+def controller_section(path) -> dict:
+    """The `controller` mapping that the node ninode_controller gets from a parameter file, read as rcl reads it
+    (plant_sim.parameter_file: rcl's parser, rclpy's precedence, size and structure limits). ControllerFileError if
+    the file cannot be read that way or has no controller section."""
+    try:
+        parameters = nested(read_parameters(path, '/' + NODE_NAME))
+    except ParameterFileError as e:
+        raise ControllerFileError(str(e)) from None
+    return _get(parameters, 'controller', f'{NODE_NAME}.ros__parameters', dict, path)
+
+
 def load_controller(path, plant: ChainDescription | None = None):
     """Read a controller file: returns (params, metadata), metadata = {'content_hash', 'certificate' (Certificate or
     None), 'plant_eta', 'plant_hash', 'plant_stiffness' (n x n array; None when saved without a plant or before the
@@ -286,18 +298,7 @@ def load_controller(path, plant: ChainDescription | None = None):
     a content hash or stored certificate that does not match the weights, and, when `plant` is given, a controller for
     another n or whose certificate does not hold against the plant.
     """
-    try:
-        with open(path) as f:
-            doc = yaml.safe_load(f)
-    except OSError as e:
-        raise ControllerFileError(f'{path}: cannot read ({e.strerror})') from None
-    except yaml.YAMLError as e:
-        raise ControllerFileError(f'{path}: malformed YAML ({e})') from None
-    try:
-        parameters = ros_parameters(doc, NODE_NAME, str(path))
-    except ChainDescriptionError as e:
-        raise ControllerFileError(str(e)) from None
-    section = _get(parameters, 'controller', f'{NODE_NAME}.ros__parameters', dict, path)
+    section = controller_section(path)
     version = _get(section, 'format_version', 'controller', int, path)
     if version not in FAMILY_KEY:
         raise ControllerFileError(f'{path}: controller.format_version = {version}, this reader knows '
@@ -349,5 +350,6 @@ def load_controller(path, plant: ChainDescription | None = None):
                 raise ControllerFileError(f'{path}: certificate against the plant (hash {plant.content_hash()[:12]}) '
                                           f'fails: {e}') from None
     metadata = {'content_hash': actual_hash, 'certificate': cert, 'plant_eta': plant_eta_stored,
-                'plant_hash': plant_hash, 'plant_stiffness': plant_stiffness_stored, 'extra': extra}
+                'plant_hash': plant_hash, 'plant_stiffness': plant_stiffness_stored, 'extra': extra,
+                'section': section}
     return params, metadata

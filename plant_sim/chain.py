@@ -11,10 +11,19 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import yaml
+
+from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 
 MIN_TIMESTEP = 1e-6
 MAX_TIMESTEP = 0.1
+MAX_PLANT_FILE_BYTES = 1 << 20    # a plant file is copied into every recording; 1000 masses take ~0.2 MiB
+MAX_MASSES = 1000                 # n: the dense n x n stiffness matrix and MuJoCo model stay small
+# Physical values outside these ranges are refused: finite but absurd numbers (1e308 springs, 1e-300 kg masses)
+# overflow the eigenvalue computation or make MuJoCo refuse the model, and describe no mechanical system.
+VALUE_RANGES = {'masses': (1e-9, 1e9), 'k_linear': (1e-9, 1e12), 'k_cubic': (0.0, 1e12), 'damping': (0.0, 1e12),
+                'initial_positions': (-1e6, 1e6), 'initial_velocities': (-1e6, 1e6)}
 PLANT_NODE_NAME = 'plant'
 
 
@@ -40,7 +49,10 @@ class ChainDescription:
             if f.name == 'timestep':
                 if isinstance(value, (int, float)) and not isinstance(value, bool):
                     object.__setattr__(self, f.name, float(value))
-            else:
+            else:   # programmatic construction: any real numbers (files go through chain_from_dict, which is strict)
+                if isinstance(value, (list, tuple)) and all(isinstance(x, (int, float, np.integer, np.floating))
+                                                            and not isinstance(x, bool) for x in value):
+                    value = tuple(float(x) for x in value)
                 object.__setattr__(self, f.name, _floats(f.name, value, None))
         validate(self)
 
@@ -69,18 +81,29 @@ class ChainDescription:
 
 
 def _floats(name: str, value, n: int | None) -> tuple[float, ...]:
-    if isinstance(value, (str, bytes)) or not hasattr(value, '__len__'):
-        raise ChainDescriptionError(f'chain.{name}: expected a list of numbers, got {value!r}')
-    try:
-        out = tuple(float(x) for x in value)
-    except (TypeError, ValueError):
-        raise ChainDescriptionError(f'chain.{name}: expected a list of numbers, got {value!r}') from None
+    """The entries of a list of doubles (floats or numpy floats; never a string, a bool or an integer, which a
+    parameter file would have to spell as 1.0)."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, '__len__'):
+        raise ChainDescriptionError(f'chain.{name}: expected a list of numbers, got {_short(value)}')
+    if len(value) > MAX_MASSES:
+        raise ChainDescriptionError(f'chain.{name}: {len(value)} entries, more than the {MAX_MASSES} masses a chain '
+                                    'may have')
+    for i, x in enumerate(value):
+        if isinstance(x, (bool, int, str, bytes)) or not isinstance(x, (float, np.floating)):
+            hint = ' (write doubles with a decimal point, e.g. 1.0)' if isinstance(x, int) else ''
+            raise ChainDescriptionError(f'chain.{name}[{i}] = {_short(x)}: expected a double{hint}')
+    out = tuple(float(x) for x in value)
     if n is not None and len(out) != n:
         raise ChainDescriptionError(f'chain.{name}: has {len(out)} entries, expected {n} (one per mass)')
     for i, x in enumerate(out):
         if not math.isfinite(x):
             raise ChainDescriptionError(f'chain.{name}[{i}] = {x} is not finite')
     return out
+
+
+def _short(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f'... ({len(text)} characters)'
 
 
 def validate(chain: ChainDescription) -> None:
@@ -97,6 +120,12 @@ def validate(chain: ChainDescription) -> None:
         for i, k in enumerate(getattr(chain, name)):
             if k < 0:
                 raise ChainDescriptionError(f'chain.{name}[{i}] = {k} must be non-negative')
+    if n > MAX_MASSES:
+        raise ChainDescriptionError(f'chain.masses: {n} masses, more than {MAX_MASSES}')
+    for name, (low, high) in VALUE_RANGES.items():
+        for i, x in enumerate(getattr(chain, name)):
+            if x != 0.0 and not low <= x <= high:
+                raise ChainDescriptionError(f'chain.{name}[{i}] = {x!r} out of range [{low:g}, {high:g}]')
     for i, k in enumerate(chain.k_linear):
         if k == 0:
             raise ChainDescriptionError(f'chain.k_linear[{i}] = 0: every spring needs positive linear stiffness '
@@ -116,14 +145,14 @@ def chain_from_dict(d: dict) -> ChainDescription:
     known = {f.name for f in dataclasses.fields(ChainDescription)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise ChainDescriptionError(f'chain: unknown field(s) {unknown}; known: {sorted(known)}')
+        raise ChainDescriptionError(f'chain: unknown field(s) {_short(unknown)}; known: {sorted(known)}')
     masses = _floats('masses', d['masses'], None)
     n = len(masses)
     if n < 1:
         raise ChainDescriptionError('chain.masses: needs at least one mass')
     ts = d['timestep']
-    if isinstance(ts, bool) or not isinstance(ts, (int, float)):
-        raise ChainDescriptionError(f'chain.timestep: expected a number, got {ts!r}')
+    if isinstance(ts, bool) or not isinstance(ts, float):
+        raise ChainDescriptionError(f'chain.timestep: expected a double (e.g. 0.002), got {_short(ts)}')
     return ChainDescription(
         masses=masses,
         k_linear=_floats('k_linear', d['k_linear'], n),
@@ -135,54 +164,24 @@ def chain_from_dict(d: dict) -> ChainDescription:
     )
 
 
-def ros_parameters(doc: dict, node_name: str, path: str = '<params>') -> dict:
-    """The `ros__parameters` mapping that applies to `node_name` in a ROS 2 params document.
-
-    Entries for `/**` are merged first, then `node_name`, `/node_name` and `/**/node_name` (later wins), as rcl does.
-    """
-    if not isinstance(doc, dict):
-        raise ChainDescriptionError(f'{path}: not a ROS 2 parameter file (top level must be a mapping of node names)')
-    merged: dict = {}
-    found = False
-    for key in ('/**', node_name, '/' + node_name, '/**/' + node_name):
-        entry = doc.get(key)
-        if entry is None:
-            continue
-        if not isinstance(entry, dict) or 'ros__parameters' not in entry:
-            raise ChainDescriptionError(f'{path}: entry {key!r} has no ros__parameters mapping')
-        _deep_merge(merged, entry['ros__parameters'] or {})
-        found = True
-    if not found:
-        raise ChainDescriptionError(f'{path}: no parameters for node {node_name!r} (expected a top-level key '
-                                    f'{node_name!r} or "/**" with ros__parameters)')
-    return merged
-
-
-def _deep_merge(dst: dict, src: dict) -> None:
-    for k, v in src.items():
-        if isinstance(v, dict) and isinstance(dst.get(k), dict):
-            _deep_merge(dst[k], v)
-        else:
-            dst[k] = v
-
-
-def load_yaml(path) -> dict:
+def chain_parameters(path, node_fqn: str = '/' + PLANT_NODE_NAME) -> dict:
+    """The `chain` parameters the plant node named `node_fqn` gets from a parameter file, read as rcl reads them
+    (plant_sim.parameter_file): a nested mapping {'masses': [...], ...}. ChainDescriptionError naming the file."""
     try:
-        with open(path) as f:
-            return yaml.safe_load(f)
-    except OSError as e:
-        raise ChainDescriptionError(f'{path}: cannot read ({e.strerror})') from None
-    except yaml.YAMLError as e:
-        raise ChainDescriptionError(f'{path}: malformed YAML ({e})') from None
+        params = nested(read_parameters(path, node_fqn, MAX_PLANT_FILE_BYTES))
+    except ParameterFileError as e:
+        raise ChainDescriptionError(str(e)) from None
+    if not isinstance(params.get('chain'), dict):
+        raise ChainDescriptionError(f'{path}: node {node_fqn} has no `chain` parameters')
+    return params['chain']
 
 
-def load_chain(path, node_name: str = PLANT_NODE_NAME) -> ChainDescription:
-    """Load and validate the chain description from a ROS 2 parameter file (namespace `chain` of node `plant`)."""
-    params = ros_parameters(load_yaml(path), node_name, str(path))
-    if 'chain' not in params:
-        raise ChainDescriptionError(f'{path}: node {node_name!r} has no `chain` parameters')
+def load_chain(path, node_name: str = PLANT_NODE_NAME, namespace: str = '/') -> ChainDescription:
+    """Load and validate the chain the plant node `namespace/node_name` simulates from a ROS 2 parameter file
+    (namespace `chain`): the same values rcl gives that node, or ChainDescriptionError naming the file and field."""
+    chain = chain_parameters(path, fully_qualified(node_name, namespace))
     try:
-        return chain_from_dict(params['chain'])
+        return chain_from_dict(chain)
     except ChainDescriptionError as e:
         raise ChainDescriptionError(f'{path}: {e}') from None
 

@@ -227,7 +227,7 @@ def test_a_format_1_file_names_the_family_kind_and_still_loads(saved):
 
 
 def test_not_a_controller_file_is_refused(tmp_path, plant_params):
-    refused(plant_params, r"no parameters for node 'ninode_controller'")
+    refused(plant_params, r'no parameters for node /ninode_controller')
     garbage = tmp_path / 'bad.yaml'
     garbage.write_text('ninode_controller: [1, 2\n')
     refused(garbage, 'malformed YAML')

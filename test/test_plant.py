@@ -114,7 +114,7 @@ def _paper_dict():
     ('damping', [0.0, 0.0, -0.1], r'chain.damping\[2\] = -0.1 must be non-negative'),
     ('timestep', 0.0, r'chain.timestep = 0.0 out of range'),
     ('timestep', 1.0, r'chain.timestep = 1.0 out of range'),
-    ('timestep', 'fast', r'chain.timestep: expected a number'),
+    ('timestep', 'fast', r'chain.timestep: expected a double'),
     ('masses', 'heavy', r'chain.masses: expected a list of numbers'),
     ('masses', [], r'chain.masses: needs at least one mass'),
 ])
@@ -134,7 +134,7 @@ def test_bad_files_name_the_problem(tmp_path):
     with pytest.raises(ChainDescriptionError, match='malformed YAML'):
         load_chain(p)
     p.write_text(yaml.safe_dump({'other_node': {'ros__parameters': {}}}))
-    with pytest.raises(ChainDescriptionError, match="no parameters for node 'plant'"):
+    with pytest.raises(ChainDescriptionError, match='no parameters for node /plant'):
         load_chain(p)
     d = _paper_dict()
     d['stiffness'] = [1.0]

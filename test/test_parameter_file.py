@@ -1,0 +1,176 @@
+"""One reading of a parameter file: plant_sim.parameter_file gives exactly what a real rclpy node gets.
+
+The reference is a real rclpy Node started with `--ros-args --params-file F` (in a subprocess on a private domain):
+its parameter overrides are what the plant and controller nodes act on. Compared on every committed file in
+params/ and on generated adversarial files (wildcards before and after the node entry, several entries for one
+node, namespaced names, nested namespaces, duplicate keys, YAML forms PyYAML and rcl read differently).
+"""
+import json
+import random
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from conftest import REPO
+from plant_sim.chain import ChainDescriptionError, load_chain
+from plant_sim.parameter_file import (MAX_SEQUENCE_LENGTH, ParameterFileError, node_entry_applies, read_parameters)
+
+RCLPY_READER = textwrap.dedent('''
+    import json, sys
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    out = []
+    for path, name, namespace in json.loads(sys.argv[1]):
+        context = Context()
+        try:
+            rclpy.init(context=context, args=['--ros-args', '--params-file', path])
+        except Exception as e:
+            out.append({'error': type(e).__name__})
+            continue
+        try:
+            node = Node(name, namespace=namespace, context=context, start_parameter_services=False,
+                        enable_rosout=False)
+            values = {k: (list(p.value) if isinstance(p.value, (list, tuple)) or hasattr(p.value, 'tolist')
+                          else p.value) for k, p in node._parameter_overrides.items()}
+            node.destroy_node()
+            out.append({'values': values})
+        except Exception as e:
+            out.append({'error': type(e).__name__})
+        finally:
+            rclpy.shutdown(context=context)
+    print(json.dumps(out))
+''')
+
+
+def rclpy_readings(cases, env):
+    """What a real rclpy node of each (path, name, namespace) gets from its --params-file."""
+    result = subprocess.run([sys.executable, '-c', RCLPY_READER, json.dumps(cases)], env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def our_reading(path, name, namespace):
+    fqn = (namespace.rstrip('/') if namespace != '/' else '') + '/' + name
+    try:
+        return {'values': read_parameters(path, fqn)}
+    except ParameterFileError:
+        return None
+
+
+ENTRY_NAMES = ['/**', 'plant', '/plant', '/**/plant', '/*', '/robot/plant', '/*/plant', 'ninode_controller',
+               '/robot/*', 'other']
+
+
+def adversarial_file(rng: random.Random, index: int) -> str:
+    """A params file of 1-5 entries in random order, each setting the same parameters to values that say which
+    entry they came from, plus YAML forms PyYAML and rcl read differently."""
+    entries = [rng.choice(ENTRY_NAMES) for _ in range(rng.randint(1, 5))]
+    lines = [f'# adversarial file {index}']
+    for position, entry in enumerate(entries):
+        k = [0.25 * (position + 1), 1.0 + position, 2.0]
+        body = [f'    chain:', f'      k_linear: {k}', f'      from_entry_{position}: {position}',
+                f'    shared: {float(position)}']
+        if rng.random() < 0.3:
+            body.append(rng.choice(['    odd: 1e3', '    odd: yes', '    odd: 010', "    odd: '1.0'", '    odd: .inf',
+                                    '    odd: [1, 2]', '    odd: 0x1F', '    odd: ~']))
+        if entry == '/robot/plant' and rng.random() < 0.5:     # the nested-namespace spelling of the same node
+            lines += ['robot:', '  plant:', '    ros__parameters:'] + ['  ' + b for b in body]
+        else:
+            lines += [f'{entry}:', '  ros__parameters:'] + body
+    return '\n'.join(lines) + '\n'
+
+
+def test_reading_equals_rclpy_on_committed_and_adversarial_files(tmp_path, ros_env):
+    cases = []
+    for path in sorted((REPO / 'params').glob('*.yaml')):
+        cases += [(str(path), 'plant', '/'), (str(path), 'ninode_controller', '/')]
+    rng = random.Random(20261215)
+    for i in range(60):
+        path = tmp_path / f'adversarial_{i}.yaml'
+        path.write_text(adversarial_file(rng, i))
+        for name, namespace in (('plant', '/'), ('plant', '/robot'), ('ninode_controller', '/')):
+            cases.append((str(path), name, namespace))
+    reference = rclpy_readings(cases, ros_env)
+    compared = with_values = 0
+    for case, expected in zip(cases, reference):
+        ours = our_reading(*case)
+        if 'error' in expected:          # rclpy refused the file: so must we
+            assert ours is None, (case, expected)
+            continue
+        if ours is None:                 # we refuse only where the node would get nothing or the file is unsafe
+            assert expected['values'] == {}, (case, expected)
+            continue
+        assert ours['values'] == expected['values'], (case, open(case[0]).read())
+        compared += 1
+        with_values += bool(expected['values'])
+    assert compared >= 100 and with_values >= 80, (compared, with_values)
+
+
+def test_the_bypass_file_is_read_as_the_plant_node_reads_it(tmp_path):
+    """The appended `/**` entry comes after `plant`: rcl applies it last, so the chain is the soft one."""
+    path = tmp_path / 'bypass.yaml'
+    path.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text()
+                    + '/**:\n  ros__parameters:\n    chain:\n      k_linear: [0.75, 0.5, 1.0]\n')
+    assert load_chain(path).k_linear == (0.75, 0.5, 1.0)
+
+
+@pytest.mark.parametrize('entry, fqn, applies', [
+    ('/**', '/plant', True), ('/**', '/a/b/plant', True), ('plant', '/plant', True), ('/plant', '/plant', True),
+    ('/**/plant', '/plant', True), ('/**/plant', '/x/y/plant', True), ('/*', '/plant', True),
+    ('/*', '/robot/plant', False), ('/*/plant', '/robot/plant', True), ('/*/plant', '/plant', False),
+    ('robot/plant', '/robot/plant', True), ('plant', '/robot/plant', False), ('plantx', '/plant', False),
+])
+def test_entry_matching_rule(entry, fqn, applies):
+    assert node_entry_applies(entry, fqn) is applies
+
+
+@pytest.mark.parametrize('text, message', [
+    ('plant:\n  ros__parameters:\n    a: &x [1.0]\n    b: *x\n', 'aliases'),
+    ('a: &a [1.0, 1.0]\nb: &b [*a, *a]\nplant:\n  ros__parameters:\n    c: *b\n', 'aliases'),
+    ('plant:\n  ros__parameters:\n' + ''.join('  ' * (i + 2) + f'k{i}:\n' for i in range(100)) + '  ' * 102
+     + 'v: 1.0\n', 'nested deeper'),
+    ('plant:\n  ros__parameters:\n    a: ' + '[' * 5000 + ']' * 5000 + '\n', 'malformed YAML'),
+    ('plant:\n  ros__parameters:\n    a: [' + ', '.join(['1.5'] * (MAX_SEQUENCE_LENGTH + 1)) + ']\n', 'list longer'),
+    ('plant:\n  ros__parameters:\n    a: [1, 2.5]\n', 'rcl cannot parse'),
+    ('plant: [unclosed\n', 'malformed YAML'),
+    ('"pl.nt":\n  ros__parameters:\n    a: 1.0\n', 'node name'),
+])
+def test_unsafe_or_malformed_files_are_refused_fast(tmp_path, text, message):
+    path = tmp_path / 'bad.yaml'
+    path.write_text(text)
+    with pytest.raises(ParameterFileError, match=message):
+        read_parameters(path, '/plant')
+
+
+def test_binary_huge_and_special_files_are_refused(tmp_path):
+    binary = tmp_path / 'binary.yaml'
+    binary.write_bytes(b'plant:\n  ros__parameters:\n    a: "\xff\xfe"\n')
+    nul = tmp_path / 'nul.yaml'
+    nul.write_bytes(b'plant:\n  ros__parameters:\n    a: 1.0\n\0')
+    huge = tmp_path / 'huge.yaml'
+    huge.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text() + '#' + 'x' * (2 << 20) + '\n')
+    for path, message in ((binary, 'not UTF-8'), (nul, 'NUL byte'), ('/dev/zero', 'not a regular file'),
+                          (tmp_path, 'not a regular file'), (tmp_path / 'missing.yaml', 'cannot read')):
+        with pytest.raises(ParameterFileError, match=message):
+            read_parameters(path, '/plant')
+    with pytest.raises(ChainDescriptionError, match='bytes, more than'):   # a plant file is copied into recordings
+        load_chain(huge)
+
+
+@pytest.mark.parametrize('value, message', [
+    ('[1, 2, 3]', 'expected a double'), ("['0.02', '0.01', '0.03']", 'expected a double'),
+    ('[true, false, true]', 'expected a double'), ('{a: 1.0}', 'expected a list'), ('1e3', 'expected a list'),
+    ('[1e308, 0.01, 0.03]', 'out of range'), ('[1e-300, 0.01, 0.03]', 'out of range'),
+    ('[.inf, 0.01, 0.03]', 'not finite'), ('[.nan, 0.01, 0.03]', 'not finite'),
+])
+def test_coerced_or_absurd_chain_values_are_refused(tmp_path, value, message):
+    text = (REPO / 'params' / 'plant_3mass.yaml').read_text().replace('masses: [0.02, 0.01, 0.03]',
+                                                                     f'masses: {value}')
+    path = tmp_path / 'plant.yaml'
+    path.write_text(text)
+    with pytest.raises(ChainDescriptionError, match=message):
+        load_chain(path)

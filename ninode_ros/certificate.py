@@ -101,12 +101,16 @@ def certificate_for_constant(params, eta) -> Certificate | None:
     if params.kind not in CERTIFIED_FAMILIES:
         raise ValueError(f'certificate: unknown controller kind {params.kind!r}')
     finite = nonfinite_weight(params) is None
+    gamma = mu_hi = math.nan
     if finite:
-        gamma, mu_hi = CERTIFIED_FAMILIES[params.kind].certified_bounds(params.config, params.weights)
-    else:
-        gamma, mu_hi = math.nan, math.nan
-    margin = 1.0 - mu_hi / (math.sqrt(eta) * gamma)
-    holds = bool(finite and math.isfinite(margin) and margin > 0.0)
+        try:    # finite but absurd weights (log_scale = 800) overflow the bounds: no certificate, not a crash
+            gamma, mu_hi = (float(b) for b in
+                            CERTIFIED_FAMILIES[params.kind].certified_bounds(params.config, params.weights))
+        except (OverflowError, FloatingPointError, ZeroDivisionError, np.linalg.LinAlgError):
+            pass
+    bounds_ok = math.isfinite(gamma) and math.isfinite(mu_hi) and gamma > 0.0
+    margin = 1.0 - mu_hi / (math.sqrt(eta) * gamma) if bounds_ok else math.nan
+    holds = bool(finite and bounds_ok and math.isfinite(margin) and margin > 0.0)
     return Certificate(eta=eta, gamma=float(gamma), mu_hi=float(mu_hi), margin=float(margin), holds=holds,
                        kind=params.kind, constant='eta_S' if stiffness_scaled(params) else 'eta')
 
@@ -126,6 +130,9 @@ def check_certificate(params, eta, stiffness=None) -> Certificate:
     bad = nonfinite_weight(params)
     if bad is not None:
         raise CertificateError(f'{params.kind}: weight {bad} is not finite, no certificate')
+    if not (math.isfinite(cert.gamma) and math.isfinite(cert.mu_hi) and cert.gamma > 0):
+        raise CertificateError(f'{params.kind}: the certified bounds are not finite positive numbers (gamma = '
+                               f'{cert.gamma}, mu_hi = {cert.mu_hi}; a weight such as log_scale is absurdly large)')
     if not cert.holds:
         raise CertificateError(f'certificate violated: mu_hi >= sqrt({cert.constant}) gamma; {describe(cert)}')
     return cert

@@ -32,7 +32,34 @@ def main(argv=None) -> int:
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
     args = parser.parse_args(argv)
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except Exception as e:       # noqa: BLE001 -- only the project's bad-input errors end here; others re-raise
+        if not is_input_error(e):
+            raise
+        print(f'ninode {args.command}: error: {one_line(e)}', file=sys.stderr)
+        return 2
+
+
+# The project's errors that mean "this input cannot be used" (each message names the file, field or number). A
+# subcommand that lets one escape still ends with one line and exit 2, never a traceback.
+INPUT_ERRORS = {'plant_sim.chain.ChainDescriptionError', 'plant_sim.parameter_file.ParameterFileError',
+                'plant_sim.plant_report.PlantReportError', 'ninode_ros.param_file.ControllerFileError',
+                'ninode_ros.certificate.CertificateError', 'ninode_ros.session_reader.SessionFileError',
+                'ninode_ros.mcap_schema.SessionDescriptionError', 'ninode_ros.analysis.AnalysisError',
+                'ninode_ros.identification.IdentificationError',
+                'ninode_ros.offline_training.OfflineTrainingError', 'ninode_ros.cdr.CdrError',
+                'ninode_ros.replay.ReplayError'}
+MAX_MESSAGE_CHARS = 500
+
+
+def is_input_error(error: BaseException) -> bool:
+    return any(f'{cls.__module__}.{cls.__qualname__}' in INPUT_ERRORS for cls in type(error).__mro__)
+
+
+def one_line(error: BaseException) -> str:
+    text = ' '.join(str(error).split())
+    return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS] + f'... ({len(text)} characters)'
 
 
 if __name__ == '__main__':

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -34,8 +35,11 @@ def params_dir() -> Path:
     """params/ of the source tree, or share/ninode_ros/params of the install prefix."""
     if (PARAMS / 'plant_3mass.yaml').is_file():
         return PARAMS
-    from ament_index_python.packages import get_package_share_directory
-    return Path(get_package_share_directory('ninode_ros')) / 'params'
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    try:
+        return Path(get_package_share_directory('ninode_ros')) / 'params'
+    except (PackageNotFoundError, OSError):     # AMENT_PREFIX_PATH unset (venv not activated): this install's share
+        return Path(sys.prefix) / 'share' / 'ninode_ros' / 'params'
 
 
 def controller_for(name: str, chain, directory: Path, seed: int = 0):

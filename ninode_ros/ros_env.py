@@ -25,6 +25,35 @@ NODE_EXECUTABLES = ('plant', 'controller', 'recorder')
 MAX_DOMAIN_ID = 101
 
 
+class DomainInUse(RuntimeError):
+    """Another process on this machine holds the domain (see hold_domain); the message names its pid."""
+
+
+def hold_domain(domain_id: int, folder=None):
+    """Claim ROS_DOMAIN_ID `domain_id` for this process on this machine (an exclusive flock on
+    <tmp>/ninode_ros_domains/domain_<id>.lock, released by closing the returned file or when the process ends, also
+    on kill -9). DomainInUse when another process holds it. Sessions hold their domain for their whole run, so two
+    `ninode session`s on one machine never share a domain."""
+    import fcntl
+    import tempfile
+    folder = Path(tempfile.gettempdir()) / 'ninode_ros_domains' if folder is None else Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = open(folder / f'domain_{int(domain_id)}.lock', 'a+')
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip()[:20] or 'unknown'
+        lock.close()
+        raise DomainInUse(f'ROS_DOMAIN_ID={domain_id} is held by another ninode session (pid {holder}); wait for it '
+                          'or choose another --domain-id') from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(str(os.getpid()))
+    lock.flush()
+    return lock
+
+
 class ExecutableNotFound(FileNotFoundError):
     """A node executable that `ros2 run` would not find; the message says where it looked."""
 

@@ -6,8 +6,12 @@
 What it does, in order:
 1. Checks the plant file (plant_sim.chain.load_chain) and resolves the three executables exactly as `ros2 run`
    does (ament index -> <prefix>/lib/ninode_ros/<exe>; ninode_ros.ros_env.node_executable).
-2. Starts recorder, controller and plant (paused) with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a ROS_DOMAIN_ID
-   (the user's if set, else one derived from this process id), logs of each process in <out>/<name>.logs/.
+2. Chooses the domain: --domain-id, else the environment's ROS_DOMAIN_ID (--domain-id wins, and says so), else the
+   first free one from an id derived from the process id; holds it for the whole session (a lock file, see
+   ros_env.hold_domain), and refuses to start (exit 2) when another session holds it or the domain already has
+   session nodes or publishers. Starts recorder, controller and plant (paused) with
+   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, that domain and a fresh session id (every node accepts only messages of
+   its own session), logs of each process in <out>/<name>.logs/.
 3. Waits until they see each other: the graph, as seen from this process, must show every publisher and subscriber
    of the session topics (recorder subscribed to all six, controller and plant to each other), then lets matching
    settle (0.5 s) and unpauses the plant through `/plant/set_pause`.
@@ -25,13 +29,15 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import re
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from ninode_ros.ros_env import ExecutableNotFound, node_executable, ros_environment, stop_process
+from ninode_ros.ros_env import (MAX_DOMAIN_ID, DomainInUse, ExecutableNotFound, hold_domain, node_executable,
+                                ros_environment, stop_process)
 
 TOPICS = {  # topic -> (publisher node, subscriber nodes)
     '/joint_states': ('plant', {'ninode_controller', 'recorder'}),
@@ -45,8 +51,16 @@ SETTLE_S = 0.5
 LOG_TAIL = 2000
 
 
+SESSION_NODE_NAMES = {'plant', 'ninode_controller', 'recorder'}
+DISCOVERY_WAIT_S = 1.0     # s of discovery before deciding that a domain is free (loopback: peers show in ~0.1 s)
+
+
 class SessionError(RuntimeError):
     """The session could not run; the message says which process or step failed."""
+
+
+class DomainBusy(SessionError):
+    """The domain already has session nodes or endpoints: nothing was started."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,7 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--strict', action='store_true', help='refuse a plant other than the one the controller '
                         'was made for (content hash)')
     parser.add_argument('--allow-uncertified', action='store_true', help='run a controller without a certificate')
-    parser.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (if the environment has none)')
+    parser.add_argument('--domain-id', type=int, default=None,
+                        help=f'ROS_DOMAIN_ID 0..{MAX_DOMAIN_ID} (overrides the environment\'s; default: the '
+                        'environment\'s, else one derived from the process id)')
     parser.add_argument('--startup-timeout', type=float, default=180.0, help='s to wait for the nodes to connect')
 
 
@@ -78,8 +94,9 @@ def run(args) -> int:
     if not args.controller.is_file():
         print(f'ninode session: --controller: {args.controller} does not exist', file=sys.stderr)
         return 2
-    if not (args.duration > 0):
-        print(f'ninode session: --duration {args.duration}: must be positive', file=sys.stderr)
+    problem = argument_problem(args)
+    if problem:
+        print(f'ninode session: {problem}', file=sys.stderr)
         return 2
     name = args.name or 'session_' + datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%d_%H%M%S')
     args.out.mkdir(parents=True, exist_ok=True)
@@ -88,7 +105,84 @@ def run(args) -> int:
         print(f'ninode session: {mcap_path} exists (choose another --name)', file=sys.stderr)
         return 2
     log_dir = args.out / f'{name}.logs'
-    env = ros_environment(domain_id=args.domain_id, log_dir=log_dir)
+    try:
+        domain_id, note = session_domain_id(args.domain_id)
+    except ValueError as e:
+        print(f'ninode session: {e}', file=sys.stderr)
+        return 2
+    if note:
+        print(f'ninode session: {note}', file=sys.stderr)
+    try:
+        domain_id, domain_lock = claim_domain(domain_id, chosen=args.domain_id is not None
+                                              or bool(os.environ.get('ROS_DOMAIN_ID', '').strip()))
+    except DomainInUse as e:
+        print(f'ninode session: {e}', file=sys.stderr)
+        return 2
+    try:
+        return run_on_domain(args, chain, name, mcap_path, log_dir, domain_id)
+    finally:
+        domain_lock.close()
+
+
+MAX_DURATION_S = 1e6        # sim seconds of one session (5e8 steps at 2 ms)
+
+
+def argument_problem(args) -> str | None:
+    """Why the numeric arguments cannot run a session (None if they can): finite, positive, bounded."""
+    import math
+    checks = [('--duration', args.duration, 0.0, MAX_DURATION_S), ('--startup-timeout', args.startup_timeout, 0.0, 3600.0),
+              ('--real-time-factor', args.real_time_factor, -math.inf, 1e4)]   # <= 0: as fast as possible
+    if args.rate_hz is not None:
+        checks.append(('--rate-hz', args.rate_hz, 0.0, 1e5))
+    for flag, value, low, high in checks:
+        if not math.isfinite(value):
+            return f'{flag} {value}: must be a finite number'
+        if not low < value <= high:
+            return f'{flag} {value}: must be in ({low:g}, {high:g}]'
+    return None
+
+
+def claim_domain(domain_id: int, chosen: bool):
+    """(domain id, lock) for this session: the given one (DomainInUse if another session holds it), or, when no one
+    chose it (derived from the pid), the first free one after it."""
+    if chosen:
+        return domain_id, hold_domain(domain_id)
+    for offset in range(MAX_DOMAIN_ID):
+        candidate = 1 + (domain_id - 1 + offset) % MAX_DOMAIN_ID
+        try:
+            return candidate, hold_domain(candidate)
+        except DomainInUse:
+            continue
+    raise DomainInUse(f'every ROS_DOMAIN_ID 1..{MAX_DOMAIN_ID} is held by another ninode session')
+
+
+def session_domain_id(requested: int | None, environ=None) -> tuple[int, str | None]:
+    """(the domain id a session uses, a note saying which source won when two disagree). --domain-id wins over the
+    environment's ROS_DOMAIN_ID; ValueError (one line) for an id out of range or a ROS_DOMAIN_ID that is no number."""
+    from ninode_ros.ros_env import default_domain_id
+    environ = os.environ if environ is None else environ
+    text = environ.get('ROS_DOMAIN_ID', '').strip()
+    from_env = None
+    if text:
+        if not text.isdigit() or not 0 <= int(text) <= MAX_DOMAIN_ID:
+            raise ValueError(f'ROS_DOMAIN_ID={text[:40]!r} in the environment: must be an integer in 0..{MAX_DOMAIN_ID}')
+        from_env = int(text)
+    if requested is not None:
+        if not 0 <= requested <= MAX_DOMAIN_ID:
+            raise ValueError(f'--domain-id {requested}: out of range 0..{MAX_DOMAIN_ID} (Fast DDS with the default '
+                             'port mapping)')
+        note = (f'--domain-id {requested} overrides ROS_DOMAIN_ID={from_env} of the environment'
+                if from_env is not None and from_env != requested else None)
+        return requested, note
+    return (from_env, None) if from_env is not None else (default_domain_id(), None)
+
+
+def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain_id: int) -> int:
+    """The session proper, on a domain this process holds (see hold_domain)."""
+    import uuid
+    env = ros_environment(domain_id=domain_id, log_dir=log_dir)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    session_id = uuid.uuid4().hex[:12]
     try:
         exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
     except ExecutableNotFound as e:
@@ -97,9 +191,9 @@ def run(args) -> int:
     commands = node_commands(exes, args.plant, args.controller, mcap_path, args.mode, args.duration,
                              rate_hz=args.rate_hz or 1.0 / chain.timestep, real_time_factor=args.real_time_factor,
                              use_sim_time=args.use_sim_time, strict=args.strict,
-                             allow_uncertified=args.allow_uncertified)
+                             allow_uncertified=args.allow_uncertified, session_id=session_id)
     print(f'ninode session {name}: {args.mode}, {args.duration} s, ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
-          f'logs in {log_dir}', flush=True)
+          f'session id {session_id}, logs in {log_dir}', flush=True)
     session = Session(commands, env, log_dir)
     status = 0
     wall = None
@@ -112,6 +206,10 @@ def run(args) -> int:
         else:
             run_timeout = steps / 50.0 + 60.0        # lockstep / as fast as possible: >= 50 steps/s
         wall = session.run_plant(run_timeout)
+    except DomainBusy as e:
+        session.stop()
+        print(f'ninode session: {e}', file=sys.stderr)
+        return 2
     except SessionError as e:
         print(f'ninode session: {e}', file=sys.stderr)
         status = 1
@@ -138,10 +236,11 @@ def run(args) -> int:
 
 def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str, duration: float, rate_hz: float,
                   real_time_factor: float = 1.0, use_sim_time: bool = False, strict: bool = False,
-                  allow_uncertified: bool = False, prefix: dict | None = None) -> dict:
+                  allow_uncertified: bool = False, prefix: dict | None = None, session_id: str = '') -> dict:
     """The command lines of a session's nodes, in start order (recorder, controller, plant; no recorder when
     mcap_path is None). The plant starts paused and stops after `duration` sim seconds. prefix: node -> argv to put
-    in front (e.g. ['chrt', '-f', '50'])."""
+    in front (e.g. ['chrt', '-f', '50']). session_id: given to every node, which then accept only each other's
+    messages (JointState frame_id, command layout label, plant report)."""
     prefix = prefix or {}
     commands = {}
     if mcap_path is not None:
@@ -156,6 +255,8 @@ def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str,
     commands['plant'] = [str(exes['plant']), '--ros-args', '--params-file', str(plant_file), '-p', f'mode:={mode}',
                          '-p', f'duration:={float(duration)!r}', '-p', 'start_paused:=true',
                          '-p', f'real_time_factor:={float(real_time_factor)!r}']
+    if session_id:
+        commands = {node: argv + ['-p', f'session_id:={session_id}'] for node, argv in commands.items()}
     return {node: list(prefix.get(node, [])) + argv for node, argv in commands.items()}
 
 
@@ -178,14 +279,31 @@ class Session:
         self.participant = None
 
     def start(self) -> None:
+        """Start the node processes; SessionError (nothing started) when the domain already has session nodes or
+        endpoints -- another session, or someone's plant, that this session's nodes would talk to."""
         from ninode_ros.ros_env import Participant
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.participant = Participant('ninode_session', self.env)
+        busy = self.occupants(DISCOVERY_WAIT_S)
+        if busy:
+            raise DomainBusy(f'ROS_DOMAIN_ID={self.env["ROS_DOMAIN_ID"]} is already in use ({"; ".join(busy)}); '
+                             'stop that session or choose another --domain-id')
         for node in self.commands:
             log = open(self.log_dir / f'{node}.log', 'w')
             self.procs[node] = subprocess.Popen(self.commands[node], env=self.env, stdout=log,
                                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             log.close()
+
+    def occupants(self, wait: float) -> list[str]:
+        """What already runs on the domain that a session would collide with (after `wait` s of discovery)."""
+        self.participant.spin_for(wait)
+        names = {name for name, _ in self.participant.node.get_node_names_and_namespaces()} - {'ninode_session'}
+        found = [f'node {name}' for name in sorted(names & SESSION_NODE_NAMES)]
+        for topic in sorted(set(self.topics) | {'/plant/description'}):
+            pubs, _ = self.participant.endpoint_nodes(topic)
+            if pubs - {'ninode_session'}:
+                found.append(f'publishers on {topic}: {sorted(pubs)}')
+        return found
 
     def check_alive(self, except_plant: bool = False) -> None:
         for node, proc in self.procs.items():

@@ -52,8 +52,13 @@ def load_train_config_file(path) -> tuple[dict, dict]:
     """(controller config overrides, training config overrides) from a YAML file (both optional mappings)."""
     if path is None:
         return {}, {}
-    with open(path) as f:
-        doc = yaml.safe_load(f) or {}
+    from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
+    try:        # bounded like a parameter file: size, nesting, list lengths, no aliases
+        data = read_file_bytes(path)
+        check_structure(data, path)
+        doc = yaml.safe_load(data.decode('utf-8')) or {}
+    except (ParameterFileError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise ValueError(str(e).splitlines()[0][:300]) from None
     if not isinstance(doc, dict) or set(doc) - {'controller', 'training'}:
         raise ValueError(f'{path}: expected a mapping with optional keys controller and training')
     controller, training = doc.get('controller') or {}, doc.get('training') or {}

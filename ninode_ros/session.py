@@ -94,7 +94,7 @@ def run(args) -> int:
     if not args.controller.is_file():
         print(f'ninode session: --controller: {args.controller} does not exist', file=sys.stderr)
         return 2
-    problem = argument_problem(args)
+    problem = argument_problem(args) or controller_problem(args.controller, chain, args.allow_uncertified)
     if problem:
         print(f'ninode session: {problem}', file=sys.stderr)
         return 2
@@ -122,6 +122,23 @@ def run(args) -> int:
         return run_on_domain(args, chain, name, mcap_path, log_dir, domain_id)
     finally:
         domain_lock.close()
+
+
+def controller_problem(controller_file, chain, allow_uncertified: bool) -> str | None:
+    """Why the controller file cannot run on this plant (None if it can), checked before any node starts -- the same
+    check the controller node makes (param_file.load_controller against the chain the plant node will read)."""
+    from ninode_ros.jax_config import configure_jax
+    configure_jax()
+    from ninode_ros.certificate import CERTIFIED_FAMILIES
+    from ninode_ros.param_file import ControllerFileError, load_controller
+    try:
+        params, _ = load_controller(controller_file, plant=chain)
+    except ControllerFileError as e:
+        return f'--controller: {e}'
+    if params.kind not in CERTIFIED_FAMILIES and not allow_uncertified:
+        return (f'--controller: a {params.kind} controller has no stability certificate (--allow-uncertified runs '
+                'it anyway)')
+    return None
 
 
 MAX_DURATION_S = 1e6        # sim seconds of one session (5e8 steps at 2 ms)

@@ -99,3 +99,18 @@ def test_two_sessions_started_together_stay_apart(ros_env, tmp_path):
         session = read_session(tmp_path / 'sessions' / f'{name}.mcap')
         stamps = session.joint_states.stamp_ns
         assert len(set(stamps.tolist())) == 1001, name          # 2 s at 2 ms: exactly its own 1001 states
+
+
+def test_the_bypass_file_is_refused_by_the_session_before_any_node_starts(ros_env, tmp_path):
+    """The file that certified the stiff chain while the plant simulated a 20x softer one: the session now reads it
+    as the plant node does (the soft chain) and refuses the controller on it."""
+    bypass = tmp_path / 'bypass.yaml'
+    bypass.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text()
+                      + '/**:\n  ros__parameters:\n    chain:\n      k_linear: [0.75, 0.5, 1.0]\n')
+    command = session_command(tmp_path, 'bypass', duration=10.0)
+    command[command.index('--plant') + 1] = str(bypass)
+    command[command.index('--controller') + 1] = str(REPO / 'params' / 'ninode_3mass_r1.yaml')
+    result = subprocess.run(command, env=ros_env, capture_output=True, text=True, timeout=120)
+    one_line_refusal(result, 'certificate against the plant')
+    assert 'eta = 0.128952' in result.stderr and 'margin = -3.02' in result.stderr
+    assert not (tmp_path / 'sessions' / 'bypass.mcap').exists()

@@ -1,8 +1,8 @@
-"""BiLipNet (math §2.6): orthogonal and MonLipNet layers in alternation, B = U_D o F_D o ... o U_1 o F_1 o U_0.
+"""BiLipNet (docs/model.md §3.4): orthogonal and MonLipNet layers in alternation, B = U_D o F_D o ... o U_1 o F_1 o U_0.
 
 Every F_k has bounds (lower^(1/D), upper^(1/D)) and the orthogonal layers are isometries, so B is bi-Lipschitz with
 the certified bounds `bilipnet_bounds(config)` (the products of the per-layer bounds) for every parameter value.
-`centered_explicit` gives B(x) - B(0): the same bounds, and exactly 0 at x = 0 (math §1.5).
+`centered_explicit` gives B(x) - B(0): the same bounds, and exactly 0 at x = 0 (docs/model.md §3.5).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The generalised Cayley map (math §2.1) and the orthogonal layer built on it (§2.2).
+"""The generalised Cayley map (docs/model.md §3.2) and the orthogonal layer built on it (docs/model.md §3.2).
 
 `cayley(w)` maps ANY real matrix to one with orthonormal columns (tall or square w) or orthonormal rows (wide w);
 the orthogonal layer x -> R x + c with R = cayley(a w / |w|_F) in SO(m) is an isometry for every parameter value.
@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# Frobenius norms below this are treated as this (the map a*w/|w|_F has a singular gradient at w = 0, pitfall P5).
+# Frobenius norms below this are treated as this (the map a*w/|w|_F has a singular gradient at w = 0).
 _NORM_FLOOR = 1e-12
 
 

@@ -1,4 +1,4 @@
-"""The stability certificate of a controller against a plant with constant eta (math §1.4, §3.2, §3.3).
+"""The stability certificate of a controller against a plant with constant eta (docs/model.md §4, §6.2, §6.3).
 
 Every certified family reports (gamma, mu_hi) from its configuration and weights; against a plant with
 V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V (plant_sim.dynamics.plant_eta), the closed loop is globally asymptotically
@@ -9,10 +9,10 @@ stable when
 * ninode: gamma = inverse-Lipschitz bound of G, mu_hi = Lipschitz bound of C_bar2 (certified bounds times the
   learned scale) — Theorem 2.
 * linear_ni, ppf: gamma = 1 and mu_hi = sqrt(lambda_max(Gs(0))), Gs(0) the controller's DC gain, so the test is the
-  DC-gain condition lambda_max(Gs(0)) < eta (linear_ni: condition (b) of §3.2; ppf: Gamma < eta I).
+  DC-gain condition lambda_max(Gs(0)) < eta (linear_ni: condition (b) of docs/model.md §6.2; ppf: Gamma < eta I).
 * lstm: no guarantee, `certificate` returns None.
 
-The stiffness-scaled NINODE (math §1.8, config design_stiffness = K_c) is checked against
+The stiffness-scaled NINODE (docs/model.md §5, config design_stiffness = K_c) is checked against
 eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) in place of eta, and so needs the plant's stiffness matrix K
 (plant_sim.dynamics.plant_stiffness): margin = 1 - mu_hi / (sqrt(eta_S) gamma). `Certificate.eta` is the constant the
 margin was computed with (eta_S for that variant, `constant` = 'eta_S').

@@ -1,4 +1,4 @@
-"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (math §4), every controller at every r.
+"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (docs/model.md §8), every controller at every r.
 
 For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
 J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
@@ -12,7 +12,7 @@ J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
 Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
 trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
 `--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
-`--stiffness-scaled` trains the stiffness-scaled NINODE (math §1.8, certified against the plant's stiffness matrix)
+`--stiffness-scaled` trains the stiffness-scaled NINODE (docs/model.md §5, certified against the plant's stiffness matrix)
 in place of the paper's; results/paper_stiffness_scaled/ holds that full run.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ class Plan:
     """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
     training.DEFAULT_TRAIN_CONFIGS), the initialisations per r (seed, NINODE initial log_scale: None = the default
     training.INITIAL_LOG_SCALE; ignored by the other kinds), the open-loop optimiser's iteration cap, and whether the
-    NINODE is the stiffness-scaled variant (math §1.8; controller config design_stiffness = the plant's K)."""
+    NINODE is the stiffness-scaled variant (docs/model.md §5; controller config design_stiffness = the plant's K)."""
 
     r_values: tuple[float, ...] = PAPER_R
     kinds: tuple[str, ...] = TRAINED_KINDS
@@ -85,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--kinds', nargs='+', choices=TRAINED_KINDS, default=None, help='trained kinds to run')
     parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
     parser.add_argument('--stiffness-scaled', action='store_true',
-                        help='train the stiffness-scaled NINODE (math §1.8) in place of the paper\'s')
+                        help='train the stiffness-scaled NINODE (docs/model.md §5) in place of the paper\'s')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
@@ -210,7 +210,7 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     by = {(row['r'], row['controller']): row for row in rows}
     lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
     if plan.stiffness_scaled:
-        lines += ['NINODE: the stiffness-scaled variant (math §1.8): C2 = K_c^{1/2} C_bar2 with K_c = K, the plant\'s '
+        lines += ['NINODE: the stiffness-scaled variant (docs/model.md §5): C2 = K_c^{1/2} C_bar2 with K_c = K, the plant\'s '
                   'stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) '
                   '(= 1 on this plant).', '']
     lines += ['## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']

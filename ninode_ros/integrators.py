@@ -1,4 +1,4 @@
-"""Fixed-step integrators for the controllers (math §5.1) and the energy-consistent chain step of §5.2.
+"""Fixed-step integrators for the controllers (docs/model.md §7.2–7.4) and the energy-consistent chain step of docs/model.md §7.5.
 
 * `rk4_step`: classic RK4 for x' = f(x) (the controllers hold q inside f over the step). Explicit, 4 evaluations.
 * `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R)(x) grad Phi(x), J and R taken at the
@@ -6,7 +6,7 @@
   Fixed iteration count, so it jits and differentiates like a loop.
 * `implicit_midpoint_linear_step`: x' = x + h (A (x + x')/2 + b), solved exactly; for a quadratic storage it IS the
   discrete gradient step.
-* `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly (§5.2).
+* `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly (docs/model.md §7.5).
 """
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def spring_tension_discrete_gradient(k_linear, k_cubic, delta, delta_next):
 
 
 def chain_discrete_gradient_step(chain: ChainArrays, q, v, force, h, iterations: int = 8):
-    """The chain with force held, stepped energy-consistently (math §5.2), in (q, v) coordinates (p = M v):
+    """The chain with force held, stepped energy-consistently (docs/model.md §7.5), in (q, v) coordinates (p = M v):
 
         q' = q + h (v + v')/2,   M v' = M v + h ( -D^T f_bar(Delta, Delta') - c (v + v')/2 + force )
 

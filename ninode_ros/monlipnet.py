@@ -1,4 +1,4 @@
-"""MonLipNet layer (math §2.3–2.4): a map F: R^m -> R^m that is mu-strongly monotone and nu-Lipschitz for EVERY
+"""MonLipNet layer (docs/model.md §3.3): a map F: R^m -> R^m that is mu-strongly monotone and nu-Lipschitz for EVERY
 parameter value, with (mu, nu) fixed by the configuration.
 
 Explicit form, with gamma = nu - mu and sub-layer widths (n_1, ..., n_L):
@@ -8,7 +8,7 @@ Explicit form, with gamma = nu - mu and sub-layer widths (n_1, ..., n_L):
 
 S and V are built from Cayley maps so that 2I - V - V^T - 2 S S^T >= 0 (the LMI behind the certificate); the activation
 must be slope-restricted in [0, 1] (tanh, softplus, sigmoid; ReLU is excluded because it makes the vector field
-discontinuous, math §1.6). Guarantees: <F(a) - F(b), a - b> >= mu |a - b|^2 and |F(a) - F(b)| <= nu |a - b|.
+discontinuous, docs/model.md §3.10). Guarantees: <F(a) - F(b), a - b> >= mu |a - b|^2 and |F(a) - F(b)| <= nu |a - b|.
 """
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ import jax.numpy as jnp
 
 from ninode_ros.cayley import frobenius_norm, glorot_normal, normalized_cayley
 
-# Smooth activations with slopes in [0, 1] (math §1.6). tanh(0) = 0; the others do not vanish at 0, which is fine:
-# every map that needs F(0) = 0 subtracts its value at 0 (math §1.5).
+# Smooth activations with slopes in [0, 1] (docs/model.md §3.10). tanh(0) = 0; the others do not vanish at 0, which is fine:
+# every map that needs F(0) = 0 subtracts its value at 0 (docs/model.md §3.5).
 ACTIVATIONS = {'tanh': jnp.tanh, 'softplus': jax.nn.softplus, 'sigmoid': jax.nn.sigmoid}
 
 
@@ -55,7 +55,7 @@ class MonLipConfig:
 def init_monlipnet(key, config: MonLipConfig) -> dict:
     """Free parameters: `q` (N x m), `sublayer_k` ((n_k + n_{k-1}) x n_k, scale, bias n_k), `bias` (b_y, m).
 
-    Weights start Glorot-normal, Cayley scales at the weights' Frobenius norm, biases at zero (math §2.3 table).
+    Weights start Glorot-normal, Cayley scales at the weights' Frobenius norm, biases at zero (docs/model.md §3.3).
     """
     widths = config.widths
     keys = jax.random.split(key, len(widths) + 1)

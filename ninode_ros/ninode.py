@@ -1,10 +1,10 @@
-"""The NINODE controller (math §1.2, 1.5, 1.7, 3.1): a negative imaginary neural ODE with a stability certificate.
+"""The NINODE controller (docs/model.md §3.1, §3.5, §3.9, §3.8): a negative imaginary neural ODE with a stability certificate.
 
     x2' = [J2(x2, z) - R2(x2, z)] grad_x2 Phi(x2, q),   Phi(x2, q) = H2(x2) - q^T C2(x2),   y2 = C2(x2)
 
 * H2(x2) = 1/2 |G(x2)|^2 with G = s (B_G - B_G(0)), B_G a BiLipNet certified (gamma0, tau_g gamma0)      (PLNet)
 * C2(x2) = first n rows of s (B_C - B_C(0)), B_C a BiLipNet certified (mu_hi0 / tau_c, mu_hi0)
-  with mu_hi0 = rho sqrt(eta_design) gamma0, and s = exp(log_scale) a learnable common scale (math §1.7)
+  with mu_hi0 = rho sqrt(eta_design) gamma0, and s = exp(log_scale) a learnable common scale (docs/model.md §3.9)
 * J2 = U - U^T (U strictly upper triangular), R2 = L L^T + eps I (L lower triangular), the entries of U and L being
   j_bound tanh(.) and r_bound tanh(.) of one MLP of (x2, z): bounded, so a fixed-rate step stays well inside its
   stability region.
@@ -13,7 +13,7 @@ Guarantees for every weight value: G(0) = 0 and C2(0) = 0 exactly, J2 skew, R2 >
 mu_hi = s mu_hi0 are certified bounds, so mu_hi / (sqrt(eta) gamma) = rho sqrt(eta_design / eta), which is < 1 on every
 plant with eta >= rho^2 eta_design (Theorem 2: the closed loop is globally asymptotically stable).
 
-Stiffness-scaled variant (math §1.8, not in the paper; off by default): with a design stiffness K_c (config
+Stiffness-scaled variant (docs/model.md §5, not in the paper; off by default): with a design stiffness K_c (config
 `design_stiffness`, n x n, symmetric positive definite) the output is C2(x2) = K_c^{1/2} [first n rows of
 s (B_C - B_C(0))](x2), and the certificate compares against eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) of the plant's
 stiffness matrix K (V >= q^T K q / 2, q^T grad V >= q^T K q) in place of eta: mu_hi < sqrt(eta_S) gamma. With K_c = K
@@ -67,7 +67,7 @@ class NinodeConfig:
     gamma0, tau_g: B_G bounds (gamma0, tau_g gamma0); tau_c: B_C bounds (mu_hi0 / tau_c, mu_hi0); jr_hidden: the J/R
     MLP's hidden widths; eps: R2 floor; j_bound, r_bound: bounds on the entries of U and L; z_dim: extra input size;
     integrator: 'rk4' or 'discrete_gradient'; dg_iterations: fixed-point sweeps of the discrete-gradient step.
-    design_stiffness: K_c row-major (n * n values) for the stiffness-scaled variant (math §1.8), empty for the
+    design_stiffness: K_c row-major (n * n values) for the stiffness-scaled variant (docs/model.md §5), empty for the
     paper's version; with it, eta_design is the design value of eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (1 when K_c is
     the plant's K).
     """

@@ -21,7 +21,7 @@ doubles are always written with a decimal point (repr, so they round-trip exactl
 `values_0`, `values_1`, ... (rcl's YAML parser is slow on long arrays).
 
 `plant.stiffness` (the plant's stiffness matrix K, row-major; files written before it existed lack it) is what a
-stiffness-scaled NINODE (config.design_stiffness, math §1.8) is certified against when no plant is given; its stored
+stiffness-scaled NINODE (config.design_stiffness, docs/model.md §5) is certified against when no plant is given; its stored
 `certificate.eta` is then eta_S = lambda_min(K_c^-1/2 K K_c^-1/2).
 """
 from __future__ import annotations

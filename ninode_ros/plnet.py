@@ -1,4 +1,4 @@
-"""PLNet (math §2.7 with x* = 0, c = 0): H(x) = 1/2 |B(x) - B(0)|^2 (a SUM, not a mean: pitfall P1).
+"""PLNet (docs/model.md §3.6 with x* = 0, c = 0): H(x) = 1/2 |B(x) - B(0)|^2 (a SUM, not a mean).
 
 Guarantees for every parameter value, with (lower, upper) the BiLipNet's bounds: H(0) = 0 exactly,
 lower^2/2 |x|^2 <= H(x) <= upper^2/2 |x|^2, and the PL inequality 1/2 |grad H|^2 >= lower^2 H(x).

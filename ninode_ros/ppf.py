@@ -1,4 +1,4 @@
-"""Classic positive position feedback (math §3.3): one second-order filter per channel, in Hamiltonian form.
+"""Classic positive position feedback (docs/model.md §6.3): one second-order filter per channel, in Hamiltonian form.
 
     xi'' + 2 Z Omega xi' + Omega^2 xi = Omega^2 q,   u1 = y2 = Gamma xi,   state x2 = (xi, xi')  (m = 2n)
 

@@ -8,7 +8,7 @@ plant file's initial state when --r is not given. CONFIG.yaml may hold `controll
 merged over the defaults of training.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
 training.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
 weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
---stiffness-scaled (ninode only) trains the stiffness-scaled variant (math §1.8): controller config
+--stiffness-scaled (ninode only) trains the stiffness-scaled variant (docs/model.md §5): controller config
 `design_stiffness: plant`, the plant's stiffness matrix as the design stiffness.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--horizon', type=int, default=None, help='rollout length in steps (default 5000 = 10 s)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the initial weights')
     parser.add_argument('--stiffness-scaled', action='store_true',
-                        help='ninode: the stiffness-scaled variant (math §1.8), certified against the plant\'s '
+                        help='ninode: the stiffness-scaled variant (docs/model.md §5), certified against the plant\'s '
                         'stiffness matrix (design_stiffness: plant)')
     parser.add_argument('--out', required=True, help='output controller parameter file')
     parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')

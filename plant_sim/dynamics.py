@@ -86,7 +86,7 @@ def plant_eta(chain) -> float:
 def plant_stiffness(chain) -> np.ndarray:
     """The certificate's stiffness matrix K = stiffness_matrix(k_linear) (n x n, positive definite): the springs
     harden (k_cubic >= 0), so V(q) >= q^T K q / 2 and q^T grad V(q) >= q^T K q for all q. The stiffness-scaled
-    NINODE (math §1.8) is certified against it; plant_eta is its smallest eigenvalue. chain: ChainDescription or
+    NINODE (docs/model.md §5) is certified against it; plant_eta is its smallest eigenvalue. chain: ChainDescription or
     ChainArrays."""
     return stiffness_matrix(np.asarray(chain.k_linear))
 

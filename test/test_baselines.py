@@ -1,4 +1,4 @@
-"""The baselines (math §3.2, §3.3): the linear NI controller, PPF in Hamiltonian form and the LSTM; exact discrete
+"""The baselines (docs/model.md §6.2, §6.3): the linear NI controller, PPF in Hamiltonian form and the LSTM; exact discrete
 dissipation of implicit midpoint; and the negative controls: controllers violating the DC-gain condition are detected
 unstable by the same harness that passes the certified ones."""
 import jax
@@ -134,7 +134,7 @@ def test_negative_control_linear_controller_violating_the_dc_gain_condition():
 
 
 def test_negative_control_ppf_threshold_at_eta():
-    """Equal gains g: stable below eta = lambda_min(K) = 2.579, unstable above (math §3.3: -0.011 at 2.5,
+    """Equal gains g: stable below eta = lambda_min(K) = 2.579, unstable above (docs/model.md §6.3: -0.011 at 2.5,
     +0.088 at 2.6)."""
     stable, unstable = ppf_with_gain(2.5, **DG), ppf_with_gain(2.6, **DG)
     assert controllers.certificate(stable, ETA).holds and not controllers.certificate(unstable, ETA).holds

@@ -1,4 +1,4 @@
-"""The certificate (math §1.4, §1.7, §3.2, §3.3): computed from the configuration and weights, checked against the
+"""The certificate (docs/model.md §4, §3.9, §6.2, §6.3): computed from the configuration and weights, checked against the
 plant's eta, refused with the numbers named."""
 import math
 

@@ -1,4 +1,4 @@
-"""Guarantees of the layers (math §2, §5.3 item 1): Cayley orthonormality, the MonLipNet LMI, monotonicity and
+"""Guarantees of the layers (docs/model.md §3.2–3.6, §10): Cayley orthonormality, the MonLipNet LMI, monotonicity and
 Lipschitz bounds, BiLipNet Jacobian singular values inside the certified bounds, PLNet zero and growth bounds.
 
 The certificates hold for EVERY parameter value, so the checks run on randomised parameters (not just the init)."""

@@ -1,4 +1,4 @@
-"""Guarantees of the NINODE controller (math §1.4-1.7, §3.1, §5.1-5.3): structure, exact zeros, certified Jacobian
+"""Guarantees of the NINODE controller (docs/model.md §3.5–3.10, §4, §3.8, §7, §10): structure, exact zeros, certified Jacobian
 bounds, positive definite W, exact discrete dissipation, Hurwitz linearisation, differentiable jitted step.
 
 The guarantees hold for EVERY weight value, so the checks run on randomised weights. Jitted functions take the
@@ -178,7 +178,7 @@ ROLLOUT = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
 
 @pytest.mark.parametrize('r', [1.0, 4.0])
 def test_exactly_dissipative_closed_loop_never_increases_w(r):
-    """Math §5.2: discrete-gradient controller + energy-consistent chain, 10 s at h = 2 ms, random weights."""
+    """docs/model.md §7.5: discrete-gradient controller + energy-consistent chain, 10 s at h = 2 ms, random weights."""
     params = random_ninode(60, 0.3, widths=(16, 16), jr_hidden=(32, 32), **DG)   # the default sizes
     q, v, x2, w = ROLLOUT(params, ARRAYS, r * jnp.array([1.0, 2.0, 3.0]), jnp.zeros(3), 5000, 0.002)
     w = np.asarray(w)

@@ -1,4 +1,4 @@
-"""The stiffness-scaled NINODE (math §1.8): C2 = K_c^{1/2} C_bar2, certified by mu_hi < sqrt(eta_S) gamma with
+"""The stiffness-scaled NINODE (docs/model.md §5): C2 = K_c^{1/2} C_bar2, certified by mu_hi < sqrt(eta_S) gamma with
 eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}). Pins the constant, the output map, the certificate (it needs the plant's
 stiffness matrix), positive definite W and a Hurwitz closed loop for random weights, the parameter file (design and
 plant stiffness recorded, stored eta_S re-checked), and that paper-version files are unchanged."""

@@ -10,10 +10,13 @@ certificate). The node declares `controller.type` (the family), `controller.cont
 `controller.config.*`, `controller.certificate.*` and `controller.plant.*` (read-only, so `ros2 param get/dump` show
 what runs); a value given on the command line that disagrees with the file is refused.
 
-Parameters
+Parameters (all read-only: they act at start). A parameter override this node does not know, outside the
+controller file's `controller.*` tables (read by param_file.load_controller), e.g. `mdoe` or `plant_params_fil`,
+ends the process with exit code 2 and one line naming it (use_sim_time and qos_overrides.* are allowed).
   controller_file       see above
   plant_params_file     the plant's parameter file: the certificate is checked against its eta, its content hash
-                        against the one recorded in the controller file, its n and timestep against the controller
+                        against the one recorded in the controller file, its n and timestep against the controller;
+                        the plant report must describe this chain (same content hash)
   plant_eta             the plant constant when there is no plant file (0 = unset); without either, the eta recorded
                         in the controller file (`controller.plant.eta`) is used, with a warning. A stiffness-scaled
                         NINODE (config.design_stiffness, math §1.8) is certified against the plant's stiffness matrix:
@@ -30,6 +33,26 @@ Parameters
   z                     constant extra input for controllers with z_dim > 0 (default zeros)
   state_topic           measurement topic (default /joint_states)
   qos_depth             history depth of the reliable publishers/subscription (default 1000)
+  session_id            the session (default '': none). Non-empty: only JointStates with header.frame_id equal to it
+                        are used (others counted as foreign_measurements), and commands and state are published with
+                        layout.dim = [MultiArrayDimension(label=session_id, size=len, stride=len)] (empty layout
+                        without a session). At most 256 characters.
+  require_plant_report  (default true) apply no force until a plant report of this session matched, see below;
+                        false: control starts at once (warned; for plants that publish no report), and a report
+                        that arrives is still checked
+  max_abs_position      m (default DEFAULT_MAX_ABS_POSITION = 1000: the paper's chain moves a few metres, so a
+                        reading beyond 1 km is a sensor fault or forged); a measurement with a |position| beyond it
+                        is invalid (zero force). inf: no bound beyond finiteness
+
+The plant report (plant_sim.plant_report, topic /plant/description, subscribed reliable + transient local so a report
+published before the controller started arrives too): a report whose session_id is non-empty and not this node's is
+foreign (ignored, counted); an invalid one is ignored, logged and counted. A report of this session must describe
+the plant the controller is certified for: with plant_params_file, the same chain (plant_report.mismatch); without,
+the certificate must hold against the reported eta (and stiffness matrix for a stiffness-scaled NINODE). Until one
+matched, no control is applied: lockstep does not answer a state (the plant publishes it again every
+lockstep_resend_period, so the loop starts with the first state after the report, deterministically), realtime
+publishes zero force. A report that does not match -- at any time -- is logged as an error naming both plants, zero
+force is published, and the node exits with code 2 and `controller: error: plant report: ...`.
 
 Topics (all reliable): subscribes `state_topic` (sensor_msgs/JointState; positions matched to mass_1..mass_n by
 name, or taken in order when names are empty); publishes `/ninode_controller/commands` (Float64MultiArray, one force
@@ -38,11 +61,15 @@ per joint), `/ninode_controller/state` (Float64MultiArray: x2 after the step), `
 Service `~/reset` (std_srvs/Trigger): x2 back to the initial state.
 
 Guarantees: nothing runs unless the file validates (shapes, finite weights, hash, certificate against the plant
-eta; exit code 2 and a message naming the numbers otherwise); the step is controllers.step, compiled once (AOT)
-before the first tick; a stale (older than measurement_timeout), non-finite or wrong-size measurement gives zero
-force (warned, 1/s) and does not advance x2, and control resumes with the next valid measurement; a published force
-is always finite (a non-finite step result publishes zero and keeps x2).
-At exit the node prints one line `controller: summary {json}` (ticks, late ticks, compute-time percentiles, ...).
+eta; exit code 2 and a message naming the numbers otherwise) and, with require_plant_report, the running plant's
+report matched; the step is controllers.step, compiled once (AOT) before the first tick; a stale (older than
+measurement_timeout), non-finite, implausible (beyond max_abs_position), wrong-size or duplicate-name measurement
+gives zero force (warned, 1/s) and does not advance x2, and control resumes with the next valid measurement; a
+measurement stamped before the last one used is not used (old_stamps), nor, with use_sim_time, one stamped more
+than one period after the sim clock (future_stamps); every published number is finite (a non-finite step result
+publishes zero force and keeps x2; a non-finite H2 is not published, counted as nonfinite_storage).
+At exit the node prints one line `controller: summary {json}` (ticks, late ticks, compute-time percentiles, counts of
+the measurements and reports not used, ...). Exit codes: 0, or 2 for a refusal (one line `controller: error: ...`).
 """
 from __future__ import annotations
 
@@ -61,18 +88,27 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 from std_srvs.srv import Trigger
 
 from ninode_ros.ros_env import spin_until_done, stopped_by_signal
+from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport, PlantReportError, mismatch
 
 NODE_NAME = 'ninode_controller'
 MODES = ('realtime', 'lockstep')
 WARN_PERIOD = 1.0
 COMPUTE_TIMES_KEPT = 200_000   # compute-time percentiles are over the last this many ticks
+DEFAULT_MAX_ABS_POSITION = 1000.0   # m: the paper's chain moves a few metres; a reading beyond 1 km is a fault
+MAX_SESSION_ID_LENGTH = 256         # as plant_sim.plant_report accepts
+REPORT_QUEUE_DEPTH = 10             # reports kept for the callback: one per plant on the domain
+# Parameter overrides allowed without a declaration: the controller file's own tables (read by
+# param_file.load_controller) and rclpy's QoS overrides.
+ALLOWED_EXTRA_PARAMETER_PREFIXES = ('controller.', 'qos_overrides.')
+EXIT_REFUSED = 2
 RCLError = _rclpy.RCLError
 
 
@@ -97,14 +133,14 @@ def params_files_from_args(argv) -> list[str]:
 def controller_file_from_args(argv) -> str:
     """The single --params-file that holds a `controller` section for ninode_controller (ControllerStartError if
     there is none or more than one)."""
-    from plant_sim.chain import ChainDescriptionError, load_yaml, ros_parameters
+    from ninode_ros.param_file import ControllerFileError, controller_section
     candidates = []
     for path in params_files_from_args(argv):
         try:
-            if 'controller' in ros_parameters(load_yaml(path), NODE_NAME, path):
-                candidates.append(path)
-        except ChainDescriptionError:
+            controller_section(path)
+        except ControllerFileError:
             continue
+        candidates.append(path)
     if len(candidates) != 1:
         raise ControllerStartError(
             'no controller file: pass it as --ros-args --params-file <controller.yaml> (a file written by '
@@ -141,23 +177,32 @@ class ControllerNode(Node):
         from ninode_ros.jax_config import configure_jax
         configure_jax()
         from ninode_ros import controllers
-        from ninode_ros.certificate import describe, stiffness_scaled
+        from ninode_ros.certificate import CERTIFIED_FAMILIES, describe, stiffness_scaled
         from ninode_ros.param_file import ControllerFileError, load_controller
-        from plant_sim.chain import ChainDescriptionError, load_chain, load_yaml, ros_parameters
+        from plant_sim.chain import ChainDescriptionError, load_chain
         from plant_sim.dynamics import plant_eta
 
         log = self.get_logger()
-        controller_file = self._declare('controller_file', '')
-        plant_file = self._declare('plant_params_file', '')
-        eta_param = float(self._declare('plant_eta', 0.0))
-        strict = self._declare('strict', False)
-        require_certificate = self._declare('require_certificate', True)
-        self.mode = self._declare('mode', 'realtime')
-        rate_hz = float(self._declare('rate_hz', 500.0))
-        self.measurement_timeout = float(self._declare('measurement_timeout', 0.05))
-        z_param = self.declare_parameter('z', None, ParameterDescriptor(dynamic_typing=True, read_only=True)).value
-        state_topic = self._declare('state_topic', '/joint_states')
-        qos_depth = self._declare('qos_depth', 1000)
+        controller_file = self._declare('controller_file', '', 'the controller file (default: the --params-file '
+                                        'holding a controller section)')
+        plant_file = self._declare('plant_params_file', '', 'the plant parameter file the certificate is checked on')
+        eta_param = float(self._declare('plant_eta', 0.0, 'plant constant eta when there is no plant file (0 = unset)'))
+        strict = self._declare('strict', False, 'refuse a plant whose hash differs from the recorded one')
+        require_certificate = self._declare('require_certificate', True, 'refuse a controller without a certificate')
+        self.mode = self._declare('mode', 'realtime', "'realtime' or 'lockstep'")
+        rate_hz = float(self._declare('rate_hz', 500.0, 'ticks per second; h = 1 / rate_hz'))
+        self.measurement_timeout = float(self._declare('measurement_timeout', 0.05,
+                                                       's after which the last measurement is stale'))
+        z_param = self.declare_parameter('z', None, ParameterDescriptor(
+            dynamic_typing=True, read_only=True, description='constant extra input (default zeros)')).value
+        state_topic = self._declare('state_topic', '/joint_states', 'measurement topic (sensor_msgs/JointState)')
+        qos_depth = self._declare('qos_depth', 1000, 'history depth of the publishers and the subscription')
+        self.session_id = self._declare('session_id', '', 'session: JointState frame_id used, command label sent')
+        require_plant_report = self._declare('require_plant_report', True,
+                                             'apply no force before the plant report matched the certified plant')
+        self.max_abs_position = float(self._declare('max_abs_position', DEFAULT_MAX_ABS_POSITION,
+                                                    'm; a measured |position| beyond it is invalid'))
+        self._refuse_unknown_parameters()
         if self.mode not in MODES:
             raise ControllerStartError(f'mode = {self.mode!r}: must be one of {list(MODES)}')
         if not (math.isfinite(rate_hz) and rate_hz > 0):
@@ -168,6 +213,11 @@ class ControllerNode(Node):
             raise ControllerStartError(f'qos_depth = {qos_depth}: must be >= 1')
         if not (math.isfinite(eta_param) and eta_param >= 0):
             raise ControllerStartError(f'plant_eta = {eta_param}: must be positive (or 0 = unset)')
+        if not self.max_abs_position > 0:
+            raise ControllerStartError(f'max_abs_position = {self.max_abs_position}: must be > 0 m (inf = no bound)')
+        if len(self.session_id) > MAX_SESSION_ID_LENGTH:
+            raise ControllerStartError(f'session_id: {len(self.session_id)} characters, at most '
+                                       f'{MAX_SESSION_ID_LENGTH}')
 
         # -- the controller file, validated against the plant ------------------------------------------------------
         if not controller_file:
@@ -183,7 +233,7 @@ class ControllerNode(Node):
             params, metadata = load_controller(controller_file, plant=chain)
         except ControllerFileError as e:
             raise ControllerStartError(str(e)) from None
-        section = ros_parameters(load_yaml(controller_file), NODE_NAME, controller_file)['controller']
+        section = metadata['section']
         cert = metadata['certificate']
         stiffness = None          # the plant's stiffness matrix when there is no plant file (stiffness-scaled NINODE)
         if chain is not None:
@@ -231,6 +281,14 @@ class ControllerNode(Node):
             log.warn(f'{params.kind} controller: NO stability certificate (require_certificate is false)')
         self.certificate = cert
         self._declare_configuration(declared_config_parameters(params, metadata, section))
+        # what a plant report is checked against (check_plant_report)
+        self.params = params
+        self.plant_chain = chain
+        self.plant_file = plant_file
+        self.certified_against = (eta, eta_source)
+        self.certified_kind = params.kind in CERTIFIED_FAMILIES
+        self.recorded_plant_hash = metadata['plant_hash']
+        self.stiffness_scaled = stiffness_scaled(params)
 
         n = params.config.n
         self.n = n
@@ -268,32 +326,53 @@ class ControllerNode(Node):
         self.storage_pub = self.create_publisher(Float64, '~/storage', qos)
         self.tick_time_pub = self.create_publisher(Float64, '~/tick_time', qos)
         self.create_subscription(JointState, state_topic, self.on_measurement, qos)
+        report_qos = QoSProfile(depth=REPORT_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.create_subscription(String, PLANT_REPORT_TOPIC, self.on_plant_report, report_qos)
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.use_sim_time = self.get_parameter('use_sim_time').value
-        self.zero_force = [0.0] * n
+        self.command_layout = self._session_layout(n)
+        self.state_layout = self._session_layout(self.x2.size)
+        self.zero_command = Float64MultiArray(layout=self.command_layout, data=[0.0] * n)
         self.latest_q = None          # last valid positions (np array)
         self.latest_stamp_ns = None   # its header stamp
         self.latest_received = None   # steady time (s) when it arrived
-        self.last_answered_stamp = None
+        self.last_used_stamp_ns = None   # stamp of the last measurement used (lockstep: answered)
         self.last_problem = None
+        self.require_plant_report = require_plant_report
+        self.plant_report = None      # the accepted PlantReport
+        self.control_enabled = not require_plant_report   # False until a plant report matched (or after a mismatch)
+        self.failure = None           # why the node stopped (a plant report that does not match), or None
+        self.finished = Future()      # done when the node must stop
+        self.next_warning = {}        # kind -> monotonic time before which it is not logged again
         self.stats = {'ticks': 0, 'zero_force_ticks': 0, 'invalid_measurements': 0, 'stale_ticks': 0,
-                      'nonfinite_outputs': 0, 'repeated_stamps': 0, 'releases': 0, 'on_time_releases': 0,
-                      'missed_releases': 0}
+                      'nonfinite_outputs': 0, 'nonfinite_storage': 0, 'repeated_stamps': 0, 'old_stamps': 0,
+                      'future_stamps': 0, 'foreign_measurements': 0, 'measurements_before_report': 0,
+                      'plant_reports': 0, 'foreign_reports': 0, 'invalid_reports': 0,
+                      'releases': 0, 'on_time_releases': 0, 'missed_releases': 0}
         self.compute_times = collections.deque(maxlen=COMPUTE_TIMES_KEPT)
         self.grid_start_ns = None     # wall-clock mode: scheduled time of release 0
         self.last_slot = -1
         self.zero_kind = None         # why the last ticks published zero force (None: they did not)
         self.zero_run = 0
         self.period_ns = round(1e9 / rate_hz)
+        self.h_ns = round(self.h * 1e9)   # one period of the loop: the future-stamp tolerance with use_sim_time
         self.next_release_ns = None
         self.sim_now_ns = None
-        if self.mode == 'realtime' and self.use_sim_time:
+        if self.use_sim_time:
             # rclpy's sim-time timers skip ticks (its /clock subscription is best effort, depth 1; measured 5-60 %
-            # lost): tick on a reliable /clock subscription instead, once per period boundary the clock crosses
+            # lost): realtime ticks on a reliable /clock subscription instead, once per period boundary the clock
+            # crosses; in lockstep the subscription only gives the sim time the measurement stamps are checked on
             self.create_subscription(ClockMsg, '/clock', self.on_clock, qos)
         elif self.mode == 'realtime':
             self.timer = self.create_timer(1.0 / rate_hz, self.on_timer,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if not require_plant_report:
+            log.warn(f'require_plant_report is false: control starts without a plant report on {PLANT_REPORT_TOPIC}, '
+                     'so nothing checks that the running plant is the certified one (a report that arrives is '
+                     'still checked)')
+        else:
+            log.info(f'waiting for the plant report on {PLANT_REPORT_TOPIC} before applying any force')
 
     # -- parameters ------------------------------------------------------------------------------------------------
     def _check_certificate(self, params, eta, eta_source, stiffness=None):
@@ -307,8 +386,20 @@ class ControllerNode(Node):
         self.get_logger().info(f'certificate holds: {describe(cert)} ({eta_source})')
         return cert
 
-    def _declare(self, name, default):
-        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True)).value
+    def _declare(self, name, default, description):
+        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
+                                                                         description=description)).value
+
+    def _refuse_unknown_parameters(self) -> None:
+        """ControllerStartError naming the first parameter override (-p or params file) that this node does not
+        declare; names under `controller.` belong to the controller file and are read by its loader."""
+        unknown = sorted(name for name in self._parameter_overrides
+                         if name not in self._parameters and not name.startswith(ALLOWED_EXTRA_PARAMETER_PREFIXES))
+        if unknown:
+            raise ControllerStartError(f'unknown parameter {unknown[0]!r}'
+                                       + (f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1
+                                          else '')
+                                       + f'; known: {sorted(self._parameters)} and controller.* from the file')
 
     def _declare_configuration(self, values: dict) -> None:
         for name, value in values.items():
@@ -317,12 +408,96 @@ class ControllerNode(Node):
                 raise ControllerStartError(f'parameter {name} = {declared!r} disagrees with {self.controller_file} '
                                            f'({value!r}); pass that file as --params-file')
 
+    def _session_layout(self, size: int) -> MultiArrayLayout:
+        """The layout of a published array: one dimension labelled with the session id, or none without one."""
+        if not self.session_id:
+            return MultiArrayLayout()
+        return MultiArrayLayout(dim=[MultiArrayDimension(label=self.session_id, size=size, stride=size)])
+
+    def _warn_due(self, kind: str) -> bool:
+        """Whether a message of this kind may be logged now (at most once per WARN_PERIOD); checked before the
+        message is formatted."""
+        now = time.monotonic()
+        if now < self.next_warning.get(kind, 0.0):
+            return False
+        self.next_warning[kind] = now + WARN_PERIOD
+        return True
+
+    # -- the plant report -------------------------------------------------------------------------------------------
+    def on_plant_report(self, msg: String) -> None:
+        """Check a plant report: a foreign one (another non-empty session_id) is ignored, an invalid one ignored and
+        logged; one of this session that is not the certified plant stops the node (exit 2). The first matching one
+        starts the control."""
+        if self.failure is not None:
+            return
+        try:
+            report = PlantReport.from_json(msg.data)
+        except PlantReportError as e:
+            self.stats['invalid_reports'] += 1
+            if self._warn_due('invalid report'):
+                self.get_logger().error(f'ignored an invalid message on {PLANT_REPORT_TOPIC}: {e}')
+            return
+        if report.session_id and report.session_id != self.session_id:
+            self.stats['foreign_reports'] += 1
+            if self._warn_due('foreign report'):
+                self.get_logger().info(f'ignored the plant report of session {report.session_id!r} '
+                                       f'({self.stats["foreign_reports"]} foreign so far)')
+            return
+        self.stats['plant_reports'] += 1
+        problem = self.plant_report_problem(report)
+        if problem is not None:
+            self.fail(f'plant report: {problem}')
+            return
+        if self.plant_report is None or self.plant_report.content_hash != report.content_hash:
+            self.get_logger().info(f'plant report: the running plant {report.content_hash[:12]} (eta = '
+                                   f'{report.eta:.6g}, force_limit {report.force_limit:.6g} N) is the certified one; '
+                                   'control starts')
+        self.plant_report = report
+        self.control_enabled = True
+
+    def plant_report_problem(self, report: PlantReport) -> str | None:
+        """Why the reported plant is not one this controller is certified for (None when it is): with a plant file,
+        the same chain (content hash, n); without one, the certificate re-checked against the reported eta (and
+        stiffness matrix for a stiffness-scaled NINODE)."""
+        from ninode_ros.certificate import CertificateError, check_certificate
+        eta, eta_source = self.certified_against
+        if self.plant_chain is not None:
+            why = mismatch(report, self.plant_chain)
+            return None if why is None else f'{why} (the chain of plant_params_file {self.plant_file})'
+        if report.chain.n != self.n:
+            return f'the plant simulates {report.chain.n} masses, the controller drives {self.n}'
+        if self.certified_kind:
+            stiffness = report.stiffness if self.stiffness_scaled else None
+            try:
+                check_certificate(self.params, report.eta, stiffness)
+            except CertificateError as e:
+                return (f'the running plant {report.content_hash[:12]} (eta = {report.eta:.6g}) fails the certificate '
+                        f'that was checked at start against eta = {eta:.6g} ({eta_source}): {e}')
+        if self.recorded_plant_hash is not None and self.recorded_plant_hash != report.content_hash:
+            self.get_logger().warn(f'the running plant {report.content_hash[:12]} is not the plant the controller was '
+                                   f'made for ({self.recorded_plant_hash[:12]}); its certificate holds on it')
+        if self.mode == 'lockstep' and abs(report.chain.timestep - self.h) > 1e-9 * self.h:
+            self.get_logger().warn(f'lockstep: the plant steps h = {report.chain.timestep} s, the controller '
+                                   f'h = {self.h} s (set rate_hz or plant_params_file)')
+        return None
+
+    def fail(self, message: str) -> None:
+        """Stop applying control for good: log the message, publish zero force, end the node (main exits 2)."""
+        self.failure = message
+        self.control_enabled = False
+        self.get_logger().error(message)
+        self.command_pub.publish(self.zero_command)
+        if not self.finished.done():
+            self.finished.set_result(None)
+
     # -- measurements and ticks -----------------------------------------------------------------------------------
     def measurement_problem(self, msg: JointState):
         """(positions, None) for a usable measurement, or (None, why not)."""
         if msg.name and list(msg.name) != self.joint_names:
             if len(msg.name) != len(msg.position) or not set(self.joint_names) <= set(msg.name):
                 return None, f'joints {list(msg.name)} do not cover the controller joints {self.joint_names}'
+            if len(set(msg.name)) != len(msg.name):
+                return None, f'duplicate joint names in {list(msg.name)}'
             index = {name: i for i, name in enumerate(msg.name)}
             q = np.array([msg.position[index[name]] for name in self.joint_names], float)
         else:
@@ -331,21 +506,44 @@ class ControllerNode(Node):
             q = np.array(msg.position, float)
         if not np.all(np.isfinite(q)):
             return None, f'non-finite position(s) {q.tolist()}'
+        if not np.all(np.abs(q) <= self.max_abs_position):
+            return None, f'position(s) {q.tolist()} beyond max_abs_position {self.max_abs_position} m'
         return q, None
 
+    def stamp_usable(self, stamp_ns: int) -> bool:
+        """Whether a measurement stamp may be used: not older than the last one used, and with use_sim_time not more
+        than one period ahead of the sim clock (counted when not)."""
+        if self.last_used_stamp_ns is not None and stamp_ns < self.last_used_stamp_ns:
+            self.stats['old_stamps'] += 1
+            return False
+        if self.use_sim_time and stamp_ns > (self.sim_now_ns or 0) + self.h_ns:
+            self.stats['future_stamps'] += 1
+            return False
+        return True
+
     def on_measurement(self, msg: JointState) -> None:
+        if self.session_id and msg.header.frame_id != self.session_id:
+            self.stats['foreign_measurements'] += 1
+            return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         if self.mode == 'lockstep':
-            if stamp_ns == self.last_answered_stamp:
+            if not self.control_enabled:       # no answer: the plant sends the state again (lockstep_resend_period)
+                self.stats['measurements_before_report'] += 1
+                return
+            if stamp_ns == self.last_used_stamp_ns:
                 self.stats['repeated_stamps'] += 1
                 return
-            self.last_answered_stamp = stamp_ns
+            if not self.stamp_usable(stamp_ns):
+                return
+            self.last_used_stamp_ns = stamp_ns
             q, problem = self.measurement_problem(msg)
             if problem is not None:
                 self.stats['invalid_measurements'] += 1
                 self.publish_zero(f'invalid measurement: {problem}')
             else:
                 self.compute_and_publish(q)
+            return
+        if not self.stamp_usable(stamp_ns):
             return
         q, problem = self.measurement_problem(msg)
         if problem is not None:
@@ -355,13 +553,17 @@ class ControllerNode(Node):
             return
         self.latest_q = q
         self.latest_stamp_ns = stamp_ns
+        self.last_used_stamp_ns = stamp_ns
         self.latest_received = time.monotonic()
         self.last_problem = None
 
     def on_clock(self, msg: ClockMsg) -> None:
-        """use_sim_time: tick when sim time reaches the next release (period boundaries skipped are counted)."""
+        """use_sim_time: note the sim time; realtime: tick when sim time reaches the next release (period boundaries
+        skipped are counted)."""
         now = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
         self.sim_now_ns = now
+        if self.mode != 'realtime':
+            return
         if self.next_release_ns is None:
             self.next_release_ns = now
         if now < self.next_release_ns - self.period_ns:     # the clock went back: start over
@@ -387,8 +589,13 @@ class ControllerNode(Node):
         self.stats['releases'] = self.last_slot + 1
 
     def tick(self) -> None:
-        """One realtime tick from the latest measurement held (zero force if there is none, or it is stale)."""
-        if self.latest_q is None:
+        """One realtime tick from the latest measurement held (zero force if there is none, it is stale, or no plant
+        report matched yet)."""
+        if self.failure is not None:
+            return
+        if not self.control_enabled:
+            self.publish_zero(f'no plant report yet (waiting for {PLANT_REPORT_TOPIC})')
+        elif self.latest_q is None:
             self.publish_zero(f'invalid measurement: {self.last_problem}' if self.last_problem
                               else 'no measurement yet')
         elif self.measurement_age() > self.measurement_timeout:
@@ -405,6 +612,8 @@ class ControllerNode(Node):
         return time.monotonic() - self.latest_received
 
     def compute_and_publish(self, q) -> None:
+        """One step from q; publishes the force, x2, H2(x2) and the compute time -- every number finite: a non-finite
+        force or x2 publishes zero force and keeps x2; a non-finite H2 alone is not published (counted)."""
         t0 = time.perf_counter()
         x2_next, force, h2 = self.compiled_tick(self.x2, q)
         force = np.asarray(force)
@@ -415,43 +624,59 @@ class ControllerNode(Node):
             self.publish_zero(f'the step gave a non-finite result (force {force.tolist()}); x2 kept')
             return
         self.x2 = x2_next
-        self.command_pub.publish(Float64MultiArray(data=force.tolist()))
+        self.command_pub.publish(Float64MultiArray(layout=self.command_layout, data=force.tolist()))
         if self.zero_kind is not None:
             self.get_logger().info(f'control resumed after {self.zero_run} zero-force ticks')
             self.zero_kind, self.zero_run = None, 0
         self.stats['ticks'] += 1
         self.compute_times.append(compute)
-        self.state_pub.publish(Float64MultiArray(data=x2_next.tolist()))
-        self.storage_pub.publish(Float64(data=float(h2)))
-        self.tick_time_pub.publish(Float64(data=compute))
+        self.state_pub.publish(Float64MultiArray(layout=self.state_layout, data=x2_next.tolist()))
+        h2 = float(h2)
+        if math.isfinite(h2):
+            self.storage_pub.publish(Float64(data=h2))
+        else:
+            self.stats['nonfinite_storage'] += 1
+            if self._warn_due('storage'):
+                self.get_logger().warn(f'storage H2(x2) = {h2} not published ({self.stats["nonfinite_storage"]} '
+                                       'so far); force and x2 are finite')
+        self.tick_time_pub.publish(Float64(data=compute))     # a perf_counter difference: always finite
 
     def publish_zero(self, reason: str) -> None:
         """Publish zero force; warn at once when the reason changes, then at most once per WARN_PERIOD."""
-        self.command_pub.publish(Float64MultiArray(data=self.zero_force))
+        self.command_pub.publish(self.zero_command)
         self.stats['ticks'] += 1
         self.stats['zero_force_ticks'] += 1
         self.zero_run += 1
         kind = reason.split(':')[0].split('(')[0].strip()
         if kind != self.zero_kind:
             self.zero_kind = kind
+            self.next_warning['zero force'] = time.monotonic() + WARN_PERIOD
             self.get_logger().warn(f'zero force: {reason}')
-        else:
-            self.get_logger().warn(f'zero force: {reason} ({self.zero_run} ticks so far)',
-                                   throttle_duration_sec=WARN_PERIOD)
+        elif self._warn_due('zero force'):
+            self.get_logger().warn(f'zero force: {reason} ({self.zero_run} ticks so far)')
 
     def on_reset(self, request, response):
         self.x2 = self.x2_initial.copy()
         response.success, response.message = True, 'controller state reset to x2 = 0'
         return response
 
+    def flush(self, timeout: float = 0.5) -> None:
+        """Wait (bounded) until every reliable subscriber acknowledged the last command."""
+        from rclpy.duration import Duration
+        self.command_pub.wait_for_all_acked(Duration(seconds=timeout))
+
     def summary(self) -> dict:
         """Counters and figures of the run. late_ticks: wall-clock releases not served on time; missed_releases:
-        sim-time period boundaries without a tick; compute_*: the compiled step, over the last COMPUTE_TIMES_KEPT."""
+        sim-time period boundaries without a tick; compute_*: the compiled step, over the last COMPUTE_TIMES_KEPT;
+        measurements not used: foreign_measurements (other session), measurements_before_report (lockstep),
+        repeated_stamps, old_stamps, future_stamps, invalid_measurements; plant_reports / foreign_reports /
+        invalid_reports: reports received; nonfinite_storage: H2 values not published."""
         times = np.array(self.compute_times) if self.compute_times else np.zeros(1)
         out = dict(self.stats)
         wall_clock = self.mode == 'realtime' and not self.use_sim_time
         out.update({
-            'mode': self.mode, 'h': self.h, 'use_sim_time': bool(self.use_sim_time),
+            'mode': self.mode, 'h': self.h, 'use_sim_time': bool(self.use_sim_time), 'session_id': self.session_id,
+            'plant_hash': self.plant_report.content_hash if self.plant_report is not None else None,
             'late_ticks': out['releases'] - out['on_time_releases'],
             'compute_p50_s': float(np.percentile(times, 50)), 'compute_p99_s': float(np.percentile(times, 99)),
             'compute_max_s': float(times.max()),
@@ -466,18 +691,23 @@ def main(args=None) -> int:
         rclpy.init(args=args)
     except RCLError as e:
         print(f'controller: error: {e}', file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     node = None
+    code = 0
     try:
         node = ControllerNode(args)
         executor = EventsExecutor()
         executor.add_node(node)
-        spin_until_done(executor)
+        spin_until_done(executor, node.finished)
+        if node.failure is not None:
+            node.flush()
+            print(f'controller: error: {node.failure}', file=sys.stderr)
+            code = EXIT_REFUSED
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ControllerStartError, InvalidParameterTypeException, InvalidParameterValueException) as e:
         print(f'controller: error: {e}', file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except Exception:
         if not stopped_by_signal():
             raise
@@ -485,7 +715,7 @@ def main(args=None) -> int:
         if node is not None and hasattr(node, 'stats'):
             print(f'controller: summary {json.dumps(node.summary())}', file=sys.stderr, flush=True)
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == '__main__':

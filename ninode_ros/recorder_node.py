@@ -1,12 +1,20 @@
 """ROS 2 node `recorder`: records the session topics into ONE rosbag2-compatible MCAP file.
 
-Parameters
+Parameters (all read-only: they act at start)
   output                  path of the .mcap file (default sessions/session_<UTC timestamp>.mcap); never overwritten
   topics                  string array of "name:type" (default mcap_schema.DEFAULT_SESSION_TOPICS)
   plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
   controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
   flush_period            s between forced chunk boundaries (default 0.5, at most 1.0)
   queue_depth             subscription history depth (default 1000)
+  session_id              the session to record (default '': every message). Non-empty: messages of
+                          other sessions sharing the ROS domain are dropped and counted (per topic, in the closing
+                          line `recorder: closed ...: messages {...}, foreign dropped {...}`), decided from the raw CDR
+                          bytes without deserializing: sensor_msgs/JointState by header.frame_id, std_msgs/
+                          Float64MultiArray by the label of the first layout dimension (a message without one is not
+                          of the session), the plant report (/plant/description) by its JSON session_id. Messages of
+                          other types (/clock, the Float64 diagnostics) carry no session and are all recorded: sessions
+                          that share a domain share those topics.
 
 The file (docs/ros2-conventions.md §2): profile `ros2`; one `ros2msg` schema per type with the full dependency text
 (mcap_schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles` (the QoS the
@@ -24,22 +32,27 @@ SIGINT/SIGTERM close a valid file with summary and statistics.
 
 QoS, as rosbag2 adapts it: a topic is subscribed once a publisher of the configured type appears (polled every
 0.1 s); the subscription is reliable if every publisher offers reliable, otherwise best effort (which matches both),
-and transient_local only if every publisher offers it. A best-effort publisher appearing later on a reliable
-subscription makes the recorder resubscribe best effort.
+and transient_local only if every publisher offers it -- so a recorder that starts after the plant still gets the
+plant report (reliable + transient local, published once). A best-effort (or volatile) publisher appearing later on a
+reliable (or transient-local) subscription makes the recorder resubscribe best effort (volatile): a transient-local
+subscription does not match a volatile publisher.
 """
 from __future__ import annotations
 
 import datetime
 import functools
 import importlib
+import json
 import os
 import signal
+import struct
 import sys
 import time
 from pathlib import Path
 
 import rclpy
 from rclpy.clock import Clock, ClockType
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -49,6 +62,7 @@ from mcap.writer import CompressionType, Writer
 
 from ninode_ros import mcap_schema as ms
 from ninode_ros.ros_env import stopped_by_signal
+from plant_sim.plant_report import PLANT_REPORT_TOPIC
 
 DEFAULT_FLUSH_PERIOD = 0.5
 MAX_FLUSH_PERIOD = 1.0
@@ -56,6 +70,10 @@ DEFAULT_QUEUE_DEPTH = 1000
 DISCOVERY_PERIOD = 0.1
 CHUNK_SIZE = 1024 * 1024
 LIBRARY = 'ninode_ros recorder'
+MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
+ENCAPSULATION = 4                 # CDR encapsulation header bytes
+JOINT_STATE_FRAME_ID_AT = ENCAPSULATION + 8        # after header.stamp (int32 sec, uint32 nanosec)
+MULTI_ARRAY_DIM_COUNT_AT = ENCAPSULATION           # layout.dim: uint32 count, then the first label
 
 
 class RecorderError(ValueError):
@@ -75,6 +93,44 @@ def adapted_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE)
+
+
+def _cdr_strings(text: str) -> tuple[bytes, bytes]:
+    """`text` as a CDR string (uint32 length incl. the NUL, bytes, NUL), little and big endian."""
+    encoded = text.encode('utf-8') + b'\0'
+    return struct.pack('<I', len(encoded)) + encoded, struct.pack('>I', len(encoded)) + encoded
+
+
+def session_filter(topic: str, type_name: str, session_id: str):
+    """A function raw CDR bytes -> whether the message belongs to `session_id`, or None for a topic whose messages
+    carry no session (all recorded). Cheap: a slice comparison (the report, rare, is parsed as JSON)."""
+    little, big = _cdr_strings(session_id)
+    if type_name == 'sensor_msgs/msg/JointState':
+        start, end = JOINT_STATE_FRAME_ID_AT, JOINT_STATE_FRAME_ID_AT + len(little)
+
+        def joint_state_of_session(data: bytes) -> bool:
+            return data[start:end] == (little if data[1:2] == b'\x01' else big)
+        return joint_state_of_session
+    if type_name == 'std_msgs/msg/Float64MultiArray':
+        count_end = MULTI_ARRAY_DIM_COUNT_AT + 4
+        start, end = count_end, count_end + len(little)
+
+        def multi_array_of_session(data: bytes) -> bool:
+            return (data[MULTI_ARRAY_DIM_COUNT_AT:count_end] not in (b'', b'\0\0\0\0')
+                    and data[start:end] == (little if data[1:2] == b'\x01' else big))
+        return multi_array_of_session
+    if topic == PLANT_REPORT_TOPIC and type_name == 'std_msgs/msg/String':
+        def report_of_session(data: bytes) -> bool:
+            """False only for a report that names another session; anything unreadable is kept as evidence."""
+            try:
+                (length,) = struct.unpack_from('<I' if data[1:2] == b'\x01' else '>I', data, ENCAPSULATION)
+                doc = json.loads(data[ENCAPSULATION + 4: ENCAPSULATION + 4 + max(length - 1, 0)])
+            except (struct.error, ValueError, RecursionError):
+                return True
+            other = doc.get('session_id') if isinstance(doc, dict) else None
+            return not (isinstance(other, str) and other != session_id)
+        return report_of_session
+    return None
 
 
 def message_class(type_name: str):
@@ -182,12 +238,16 @@ class Recorder(Node):
 
     def __init__(self):
         super().__init__('recorder')
-        output = self.declare_parameter('output', '').value
-        entries = self.declare_parameter('topics', list(ms.DEFAULT_SESSION_TOPICS)).value
-        plant_file = self.declare_parameter('plant_params_file', '').value
-        controller_file = self.declare_parameter('controller_params_file', '').value
-        flush_period = self.declare_parameter('flush_period', DEFAULT_FLUSH_PERIOD).value
-        self.queue_depth = self.declare_parameter('queue_depth', DEFAULT_QUEUE_DEPTH).value
+        output = self._declare('output', '', '.mcap path (default sessions/session_<UTC>.mcap); never overwritten')
+        entries = self._declare('topics', list(ms.DEFAULT_SESSION_TOPICS), 'topics to record, "name:type"')
+        plant_file = self._declare('plant_params_file', '', 'plant parameter file described in the metadata')
+        controller_file = self._declare('controller_params_file', '', 'controller file described in the metadata')
+        flush_period = self._declare('flush_period', DEFAULT_FLUSH_PERIOD, 's between forced chunk boundaries')
+        self.queue_depth = self._declare('queue_depth', DEFAULT_QUEUE_DEPTH, 'subscription history depth')
+        self.session_id = self._declare('session_id', '', "record only this session's joint states, arrays and "
+                                                          'plant report')
+        if len(self.session_id) > MAX_SESSION_ID_LENGTH:
+            raise RecorderError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
         if not 0 < flush_period <= MAX_FLUSH_PERIOD:
             raise RecorderError(f'flush_period = {flush_period} s: must be in (0, {MAX_FLUSH_PERIOD}]')
         if self.queue_depth < 1:
@@ -212,13 +272,20 @@ class Recorder(Node):
         except ms.SessionDescriptionError as e:
             raise RecorderError(str(e)) from None
         self.session = SessionWriter(output or self._free_default_output(), custom_data)
-        self.subscribed: dict[str, tuple] = {}      # name -> (subscription, channel id, reliability)
+        self.subscribed: dict[str, tuple] = {}      # name -> (subscription, channel id, subscribed QoS)
+        self.session_filters: dict[int, object] = {}   # channel id -> of_session(bytes) (session_id set only)
+        self.foreign: dict[int, int] = {}           # channel id -> messages of other sessions dropped
         self._warned_types: set[tuple[str, str]] = set()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(flush_period, self.session.flush, clock=steady)
         self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
         self.get_logger().info(f'recording {sorted(self.wanted)} to {self.session.path}')
         self.discover()
+
+    def _declare(self, name, default, description):
+        """A read-only parameter: every recorder parameter acts at start only."""
+        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
+                                                                         description=description)).value
 
     @staticmethod
     def _free_default_output() -> Path:
@@ -230,7 +297,8 @@ class Recorder(Node):
         return path
 
     def discover(self) -> None:
-        """Subscribe to wanted topics whose publishers have appeared; widen reliable subscriptions if needed."""
+        """Subscribe to wanted topics whose publishers have appeared; widen reliable or transient-local
+        subscriptions when a publisher that offers less appears."""
         for name, type_name in self.wanted.items():
             infos = self.get_publishers_info_by_topic(name)
             matching = [i for i in infos if i.topic_type == type_name]
@@ -244,31 +312,50 @@ class Recorder(Node):
             qos = adapted_qos([i.qos_profile for i in matching], self.queue_depth)
             if name not in self.subscribed:
                 channel_id = self.session.add_topic(name, type_name, offered)
+                of_session = session_filter(name, type_name, self.session_id) if self.session_id else None
+                if of_session is not None:
+                    self.session_filters[channel_id] = of_session
+                    self.foreign[channel_id] = 0
                 self._subscribe(name, type_name, channel_id, qos)
             else:
-                subscription, channel_id, reliability = self.subscribed[name]
+                subscription, channel_id, current = self.subscribed[name]
                 self.session.note_offered_qos(channel_id, offered)
-                if reliability == ReliabilityPolicy.RELIABLE and qos.reliability != ReliabilityPolicy.RELIABLE:
-                    self.get_logger().info(f'{name}: a best-effort publisher appeared, resubscribing best effort')
+                narrower = []
+                if current.reliability == ReliabilityPolicy.RELIABLE and qos.reliability != ReliabilityPolicy.RELIABLE:
+                    narrower.append('best effort')
+                if (current.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                        and qos.durability != DurabilityPolicy.TRANSIENT_LOCAL):
+                    narrower.append('volatile')
+                if narrower:
+                    self.get_logger().info(f'{name}: a {" and ".join(narrower)} publisher appeared, resubscribing '
+                                           f'{qos.reliability.short_key}, {qos.durability.short_key}')
                     self.destroy_subscription(subscription)
                     self._subscribe(name, type_name, channel_id, qos)
 
     def _subscribe(self, name: str, type_name: str, channel_id: int, qos: QoSProfile) -> None:
         subscription = self.create_subscription(message_class(type_name), name,
                                                 functools.partial(self.on_message, channel_id), qos, raw=True)
-        self.subscribed[name] = (subscription, channel_id, qos.reliability)
-        self.get_logger().info(f'{name} ({type_name}): subscribed {qos.reliability.short_key}')
+        self.subscribed[name] = (subscription, channel_id, qos)
+        self.get_logger().info(f'{name} ({type_name}): subscribed {qos.reliability.short_key}, '
+                               f'{qos.durability.short_key}')
 
     def on_message(self, channel_id: int, data: bytes, info: dict) -> None:
+        of_session = self.session_filters.get(channel_id)
+        if of_session is not None and not of_session(data):
+            self.foreign[channel_id] += 1
+            return
         received = info.get('received_timestamp') or time.time_ns()
         published = info.get('source_timestamp') or received
         self.session.write(channel_id, received, published, data)
 
     def close(self) -> None:
         counts = {t.name: self.session.message_count(cid) for cid, t in self.session.topics.items()}
+        foreign = {self.session.topics[cid].name: n for cid, n in self.foreign.items()}
         self.session.close()
         # printed, not logged: after SIGINT/SIGTERM the context that publishes /rosout is already shut down
-        print(f'recorder: closed {self.session.path}: messages {counts}', file=sys.stderr, flush=True)
+        print(f'recorder: closed {self.session.path}: messages {counts}'
+              + (f', foreign dropped {json.dumps(foreign)} (session {self.session_id!r})' if self.session_id else ''),
+              file=sys.stderr, flush=True)
 
 
 def main(args=None) -> int:

@@ -13,7 +13,7 @@ What it does, in order:
    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, that domain and a fresh session id (every node accepts only messages of
    its own session), logs of each process in <out>/<name>.logs/.
 3. Waits until they see each other: the graph, as seen from this process, must show every publisher and subscriber
-   of the session topics (recorder subscribed to all six, controller and plant to each other), then lets matching
+   of the session topics (recorder subscribed to all seven, controller and plant to each other and to the plant report), then lets matching
    settle (0.5 s) and unpauses the plant through `/plant/set_pause`.
 4. The plant stops by itself after --duration sim seconds (its `duration` parameter); then the controller and the
    recorder get SIGINT (SIGTERM and SIGKILL if they do not end), and the recorder closes the file.
@@ -36,6 +36,7 @@ import sys
 import time
 from pathlib import Path
 
+from plant_sim.plant_report import PLANT_REPORT_TOPIC
 from ninode_ros.ros_env import (MAX_DOMAIN_ID, DomainInUse, ExecutableNotFound, hold_domain, node_executable,
                                 ros_environment, stop_process)
 
@@ -46,6 +47,7 @@ TOPICS = {  # topic -> (publisher node, subscriber nodes)
     '/ninode_controller/state': ('ninode_controller', {'recorder'}),
     '/ninode_controller/storage': ('ninode_controller', {'recorder'}),
     '/ninode_controller/tick_time': ('ninode_controller', {'recorder'}),
+    PLANT_REPORT_TOPIC: ('plant', {'ninode_controller', 'recorder'}),
 }
 SETTLE_S = 0.5
 LOG_TAIL = 2000
@@ -241,7 +243,8 @@ def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain
             status = 1
     if mcap_path.exists():
         try:
-            print(summarize(mcap_path, chain, args.mode, wall, session.controller_summary(), session.plant_summary()))
+            print(summarize(mcap_path, chain, args.mode, wall, session.controller_summary(), session.plant_summary(),
+                            session.recorder_summary()))
         except Exception as e:   # noqa: BLE001 -- the recording is kept whatever the reader says
             print(f'ninode session: could not summarise {mcap_path}: {e}', file=sys.stderr)
             status = status or 1
@@ -316,7 +319,7 @@ class Session:
         self.participant.spin_for(wait)
         names = {name for name, _ in self.participant.node.get_node_names_and_namespaces()} - {'ninode_session'}
         found = [f'node {name}' for name in sorted(names & SESSION_NODE_NAMES)]
-        for topic in sorted(set(self.topics) | {'/plant/description'}):
+        for topic in sorted(set(self.topics) | {PLANT_REPORT_TOPIC}):
             pubs, _ = self.participant.endpoint_nodes(topic)
             if pubs - {'ninode_session'}:
                 found.append(f'publishers on {topic}: {sorted(pubs)}')
@@ -350,6 +353,22 @@ class Session:
                 raise SessionError(f'the nodes did not connect within {timeout} s; missing: {missing}')
             self.participant.spin_for(0.1)
         self.participant.spin_for(SETTLE_S)
+        doubles = self.duplicates()
+        if doubles:       # discovery was slower than DISCOVERY_WAIT_S before start: another session shares the domain
+            raise DomainBusy(f'ROS_DOMAIN_ID={self.env["ROS_DOMAIN_ID"]} is already in use by other nodes '
+                             f'({"; ".join(doubles)}); stop them or choose another --domain-id (this session\'s '
+                             'nodes were stopped before the plant ran)')
+
+    def duplicates(self) -> list[str]:
+        """Session node names or session topics with more participants than this session's own."""
+        names = [name for name, _ in self.participant.node.get_node_names_and_namespaces()]
+        found = [f'{names.count(name)} nodes named {name}' for name in sorted(SESSION_NODE_NAMES)
+                 if names.count(name) > 1]
+        for topic, (publisher, _) in self.topics.items():
+            count = self.participant.node.count_publishers(topic)
+            if count > 1:
+                found.append(f'{count} publishers on {topic}')
+        return found
 
     def run_plant(self, timeout: float) -> float:
         """Unpause the plant and wait for it to finish; returns the wall seconds it ran."""
@@ -395,6 +414,10 @@ class Session:
         match = re.search(r'controller: summary (\{.*\})', self.log_tail('controller'))
         return json.loads(match.group(1)) if match else None
 
+    def recorder_summary(self) -> str | None:
+        match = re.search(r'foreign dropped .*', self.log_tail('recorder'))
+        return f'recorder: {match.group(0)}' if match else None
+
     def plant_summary(self) -> str | None:
         match = re.search(r'plant: \d+ steps.*', self.log_tail('plant'))
         return match.group(0) if match else None
@@ -412,8 +435,15 @@ def recorded_trajectory(session):
     return Trajectory(q[1:], v[1:], effort[1:], np.zeros((len(q) - 1, 0))), q[0]
 
 
-def summarize(path, chain, mode: str, wall: float | None, controller: dict | None, plant: str | None) -> str:
-    """One paragraph about a recorded session."""
+# The controller summary's counts of measurements, outputs and reports it did not use (controller_node.stats).
+CONTROLLER_DROPS = ('invalid_measurements', 'foreign_measurements', 'old_stamps', 'future_stamps',
+                    'measurements_before_report', 'nonfinite_outputs', 'nonfinite_storage', 'foreign_reports',
+                    'invalid_reports')
+
+
+def summarize(path, chain, mode: str, wall: float | None, controller: dict | None, plant: str | None,
+              recorder: str | None = None) -> str:
+    """One paragraph about a recorded session, with what each node dropped and why."""
     import numpy as np
     from ninode_ros.closed_loop import cost
     from ninode_ros.session_reader import read_session
@@ -439,6 +469,10 @@ def summarize(path, chain, mode: str, wall: float | None, controller: dict | Non
                         if controller.get('on_time_fraction') is not None else '')
                      + f', {controller["zero_force_ticks"]} zero-force, compute p50 '
                      f'{1e6 * controller["compute_p50_s"]:.0f} us / p99 {1e6 * controller["compute_p99_s"]:.0f} us')
+        dropped = {name: controller[name] for name in CONTROLLER_DROPS if controller.get(name)}
+        parts.append(f'controller dropped {json.dumps(dropped)}' if dropped else 'controller dropped nothing')
     if plant:
         parts.append(plant)
+    if recorder:
+        parts.append(recorder)
     return '; '.join(parts) + '.'

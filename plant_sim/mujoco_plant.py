@@ -4,8 +4,17 @@ Each mass is a body directly under the world with one slide joint along x, so qp
 motor actuator with gear 1 (ctrl = force on that mass). The spring forces, linear and cubic, are applied every step as
 the generalised force `qfrc_applied = plant_sim.dynamics.spring_force(q)`, the single implementation of the spring law.
 Optional damping is MuJoCo joint damping, which the Euler integrator treats implicitly (reproduced by plant_step).
+
+MuJoCo's own warnings: `MujocoPlant.step` returns the warnings MuJoCo raised during the step (`MujocoWarning`s
+read from the counters in `data.warning`, which it then sets back to zero; an empty tuple normally). MuJoCo checks
+positions, velocities, accelerations (mj_checkPos/Vel/Acc) and controls: a NaN, an inf or a magnitude above
+MJ_MAXVAL makes it warn and silently carry on -- for BADQPOS/BADQVEL/BADQACC after RESETTING the whole state to
+qpos0 (zero positions and velocities, time 0), for BADCTRL after ignoring the controls. After those warnings
+(`MujocoWarning.unstable`) the state does not continue the trajectory; a caller must not present it as the next state.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import mujoco
 import numpy as np
@@ -34,8 +43,29 @@ def chain_mjcf(chain: ChainDescription) -> str:
             f'</mujoco>\n')
 
 
+MJ_MAXVAL = 1e10     # MuJoCo's bound on qpos/qvel/qacc/ctrl magnitudes (mjMAXVAL): beyond it, see the module docstring
+WARNING_KINDS = tuple(sorted((name for name in dir(mujoco.mjtWarning) if name.startswith('mjWARN_')),
+                             key=lambda name: int(getattr(mujoco.mjtWarning, name))))
+UNSTABLE_WARNINGS = frozenset({'mjWARN_BADQPOS', 'mjWARN_BADQVEL', 'mjWARN_BADQACC', 'mjWARN_BADCTRL'})
+
+
+@dataclasses.dataclass(frozen=True)
+class MujocoWarning:
+    """One kind of MuJoCo warning raised during a step: `count` new occurrences, `text` MuJoCo's own message."""
+
+    kind: str       # e.g. 'mjWARN_BADQACC'
+    count: int
+    text: str
+
+    @property
+    def unstable(self) -> bool:
+        """MuJoCo reset the state (or ignored the controls): the state after the step does not continue the last."""
+        return self.kind in UNSTABLE_WARNINGS
+
+
 class MujocoPlant:
-    """The chain simulated by MuJoCo C. `step(force)` applies the force for one timestep (zero-order hold)."""
+    """The chain simulated by MuJoCo C. `step(force)` applies the force for one timestep (zero-order hold) and
+    returns the MuJoCo warnings of that step (see the module docstring)."""
 
     def __init__(self, chain: ChainDescription):
         self.chain = chain
@@ -51,6 +81,7 @@ class MujocoPlant:
         self.data.qpos[:] = self.chain.initial_positions if q0 is None else q0
         self.data.qvel[:] = self.chain.initial_velocities if v0 is None else v0
         mujoco.mj_forward(self.model, self.data)
+        self.data.warning.number[:] = 0
 
     @property
     def q(self) -> np.ndarray:
@@ -64,13 +95,27 @@ class MujocoPlant:
     def time(self) -> float:
         return float(self.data.time)
 
-    def step(self, force) -> None:
+    def step(self, force) -> tuple[MujocoWarning, ...]:
+        """One timestep with `force` (n finite numbers, else ValueError); returns the warnings MuJoCo raised in it."""
         force = np.asarray(force, float)
         if force.shape != (self.chain.n,) or not np.all(np.isfinite(force)):
             raise ValueError(f'force must be {self.chain.n} finite numbers, got {force!r}')
         self.data.ctrl[:] = force
         self.data.qfrc_applied[:] = spring_force(self._k_linear, self._k_cubic, self.data.qpos)
         mujoco.mj_step(self.model, self.data)
+        counts = self.data.warning.number
+        if not counts.any():      # the common case: no warning, nothing allocated
+            return ()
+        return self._take_warnings(counts)
+
+    def _take_warnings(self, counts) -> tuple[MujocoWarning, ...]:
+        """The warnings counted during the step, then the counters set back to zero (so that every later occurrence
+        shows: a reset inside mj_step clears the counters itself and counts 1 again)."""
+        out = tuple(MujocoWarning(kind, int(counts[i]), mujoco.mju_warningText(
+                        int(getattr(mujoco.mjtWarning, kind)), int(self.data.warning.lastinfo[i])))
+                    for i, kind in enumerate(WARNING_KINDS) if counts[i])
+        counts[:] = 0
+        return out
 
     def rollout(self, forces) -> tuple[np.ndarray, np.ndarray]:
         """Positions and velocities after each force in `forces` (N, n), from the current state."""

@@ -2,7 +2,10 @@
 
     plant --ros-args --params-file params/plant_3mass.yaml [-p mode:=lockstep] [-p duration:=10.0]
 
-Parameters (the chain from the `chain.*` namespace of the params file; everything else optional)
+Parameters (all read-only: they act at start; the chain from the `chain.*` namespace of the params file, everything
+else optional). A parameter override the node does not know (`chain.k_lineer`, `mdoe`; given with -p or in a params
+file section for this node) ends the process with exit code 2 and one line naming it; allowed besides the table:
+use_sim_time and qos_overrides.*.
   chain.masses, chain.k_linear, chain.k_cubic, chain.timestep, [chain.damping, chain.initial_positions,
   chain.initial_velocities]   the ChainDescription (plant_sim.chain.chain_from_dict validates it; a bad description
                               ends the process with exit code 2 and a message naming the field)
@@ -15,17 +18,42 @@ Parameters (the chain from the `chain.*` namespace of the params file; everythin
   lockstep_resend_period  lockstep: wall seconds without an answer after which the state is published again (0.2)
   qos_depth             history depth of the reliable publishers and the command subscription (default 1000, so a
                         recorder that falls behind for a moment loses nothing)
+  session_id            the session this plant belongs to (default '': none). Non-empty: it is the header.frame_id
+                        of every /joint_states message and the report's session_id, and only commands whose first
+                        layout dimension is labelled with it are taken (others are foreign: counted, ignored, never
+                        a lockstep answer), so several sessions can share one ROS domain. At most 256 characters.
+  force_limit           N, the largest |force| accepted per joint (default 0 = derived: FORCE_LIMIT_MULTIPLE = 100
+                        times the force of the stiffest spring stretched by FORCE_LIMIT_EXTENSION d = 1 m,
+                        100 max_i(k_linear_i d + k_cubic_i d^3): 2300 N for params/plant_3mass.yaml, whose
+                        committed controllers command at most ~35 N from q0 = 4 (1, 2, 3) m). A value above
+                        MuJoCo's own bound MJ_MAXVAL = 1e10 N, inf included, means that bound (MuJoCo ignores
+                        larger controls); negative or NaN is refused. The report carries the limit applied.
 
 Topics: publishes `/joint_states` (sensor_msgs/JointState: mass_1..mass_n, position, velocity, effort = the force
-applied during the step that ended in this state, header.stamp = sim time) and `/clock` (rosgraph_msgs/Clock) after
-every step and for the initial state; subscribes to `command_topic` (std_msgs/Float64MultiArray, one force per
-joint in joint order). All reliable, keep-last `qos_depth` (a reliable publisher also serves best-effort
-subscribers such as rclpy's /clock subscription).
+applied during the step that ended in this state, header.stamp = sim time, header.frame_id = session_id) and
+`/clock` (rosgraph_msgs/Clock) after every step and for the initial state; subscribes to `command_topic`
+(std_msgs/Float64MultiArray, one force per joint in joint order). All reliable, keep-last `qos_depth` (a reliable
+publisher also serves best-effort subscribers such as rclpy's /clock subscription). Once at start, before stepping,
+it publishes its plant report on `/plant/description` (plant_sim.plant_report.PLANT_REPORT_TOPIC: std_msgs/String,
+`PlantReport(chain, session_id, force_limit).to_json()`: the chain that actually runs -- after every override -- its
+content hash, eta and stiffness matrix), reliable + transient local, depth 1: a subscriber that starts later still
+gets it. A controller compares it with the plant it was certified for before it applies any force.
 Sim time = steps taken x timestep: it only moves forward, also across resets (a reset takes one timestep).
 
-Commands: a command of the wrong length or with a NaN/inf entry is rejected -- counted, warned (throttled, 1/s) --
-and never reaches MuJoCo; the plant applies the last valid command (`hold`) or zero (`zero`) instead. Before the
-first valid command the applied force is zero.
+Commands: a command of the wrong length, with a NaN/inf entry or with |force| > force_limit is rejected -- counted by
+reason, warned (at most once per second; nothing is formatted for a rejection that is not logged) -- and never
+reaches MuJoCo; the plant applies the last valid command (`hold`) or zero (`zero`) instead. Before the first valid
+command the applied force is zero. A rejection costs one length check and one comparison per entry, done before
+anything else, so a flood of bad commands does not disturb the realtime schedule. The summary line at exit counts
+the rejections by reason, foreign commands and the messages the middleware reports lost on the command subscription
+(Fast DDS reports losses of best-effort publishers; a reliable keep-last history that overflows drops silently).
+
+MuJoCo's warnings (plant_sim.mujoco_plant): every step's warnings are logged as errors and counted. A warning after
+which MuJoCo reset the state or ignored the controls (BADQPOS, BADQVEL, BADQACC -- divergence -- and BADCTRL) is
+fatal: the reset state is NOT published (it would pretend to continue the trajectory), the node logs the MuJoCo
+message with the step and the force, prints `plant: error: simulation diverged in the step after step k ...`
+and exits with code 3. (A force within force_limit can still do it when force_limit is raised far above the default:
+MuJoCo resets when |qacc| > 1e10, e.g. 1e9 N on a 0.02 kg mass.)
 
 Realtime mode: step k is due at start + k h / real_time_factor (steady clock). A timer steps every due step
 (at most MAX_CATCH_UP at once; further backlog is dropped from the schedule and counted as slipped). Each step applies
@@ -33,44 +61,54 @@ the latest accepted command (zero-order hold).
 
 Lockstep mode -- the handshake, deterministic and free of sleeps:
   1. The plant publishes state k (stamp t_k) and awaits its answer.
-  2. The first command received while awaiting is the answer: the plant steps exactly once with it (a rejected
-     answer steps with the `hold`/`zero` force instead, so the loop never deadlocks) and publishes state k+1.
-     Commands that arrive while no answer is awaited are counted as unexpected and ignored.
+  2. The first command received while awaiting is the answer (with a session_id: the first command of this
+     session): the plant steps exactly once with it (a rejected answer steps with the `hold`/`zero` force instead, so
+     the loop never deadlocks) and publishes state k+1. Commands that arrive while no answer is awaited are counted
+     as unexpected and ignored.
   3. If no answer arrives within `lockstep_resend_period` s, state k is published again with the same stamp (it
-     may have been sent before the controller's subscription matched). A lockstep controller must answer each
-     stamp once; ninode_ros.controller_node ignores a repeated stamp.
+     may have been sent before the controller's subscription matched, or before the controller had the plant
+     report). A lockstep controller must answer each stamp once; ninode_ros.controller_node ignores a repeated stamp.
   4. `~/set_pause true` takes effect at a step boundary: an answer that arrives while paused is kept and applied on
      resume. `~/reset` restores the initial state at a new stamp; an answer still in flight for the previous state
      is discarded when it arrives (forgotten at the next resend).
 Services: `~/reset` (std_srvs/Trigger: back to the chain's initial state, zero command), `~/set_pause`
 (std_srvs/SetBool: data=true pauses).
+
+Exit codes: 0 (step limit reached, or stopped by SIGINT/SIGTERM), 2 (a parameter refused, one line
+`plant: error: ...`, nothing else), 3 (the simulation diverged). Except after a refusal the last line is the
+summary `plant: N steps, R rejected commands, U unexpected, F foreign, S resends, P slipped; rejected {by reason},
+lost L, mujoco_warnings {by kind}`.
 """
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
 
+import mujoco
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
 from ninode_ros.ros_env import spin_until_done, stopped_by_signal
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
-from plant_sim.mujoco_plant import MujocoPlant
+from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
+from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
 
 MODES = ('realtime', 'lockstep')
 INVALID_COMMAND_POLICIES = ('hold', 'zero')
@@ -78,6 +116,14 @@ CHAIN_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping', 'timestep', 'initial
 DEFAULT_COMMAND_TOPIC = '/ninode_controller/commands'
 MAX_CATCH_UP = 25         # realtime: most steps taken in one timer callback to catch up with the schedule
 WARN_PERIOD = 1.0         # s between repeated warnings of one kind
+FORCE_LIMIT_MULTIPLE = 100.0      # default force_limit: this many times ...
+FORCE_LIMIT_EXTENSION = 1.0       # ... the force of the stiffest spring stretched by this many metres
+MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
+ALLOWED_EXTRA_PARAMETER_PREFIXES = ('qos_overrides.',)
+EXIT_REFUSED = 2
+EXIT_DIVERGED = 3
+# Why a command is rejected (the keys of the summary's `rejected` counts).
+WRONG_LENGTH, NON_FINITE, OVER_FORCE_LIMIT = 'wrong_length', 'non_finite', 'over_force_limit'
 RCLError = _rclpy.RCLError
 
 
@@ -85,36 +131,83 @@ class PlantConfigError(ValueError):
     """A plant parameter that cannot work; the message names the parameter."""
 
 
-def command_problem(data, n: int) -> str | None:
-    """Why a command cannot be applied to an n-joint chain (None if it can): wrong length or a non-finite entry."""
+def default_force_limit(chain: ChainDescription) -> float:
+    """FORCE_LIMIT_MULTIPLE x the force of the stiffest spring stretched by FORCE_LIMIT_EXTENSION: far above what a
+    controller of this chain needs, far below what makes MuJoCo diverge in one step."""
+    d = FORCE_LIMIT_EXTENSION
+    stiffest = max(k * d + c * d ** 3 for k, c in zip(chain.k_linear, chain.k_cubic))
+    return min(FORCE_LIMIT_MULTIPLE * stiffest, MJ_MAXVAL)
+
+
+def effective_force_limit(value: float, chain: ChainDescription) -> float:
+    """The force_limit parameter as applied: 0 = default_force_limit, above MJ_MAXVAL (inf too) = MJ_MAXVAL."""
+    if math.isnan(value) or value < 0:
+        raise PlantConfigError(f'force_limit = {value}: must be > 0 N (0 = the default, '
+                               f'{default_force_limit(chain):.6g} N for this chain; inf = the bound of MuJoCo, '
+                               f'{MJ_MAXVAL:g} N)')
+    if value == 0:
+        return default_force_limit(chain)
+    return min(value, MJ_MAXVAL)
+
+
+def command_fault(data, n: int, force_limit: float) -> str | None:
+    """Why a command cannot be applied to an n-joint chain (None if it can): WRONG_LENGTH, NON_FINITE or
+    OVER_FORCE_LIMIT. Cheap: one length check, one comparison per entry (force_limit is finite, so `abs(x) <=
+    force_limit` is false for NaN and inf too); nothing is allocated."""
     if len(data) != n:
-        return f'{len(data)} values for {n} joints'
-    bad = [i for i, x in enumerate(data) if not math.isfinite(x)]
-    if bad:
-        return f'non-finite force at joint(s) {bad}: {[data[i] for i in bad]}'
+        return WRONG_LENGTH
+    for x in data:
+        if not abs(x) <= force_limit:
+            return OVER_FORCE_LIMIT if math.isfinite(x) else NON_FINITE
     return None
 
 
-class PlantNode(Node):
-    """The chain in MuJoCo C behind /joint_states, /clock and a force command topic.
+def describe_command_fault(fault: str, data, n: int, force_limit: float) -> str:
+    """The words for a rejected command (only built when the rejection is logged)."""
+    if fault == WRONG_LENGTH:
+        return f'{len(data)} values for {n} joints'
+    if fault == NON_FINITE:
+        bad = [i for i, x in enumerate(data) if not math.isfinite(x)]
+        return f'non-finite force at joint(s) {bad}: {[data[i] for i in bad]}'
+    bad = [i for i, x in enumerate(data) if abs(x) > force_limit]
+    return f'|force| > force_limit {force_limit:.6g} N at joint(s) {bad}: {[data[i] for i in bad]}'
 
-    Guarantees: MuJoCo only ever receives finite forces of the right length; in lockstep exactly one step is taken per
-    answered state (deterministic: the recorded states equal an offline rollout of the same commands); sim time only
-    moves forward.
+
+class PlantNode(Node):
+    """The chain in MuJoCo C behind /joint_states, /clock, a force command topic and its plant report.
+
+    Guarantees: MuJoCo only ever receives finite forces of the right length within force_limit; in lockstep exactly
+    one step is taken per answered state (deterministic: the recorded states equal an offline rollout of the same
+    commands); sim time only moves forward; no state is published after MuJoCo silently reset it; the plant report
+    is published before the first step and describes the chain that runs.
     """
 
     def __init__(self):
         super().__init__(PLANT_NODE_NAME)
-        self.chain = self._declare_chain()
-        self.mode = self._declare_choice('mode', 'realtime', MODES)
-        self.on_invalid_command = self._declare_choice('on_invalid_command', 'hold', INVALID_COMMAND_POLICIES)
-        self.real_time_factor = float(self._declare('real_time_factor', 1.0))
-        self.command_topic = command_topic = self._declare('command_topic', DEFAULT_COMMAND_TOPIC)
-        max_steps = self._declare('max_steps', 0)
-        duration = float(self._declare('duration', 0.0))
-        start_paused = self._declare('start_paused', False)
-        self.resend_period = float(self._declare('lockstep_resend_period', 0.2))
-        qos_depth = self._declare('qos_depth', 1000)
+        chain_fields = self._declare_chain_fields()
+        mode = self._declare('mode', 'realtime', "'realtime' or 'lockstep'")
+        on_invalid_command = self._declare('on_invalid_command', 'hold',
+                                           "force applied instead of a rejected command: 'hold' or 'zero'")
+        self.real_time_factor = float(self._declare('real_time_factor', 1.0,
+                                                    'realtime: sim seconds per wall second; <= 0 as fast as possible'))
+        self.command_topic = command_topic = self._declare('command_topic', DEFAULT_COMMAND_TOPIC,
+                                                           'force command topic (std_msgs/Float64MultiArray)')
+        max_steps = self._declare('max_steps', 0, 'stop after this many steps (0 = no limit)')
+        duration = float(self._declare('duration', 0.0, 'stop after this many sim seconds (0 = no limit)'))
+        start_paused = self._declare('start_paused', False, 'start paused; ~/set_pause false starts stepping')
+        self.resend_period = float(self._declare('lockstep_resend_period', 0.2,
+                                                 'lockstep: wall seconds without an answer before a resend'))
+        qos_depth = self._declare('qos_depth', 1000, 'history depth of the publishers and the command subscription')
+        self.session_id = self._declare('session_id', '', 'session of this plant (header.frame_id, command label)')
+        force_limit = float(self._declare('force_limit', 0.0, 'largest accepted |force| per joint, N (0 = derived)'))
+        self._refuse_unknown_parameters()
+
+        if not chain_fields:
+            raise ChainDescriptionError('no chain.* parameters: start the plant with '
+                                        '--ros-args --params-file <plant params file>')
+        self.chain = chain_from_dict(chain_fields)
+        self.mode = self._choice('mode', mode, MODES)
+        self.on_invalid_command = self._choice('on_invalid_command', on_invalid_command, INVALID_COMMAND_POLICIES)
         if max_steps < 0:
             raise PlantConfigError(f'max_steps = {max_steps}: must be >= 0 (0 = no limit)')
         if not (math.isfinite(duration) and duration >= 0):
@@ -125,19 +218,32 @@ class PlantNode(Node):
             raise PlantConfigError(f'real_time_factor = {self.real_time_factor}: must be finite')
         if qos_depth < 1:
             raise PlantConfigError(f'qos_depth = {qos_depth}: must be >= 1')
+        if len(self.session_id) > MAX_SESSION_ID_LENGTH:
+            raise PlantConfigError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
+        self.force_limit = effective_force_limit(force_limit, self.chain)
         limits = [x for x in (max_steps, round(duration / self.chain.timestep)) if x > 0]
         self.step_limit = min(limits) if limits else None
 
+        # MuJoCo's default warning handler prints to stdout and appends to MUJOCO_LOG.TXT in the working directory;
+        # the warnings are read from the step's counters instead (MujocoPlant.step) and logged here.
+        mujoco.set_mju_user_warning(lambda text: None)
         self.plant = MujocoPlant(self.chain)
         self.n = self.chain.n
-        self.command = np.zeros(self.n)      # the force applied at the next step
-        self.applied = np.zeros(self.n)      # the force applied during the step that ended in the current state
+        self.zero_force = np.zeros(self.n)
+        self.command = self.zero_force       # the force applied at the next step
+        self.applied = self.zero_force       # the force applied during the step that ended in the current state
         self.steps_taken = 0                 # all steps, across resets (what max_steps/duration count)
         self.sim_time_ticks = 0              # steps_taken + one per reset; sim time = sim_time_ticks * timestep
         self.rejected_commands = 0
+        self.rejected_by_fault = {WRONG_LENGTH: 0, NON_FINITE: 0, OVER_FORCE_LIMIT: 0}
+        self.foreign_commands = 0
+        self.lost_commands = 0               # what the middleware reports lost on the command subscription
         self.unexpected_commands = 0
         self.resends = 0
         self.slipped_steps = 0
+        self.mujoco_warnings: dict[str, int] = {}
+        self.failure = None                  # why the run failed (the simulation diverged), or None
+        self.next_warning = {}               # kind -> monotonic time before which that warning is not logged again
         self.paused = True
         self.first_resume_wall = None
         self.finished = Future()
@@ -152,13 +258,20 @@ class PlantNode(Node):
         self.scheduled_steps = 0
 
         qos = QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+        report_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.report = PlantReport(self.chain, self.session_id, self.force_limit)
+        self.report_pub = self.create_publisher(String, PLANT_REPORT_TOPIC, report_qos)
+        self.report_pub.publish(String(data=self.report.to_json()))
         self.joint_state_pub = self.create_publisher(JointState, '/joint_states', qos)
         self.clock_pub = self.create_publisher(ClockMsg, '/clock', qos)
-        self.create_subscription(Float64MultiArray, command_topic, self.on_command, qos)
+        self.create_subscription(Float64MultiArray, command_topic, self.on_command, qos,
+                                 event_callbacks=SubscriptionEventCallbacks(message_lost=self.on_commands_lost))
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.create_service(SetBool, '~/set_pause', self.on_set_pause)
         self.joint_state = JointState()
         self.joint_state.name = self.chain.joint_names
+        self.joint_state.header.frame_id = self.session_id
         self.clock_msg = ClockMsg()
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -170,21 +283,24 @@ class PlantNode(Node):
             f'{self.n}-mass chain {self.chain.content_hash()[:12]}, h = {self.chain.timestep} s, mode {self.mode}'
             + (f', real_time_factor {self.real_time_factor}' if self.mode == 'realtime' else '')
             + (f', stops after {self.step_limit} steps' if self.step_limit else '')
-            + (f', command topic {command_topic}' if command_topic != DEFAULT_COMMAND_TOPIC else ''))
+            + (f', command topic {command_topic}' if command_topic != DEFAULT_COMMAND_TOPIC else '')
+            + (f', session {self.session_id!r}' if self.session_id else '')
+            + f', force_limit {self.force_limit:.6g} N; plant report published on {PLANT_REPORT_TOPIC}')
         if not start_paused:
             self.resume()
 
     # -- parameters ------------------------------------------------------------------------------------------------
-    def _declare(self, name, default):
-        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True)).value
+    def _declare(self, name, default, description):
+        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
+                                                                         description=description)).value
 
-    def _declare_choice(self, name, default, choices):
-        value = self._declare(name, default)
+    @staticmethod
+    def _choice(name, value, choices):
         if value not in choices:
             raise PlantConfigError(f'{name} = {value!r}: must be one of {list(choices)}')
         return value
 
-    def _declare_chain(self) -> ChainDescription:
+    def _declare_chain_fields(self) -> dict:
         fields = {}
         for name in CHAIN_FIELDS:
             # dynamic typing: `masses: [1, 2, 3]` (integers) is a valid chain, converted by chain_from_dict
@@ -192,10 +308,25 @@ class PlantNode(Node):
                 dynamic_typing=True, read_only=True, description=f'ChainDescription.{name}')).value
             if value is not None:
                 fields[name] = value if isinstance(value, (bool, int, float, str)) else list(value)
-        if not fields:
-            raise ChainDescriptionError('no chain.* parameters: start the plant with '
-                                        '--ros-args --params-file <plant params file>')
-        return chain_from_dict(fields)
+        return fields
+
+    def _refuse_unknown_parameters(self) -> None:
+        """PlantConfigError naming the first parameter override (-p or params file) that this node does not declare."""
+        unknown = sorted(name for name in self._parameter_overrides
+                         if name not in self._parameters and not name.startswith(ALLOWED_EXTRA_PARAMETER_PREFIXES))
+        if unknown:
+            raise PlantConfigError(f'unknown parameter {unknown[0]!r}'
+                                   + (f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else '')
+                                   + f'; known: {sorted(self._parameters)}')
+
+    def _warn_due(self, kind: str) -> bool:
+        """Whether a message of this kind may be logged now (at most once per WARN_PERIOD); checked BEFORE the
+        message is formatted, so an unlogged repeat costs one dict lookup."""
+        now = time.monotonic()
+        if now < self.next_warning.get(kind, 0.0):
+            return False
+        self.next_warning[kind] = now + WARN_PERIOD
+        return True
 
     # -- stepping --------------------------------------------------------------------------------------------------
     def publish_state(self) -> None:
@@ -211,9 +342,12 @@ class PlantNode(Node):
         self.last_publish_wall = time.monotonic()
 
     def advance(self, force) -> None:
-        """One step with `force` (already validated), then publish the new state; finish at the step limit."""
-        self.plant.step(force)
-        self.applied = np.array(force, float)
+        """One step with `force` (already validated), then publish the new state; finish at the step limit or when
+        MuJoCo reset the state during the step (then nothing is published)."""
+        warnings = self.plant.step(force)
+        if warnings and self.on_mujoco_warnings(warnings, force):
+            return
+        self.applied = force
         self.steps_taken += 1
         self.sim_time_ticks += 1
         self.publish_state()
@@ -221,6 +355,25 @@ class PlantNode(Node):
             self.finish()
         elif self.mode == 'lockstep':
             self.awaiting_answer = True
+
+    def on_mujoco_warnings(self, warnings, force) -> bool:
+        """Log and count MuJoCo's warnings of the step after state `steps_taken`; True (and the run finished as
+        failed) if MuJoCo reset the state or ignored the controls."""
+        for w in warnings:
+            self.mujoco_warnings[w.kind] = self.mujoco_warnings.get(w.kind, 0) + w.count
+        unstable = [w for w in warnings if w.unstable]
+        if not unstable:
+            if self._warn_due('mujoco'):
+                self.get_logger().error(f'MuJoCo warned in the step after step {self.steps_taken}: '
+                                        + '; '.join(f'{w.kind}: {w.text}' for w in warnings))
+            return False
+        self.failure = (f'simulation diverged in the step after step {self.steps_taken} (sim time '
+                        f'{self.sim_time_ticks * self.chain.timestep:.6g} s, force {list(map(float, force))}): '
+                        + '; '.join(f'{w.kind}: {w.text}' for w in unstable)
+                        + ' MuJoCo reset its state, which is not published; stopping')
+        self.get_logger().error(self.failure)
+        self.finish()
+        return True
 
     def finish(self) -> None:
         self.paused = True
@@ -279,29 +432,37 @@ class PlantNode(Node):
         if time.monotonic() - self.last_publish_wall >= self.resend_period:
             self.resends += 1
             self.discard_next_command = False
-            self.get_logger().info(f'no answer for {self.resend_period} s: state at step {self.steps_taken} '
-                                   f'published again ({self.resends} resends)', throttle_duration_sec=WARN_PERIOD)
+            if self._warn_due('resend'):
+                self.get_logger().info(f'no answer for {self.resend_period} s: state at step {self.steps_taken} '
+                                       f'published again ({self.resends} resends)')
             self.publish_state()
 
     # -- commands and services -------------------------------------------------------------------------------------
     def accept_command(self, msg: Float64MultiArray) -> None:
         """Make msg the force applied from now on if it is valid; otherwise reject it (hold or zero)."""
         data = msg.data
-        problem = command_problem(data, self.n)
-        if problem is None:
+        fault = command_fault(data, self.n, self.force_limit)
+        if fault is None:
             self.command = np.array(data, float)
             return
         self.rejected_commands += 1
+        self.rejected_by_fault[fault] += 1
         if self.on_invalid_command == 'zero':
-            self.command = np.zeros(self.n)
-        self.get_logger().warn(f'rejected command on {self.command_topic}: {problem} '
-                               f'({self.rejected_commands} rejected so far; applying '
-                               f'{"zero force" if self.on_invalid_command == "zero" else "the last valid command"})',
-                               throttle_duration_sec=WARN_PERIOD)
+            self.command = self.zero_force
+        if self._warn_due('rejected'):
+            instead = 'zero force' if self.on_invalid_command == 'zero' else 'the last valid command'
+            self.get_logger().warn(f'rejected command on {self.command_topic}: '
+                                   f'{describe_command_fault(fault, data, self.n, self.force_limit)} '
+                                   f'({self.rejected_commands} rejected so far; applying {instead})')
 
     def on_command(self, msg: Float64MultiArray) -> None:
         if self.finished.done():
             return
+        if self.session_id:
+            dims = msg.layout.dim
+            if not dims or dims[0].label != self.session_id:
+                self.foreign_commands += 1
+                return
         if self.mode == 'realtime':
             self.accept_command(msg)
             return
@@ -310,8 +471,9 @@ class PlantNode(Node):
             return
         if not self.awaiting_answer:
             self.unexpected_commands += 1
-            self.get_logger().warn(f'lockstep: command received while no state awaits an answer, ignored '
-                                   f'({self.unexpected_commands} so far)', throttle_duration_sec=WARN_PERIOD)
+            if self._warn_due('unexpected'):
+                self.get_logger().warn(f'lockstep: command received while no state awaits an answer, ignored '
+                                       f'({self.unexpected_commands} so far)')
             return
         self.awaiting_answer = False
         self.accept_command(msg)
@@ -320,13 +482,16 @@ class PlantNode(Node):
         else:
             self.advance(self.command)
 
+    def on_commands_lost(self, info) -> None:
+        self.lost_commands = info.total_count
+
     def on_reset(self, request, response):
         if self.finished.done():
             response.success, response.message = False, 'finished (step limit reached)'
             return response
         self.plant.reset()
-        self.command = np.zeros(self.n)
-        self.applied = np.zeros(self.n)
+        self.command = self.zero_force
+        self.applied = self.zero_force
         self.sim_time_ticks += 1
         if self.mode == 'lockstep':
             self.discard_next_command = self.awaiting_answer
@@ -357,8 +522,12 @@ class PlantNode(Node):
         return response
 
     def summary(self) -> str:
+        """One line: steps and every count of what was dropped where (rejected by reason, foreign, lost in the
+        middleware, unexpected in lockstep), resends, slipped realtime steps, MuJoCo warnings by kind."""
         return (f'plant: {self.steps_taken} steps, {self.rejected_commands} rejected commands, '
-                f'{self.unexpected_commands} unexpected, {self.resends} resends, {self.slipped_steps} slipped')
+                f'{self.unexpected_commands} unexpected, {self.foreign_commands} foreign, {self.resends} resends, '
+                f'{self.slipped_steps} slipped; rejected {json.dumps(self.rejected_by_fault)}, '
+                f'lost {self.lost_commands}, mujoco_warnings {json.dumps(self.mujoco_warnings)}')
 
     def flush(self, timeout: float = 0.5) -> None:
         """Wait (bounded) until every reliable subscriber acknowledged the last published messages."""
@@ -371,8 +540,9 @@ def main(args=None) -> int:
         rclpy.init(args=args)
     except RCLError as e:   # e.g. a params file rcl cannot parse (mixed int/float list)
         print(f'plant: error: {e}', file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     node = None
+    code = 0
     try:
         node = PlantNode()
         executor = EventsExecutor()
@@ -380,12 +550,15 @@ def main(args=None) -> int:
         spin_until_done(executor, node.finished)
         if node.finished.done():
             node.flush()
+        if node.failure is not None:
+            print(f'plant: error: {node.failure}', file=sys.stderr)
+            code = EXIT_DIVERGED
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ChainDescriptionError, PlantConfigError, InvalidParameterTypeException,
             InvalidParameterValueException) as e:
         print(f'plant: error: {e}', file=sys.stderr)
-        return 2
+        return EXIT_REFUSED
     except Exception:
         if not stopped_by_signal():
             raise
@@ -393,7 +566,7 @@ def main(args=None) -> int:
         if node is not None:
             print(node.summary(), file=sys.stderr, flush=True)
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == '__main__':

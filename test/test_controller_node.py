@@ -16,16 +16,25 @@ import jax
 import numpy as np
 import pytest
 from rcl_interfaces.srv import GetParameters
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, String
 
 from ninode_ros import controllers, param_file
 from ninode_ros.ros_env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain, save_chain
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def publish_report(probe, chain, session_id=''):
+    """Publish a plant report for `chain` as the plant node does (transient local); keep the returned publisher."""
+    pub = probe.node.create_publisher(String, PLANT_REPORT_TOPIC, REPORT_QOS)
+    pub.publish(String(data=PlantReport(chain, session_id).to_json()))
+    return pub
 
 
 @pytest.fixture(scope='module')
@@ -154,6 +163,7 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/state', states.append, QOS)
         probe.node.create_subscription(Float64, '/ninode_controller/storage', storages.append, QOS)
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
+        report = publish_report(probe, files['chain'])  # noqa: F841 (kept alive: transient local)
         proc = start_controller(ros_env, files['ninode'], 'mode:=lockstep', plant=files['plant'])
         try:
             probe.wait_for(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 240, 'controller')
@@ -205,6 +215,7 @@ def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, 
         commands = []
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands', commands.append, QOS)
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
+        report = publish_report(probe, files['chain'])  # noqa: F841 (kept alive: transient local)
         proc = start_controller(ros_env, files['linear_ni'], 'measurement_timeout:=0.2', plant=files['plant'])
 
         def feed_until(q, condition, what, timeout=30):

@@ -23,8 +23,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 
 from ninode_ros import mcap_schema as ms
 from ninode_ros.recorder_node import adapted_qos
+from ninode_ros.ros_env import Participant, stop_process
 from ninode_ros.session_reader import read_session
 from plant_sim.chain import load_chain
+from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / 'test'))
@@ -229,7 +231,7 @@ def test_sigint_closes_a_valid_empty_session(ros_env, tmp_path):
 @pytest.mark.parametrize('params, problem', [
     (['topics:=["joint_states:sensor_msgs/msg/JointState"]'], 'topic entry'),
     (['topics:=["/x:nonexistent_msgs/msg/Thing"]'], 'nonexistent_msgs'),
-    (['plant_params_file:=/nonexistent/plant.yaml'], 'plant_params_file /nonexistent/plant.yaml: cannot read'),
+    (['plant_params_file:=/nonexistent/plant.yaml'], '/nonexistent/plant.yaml: cannot read'),
     (['flush_period:=2.0'], 'flush_period'),
     ([], 'exists'),
 ])
@@ -255,3 +257,74 @@ def test_subscription_qos_adapts_to_publishers():
     assert adapted_qos([latched], 50).durability == DurabilityPolicy.TRANSIENT_LOCAL
     mixed = adapted_qos([reliable, qos_profile_sensor_data], 50)
     assert mixed.reliability == ReliabilityPolicy.BEST_EFFORT and mixed.depth == 50
+    assert adapted_qos([], 50).durability == DurabilityPolicy.VOLATILE
+
+
+def test_a_recorder_started_after_the_plant_records_its_report(ros_env, tmp_path, plant_params):
+    """The plant publishes its report once, at start; a recorder that starts later subscribes transient local (as
+    every publisher offers it) and records it with that offered QoS."""
+    from test_plant_node import start_plant
+    output = tmp_path / 'late.mcap'
+    plant = start_plant(ros_env, plant_params, 'start_paused:=true', 'session_id:=late')
+    try:
+        with Participant('probe', ros_env) as probe:
+            probe.wait_for(lambda: bool(probe.endpoint_nodes(PLANT_REPORT_TOPIC)[0]) or plant.poll() is not None,
+                           PROCESS_TIMEOUT, 'the plant report publisher')
+        assert plant.poll() is None
+        recorder = start_recorder(ros_env, tmp_path, output)
+        subscribed = f'{PLANT_REPORT_TOPIC} (std_msgs/msg/String): subscribed reliable, transient_local'
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while subscribed not in (tmp_path / 'recorder.log').read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        rc, log = stop(recorder, signal.SIGINT, tmp_path)
+    finally:
+        stop_process(plant)
+    assert rc == 0 and subscribed in log, log
+    with open(output, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        reports = [(channel, message) for _, channel, _, message in reader.iter_decoded_messages()
+                   if channel.topic == PLANT_REPORT_TOPIC]
+    assert len(reports) == 1, log
+    channel, message = reports[0]
+    report = PlantReport.from_json(message.data)
+    assert report.chain == load_chain(plant_params) and report.session_id == 'late'
+    offered = yaml.safe_load(channel.metadata['offered_qos_profiles'])
+    assert [(p['reliability'], p['durability']) for p in offered] == [('reliable', 'transient_local')]
+
+
+def test_a_volatile_publisher_joining_a_transient_local_topic_is_recorded(ros_env, tmp_path):
+    """A transient-local subscription does not match a volatile publisher: when one appears, the recorder
+    resubscribes volatile (as rosbag2 adapts), so its messages are recorded too."""
+    from std_msgs.msg import String
+    output = tmp_path / 'mixed.mcap'
+    latched_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    log_file = tmp_path / 'recorder.log'
+
+    def wait_for_log(text):
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while text not in log_file.read_text() and time.monotonic() < deadline:
+            probe.spin_for(0.1)
+        assert text in log_file.read_text(), log_file.read_text()
+
+    with Participant('probe', ros_env) as probe:
+        latched = probe.node.create_publisher(String, PLANT_REPORT_TOPIC, latched_qos)
+        latched.publish(String(data='from the transient-local publisher'))
+        recorder = start_recorder(ros_env, tmp_path, output, f'topics:=["{PLANT_REPORT_TOPIC}:std_msgs/msg/String"]')
+        try:
+            wait_for_log('subscribed reliable, transient_local')
+            volatile = probe.node.create_publisher(String, PLANT_REPORT_TOPIC,
+                                                   QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            wait_for_log('resubscribing reliable, volatile')
+            probe.wait_for(lambda: volatile.get_subscription_count() > 0, PROCESS_TIMEOUT, 'the new subscription')
+            probe.spin_for(0.3)
+            volatile.publish(String(data='from the volatile publisher'))
+            probe.spin_for(1.0)
+        finally:
+            rc, log = stop(recorder, signal.SIGINT, tmp_path)
+    assert rc == 0, log
+    with open(output, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        data = [message.data for _, _, _, message in reader.iter_decoded_messages()]
+    assert data == ['from the transient-local publisher', 'from the volatile publisher'], log

@@ -104,8 +104,8 @@ def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params
     assert abs(measured - predicted) <= 0.1 * predicted
 
 
-def test_session_reports_a_controller_that_refuses_to_start(ros_env, tmp_path, plant_params, controller_file):
-    """A plant the certificate does not cover: the controller exits 2, the session exits 1 with its message."""
+def test_session_refuses_a_controller_the_plant_does_not_cover(ros_env, tmp_path, plant_params, controller_file):
+    """A plant the certificate does not cover: refused before any node starts (exit 2, one line, no recording)."""
     import dataclasses
     from plant_sim.chain import save_chain
     chain = load_chain(plant_params)
@@ -114,5 +114,6 @@ def test_session_reports_a_controller_that_refuses_to_start(ros_env, tmp_path, p
     result = subprocess.run([str(NINODE), 'session', '--duration', '1', '--plant', str(weak), '--controller',
                              str(controller_file), '--out', str(tmp_path), '--name', 'refused'],
                             env=ros_env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 1, result.stdout + result.stderr
-    assert 'controller exited with 2' in result.stderr and 'certificate violated' in result.stderr, result.stderr
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert 'certificate violated' in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not (tmp_path / 'refused.mcap').exists()

@@ -25,6 +25,11 @@ NODE_EXECUTABLES = ('plant', 'controller', 'recorder')
 MAX_DOMAIN_ID = 101
 
 
+# A process that holds a domain lends it to the children it starts by setting this to '<domain id>:<its pid>'
+# (the test fixture ros_env does; so a test's `ninode session` runs on the test's own domain).
+LENT_DOMAIN_VARIABLE = 'NINODE_DOMAIN_LENT'
+
+
 class DomainInUse(RuntimeError):
     """Another process on this machine holds the domain (see hold_domain); the message names its pid."""
 
@@ -32,8 +37,9 @@ class DomainInUse(RuntimeError):
 def hold_domain(domain_id: int, folder=None):
     """Claim ROS_DOMAIN_ID `domain_id` for this process on this machine (an exclusive flock on
     <tmp>/ninode_ros_domains/domain_<id>.lock, released by closing the returned file or when the process ends, also
-    on kill -9). DomainInUse when another process holds it. Sessions hold their domain for their whole run, so two
-    `ninode session`s on one machine never share a domain."""
+    on kill -9). DomainInUse when another process holds it, unless that process lent it to this one
+    (LENT_DOMAIN_VARIABLE). Sessions and the test suite hold their domains for their whole run, so two sessions, or
+    two copies of the suite, on one machine never share a domain."""
     import fcntl
     import tempfile
     folder = Path(tempfile.gettempdir()) / 'ninode_ros_domains' if folder is None else Path(folder)
@@ -45,6 +51,8 @@ def hold_domain(domain_id: int, folder=None):
         lock.seek(0)
         holder = lock.read().strip()[:20] or 'unknown'
         lock.close()
+        if os.environ.get(LENT_DOMAIN_VARIABLE) == f'{int(domain_id)}:{holder}':
+            return open(os.devnull)     # the holder lent it to this process (its child): nothing more to hold
         raise DomainInUse(f'ROS_DOMAIN_ID={domain_id} is held by another ninode session (pid {holder}); wait for it '
                           'or choose another --domain-id') from None
     lock.seek(0)

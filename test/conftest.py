@@ -10,27 +10,43 @@ REPO = Path(__file__).resolve().parents[1]
 VENV = Path(sys.prefix)
 
 from ninode_ros.jax_config import configure_jax  # noqa: E402
+from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, DomainInUse, hold_domain  # noqa: E402
 
 configure_jax()
 
-# Each test that starts ROS processes takes its own domain id; pytest workers and parallel CI runs are separated
-# by the pid (domain ids 0..101 are valid for Fast DDS on Linux with the default port mapping).
-_domain_ids = itertools.count((os.getpid() * 7) % 60 + 1)
+# Each test that starts ROS processes holds a domain id of its own for its duration (ninode_ros.ros_env.hold_domain:
+# a lock file per id on this machine), so a second copy of the suite, a `ninode session` or anything else that takes
+# its id the same way never shares it; the children the test starts get it lent (LENT_DOMAIN_VARIABLE).
+_next_domain = itertools.count(os.getpid() % MAX_DOMAIN_ID)
+
+
+def _claim_test_domain():
+    for _ in range(MAX_DOMAIN_ID):
+        candidate = 1 + next(_next_domain) % MAX_DOMAIN_ID
+        try:
+            return candidate, hold_domain(candidate)
+        except DomainInUse:
+            continue
+    raise RuntimeError(f'every ROS domain id 1..{MAX_DOMAIN_ID} is held by another process')
 
 
 @pytest.fixture
 def ros_env(tmp_path):
-    """Environment for processes that start rclpy: loopback discovery, a private ROS_DOMAIN_ID, logs in tmp_path."""
+    """Environment for processes that start rclpy: loopback discovery, a ROS_DOMAIN_ID this test holds, logs in
+    tmp_path."""
+    domain, lock = _claim_test_domain()
     env = dict(os.environ)
     env.update({
         'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-        'ROS_DOMAIN_ID': str(next(_domain_ids) % 100 + 1),
+        'ROS_DOMAIN_ID': str(domain),
+        LENT_DOMAIN_VARIABLE: f'{domain}:{os.getpid()}',
         'ROS_LOG_DIR': str(tmp_path / 'ros_log'),
         'ROS_HOME': str(tmp_path / 'ros_home'),
         'AMENT_PREFIX_PATH': str(VENV),
         'PYTHONUNBUFFERED': '1',
     })
-    return env
+    yield env
+    lock.close()
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from ninode_ros.ros_env import hold_domain, node_executable, stop_process
+from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, node_executable, stop_process
 from ninode_ros.session import session_domain_id
 from ninode_ros.session_reader import read_session
 
@@ -56,13 +56,8 @@ def test_domain_id_flag_wins_over_the_environment_and_says_so():
 
 
 def test_a_held_domain_is_refused_naming_the_holder(ros_env, tmp_path):
-    domain = int(ros_env['ROS_DOMAIN_ID'])
-    lock = hold_domain(domain)
-    try:
-        result = subprocess.run(session_command(tmp_path, 'second'), env=ros_env, capture_output=True, text=True,
-                                timeout=60)
-    finally:
-        lock.close()
+    env = {k: v for k, v in ros_env.items() if k != LENT_DOMAIN_VARIABLE}    # the test holds it and does not lend it
+    result = subprocess.run(session_command(tmp_path, 'second'), env=env, capture_output=True, text=True, timeout=60)
     one_line_refusal(result, f'held by another ninode session (pid {os.getpid()})')
     assert not (tmp_path / 'sessions' / 'second.mcap').exists()
 

@@ -14,8 +14,17 @@ each message) and
 Alignment padding is never compared (rmw leaves it uninitialised). The rules are those of XCDR1 as rmw_fastrtps
 writes it and mcap_ros2 reads it: a 4-byte encapsulation header (00 01 = little endian, 00 00 = big endian), alignment
 relative to the end of that header, strings as uint32 length (terminating NUL included) + bytes, sequences as uint32
-count + elements, no alignment before an empty sequence. Every decoder returns exactly what mcap_ros2's generic
-decoder returns for each message (test/test_session_reader.py checks that on recorded messages).
+count + elements, no alignment before an empty sequence.
+
+Guarantees (test/test_session_reader.py checks them on recorded and on hostile messages):
+* Every decoder returns a `Split`: the messages grouped by *shape* (what must agree across a topic -- JointState:
+  frame_id, joint names and array lengths; Float64MultiArray: layout and data length), each group's values exactly
+  what mcap_ros2's generic decoder returns for those messages, plus the messages that do not decode as the type
+  (`malformed`, with the reason for the first few). No message is dropped without being counted, and no value is
+  converted: a message either decodes bit for bit or is reported.
+* The work is bounded whatever the bytes: sorting by length is O(N log N), and at most `MAX_TEMPLATES` templates are
+  parsed per batch (a batch with more distinct layouts or malformed templates than that reports the remaining
+  messages as malformed, "too many distinct layouts"), so a hostile topic cannot make decoding quadratic.
 """
 from __future__ import annotations
 
@@ -27,6 +36,8 @@ import numpy as np
 CDR_BE = 0x0000
 CDR_LE = 0x0001
 ENCAPSULATION_HEADER = 4
+MAX_TEMPLATES = 64          # templates parsed per batch (a real topic has one to four layouts)
+MAX_REASONS = 3             # reasons kept per batch for the malformed messages
 
 
 class CdrError(ValueError):
@@ -46,6 +57,28 @@ class Payloads:
 
     def message(self, i: int) -> bytes:
         return self.buffer[self.offsets[i]: self.offsets[i] + self.lengths[i]].tobytes()
+
+
+@dataclass(frozen=True)
+class Group:
+    """The messages of one shape: `indices` (ascending) into the batch, `values` field -> array with one row each."""
+
+    shape: tuple
+    indices: np.ndarray
+    values: dict
+
+
+@dataclass(frozen=True)
+class Split:
+    """A batch decoded: `groups` one per distinct shape, in the order of their first message; `malformed` the indices
+    (ascending) of the messages that do not decode, `reasons` (index, 'message i: problem') for the first few."""
+
+    groups: tuple[Group, ...]
+    malformed: np.ndarray
+    reasons: tuple[tuple[int, str], ...]      # (message index, 'message i: problem')
+
+    def group(self, shape) -> Group | None:
+        return next((g for g in self.groups if g.shape == shape), None)
 
 
 class _Cursor:
@@ -95,6 +128,13 @@ class _Cursor:
         except UnicodeDecodeError:
             self.fail(f'{what} is not UTF-8')
 
+    def count(self, what: str) -> int:
+        """A sequence length; each element takes at least one byte, so a count beyond the message is malformed."""
+        value = self.uint32(what)
+        if value > len(self.data) - self.pos:
+            self.fail(f'{what} = {value} but only {len(self.data) - self.pos} bytes follow')
+        return value
+
     def values(self, size: int, alignment: int, what: str) -> int:
         """Skip `size` bytes of values aligned to `alignment`; returns their offset. Nothing is aligned if size 0."""
         if size == 0:
@@ -107,33 +147,66 @@ class _Cursor:
 
 
 def _length_groups(payloads: Payloads):
-    """(message indices, (n, length) uint8 rows) for each distinct message length, rows stacked in one copy."""
+    """(message indices ascending, (n, length) uint8 rows) per distinct message length, shortest first."""
     if len(payloads) == 0:
         return
-    lengths = payloads.lengths
-    unique, inverse = np.unique(lengths, return_inverse=True)
-    for k, length in enumerate(unique):
-        indices = np.flatnonzero(inverse == k)
+    order = np.argsort(payloads.lengths, kind='stable')
+    lengths = payloads.lengths[order]
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(lengths)) + 1, [len(order)]])
+    for start, end in zip(bounds[:-1], bounds[1:]):
+        indices, length = order[start:end], int(lengths[start])
         if length == 0:
-            raise CdrError(f'message {int(indices[0])}: empty (0 bytes)')
-        windows = np.lib.stride_tricks.sliding_window_view(payloads.buffer, int(length))
+            yield indices, None
+            continue
+        windows = np.lib.stride_tricks.sliding_window_view(payloads.buffer, length)
         yield indices, windows[payloads.offsets[indices]]
 
 
-def _layout_groups(payloads: Payloads, parse_template):
-    """Split messages into groups of identical layout: yields (template layout, endian, indices, rows).
+def _split(payloads: Payloads, parse_template, shape_of, read_values) -> Split:
+    """Group a batch by layout (see the module docstring) and merge the layouts of equal shape.
 
-    parse_template(cursor) walks a template message and returns its layout; rows of the same length whose
-    structural bytes equal the template's share that layout exactly.
-    """
+    parse_template(cursor) walks a template message and returns its layout; shape_of(layout) what must agree across a
+    topic; read_values(layout, endian, rows) -> field -> array (one row per message)."""
+    parts: dict = {}                    # shape -> [(indices, values)]
+    malformed, reasons = [], []
+    budget = MAX_TEMPLATES
+
+    def reject(indices, reason):
+        malformed.append(indices)
+        if len(reasons) < MAX_REASONS:
+            reasons.append((int(indices[0]), reason))
+
     for indices, rows in _length_groups(payloads):
+        if rows is None:
+            reject(indices, f'message {int(indices[0])}: empty (0 bytes)')
+            continue
         while len(indices):
-            cursor = _Cursor(rows[0].tobytes(), int(indices[0]))
-            layout = parse_template(cursor)
+            if budget == 0:
+                reject(indices, f'message {int(indices[0])}: not decoded, the topic has more than {MAX_TEMPLATES} '
+                                'distinct layouts or malformed messages')
+                break
+            budget -= 1
+            try:
+                cursor = _Cursor(rows[0].tobytes(), int(indices[0]))
+                layout = parse_template(cursor)
+            except CdrError as e:
+                reject(indices[:1], str(e))
+                indices, rows = indices[1:], rows[1:]
+                continue
             structure = np.asarray(cursor.structure, dtype=np.intp)
             same = (rows[:, structure] == rows[0, structure]).all(axis=1)
-            yield layout, cursor.endian, indices[same], rows[same]
+            parts.setdefault(shape_of(layout), []).append((indices[same], read_values(layout, cursor.endian,
+                                                                                      rows[same])))
             indices, rows = indices[~same], rows[~same]
+    groups = []
+    for shape, pieces in parts.items():
+        index = np.concatenate([p[0] for p in pieces])
+        order = np.argsort(index, kind='stable')
+        values = {name: np.concatenate([p[1][name] for p in pieces])[order] for name in pieces[0][1]}
+        groups.append(Group(shape=shape, indices=index[order], values=values))
+    groups.sort(key=lambda g: int(g.indices[0]))
+    bad = np.sort(np.concatenate(malformed)) if malformed else np.zeros(0, np.int64)
+    return Split(groups=tuple(groups), malformed=bad.astype(np.int64), reasons=tuple(reasons))
 
 
 def _column(rows: np.ndarray, offset: int, dtype: str, count: int = 1) -> np.ndarray:
@@ -142,112 +215,77 @@ def _column(rows: np.ndarray, offset: int, dtype: str, count: int = 1) -> np.nda
     return np.ascontiguousarray(rows[:, offset: offset + size]).view(dtype).reshape(len(rows), count)
 
 
-def _same_across_groups(what: str, first, first_index: int, other, other_index: int):
-    if other != first:
-        raise CdrError(f'{what} changes within the topic: message {first_index} has {first!r}, '
-                       f'message {other_index} has {other!r}')
-
-
-@dataclass(frozen=True)
-class JointStateColumns:
-    """sensor_msgs/msg/JointState columns. Names, frame_id and array lengths are the same in every message."""
-
-    stamp_sec: np.ndarray       # int32 (N,)
-    stamp_nanosec: np.ndarray   # uint32 (N,)
-    frame_id: str
-    names: tuple[str, ...]
-    position: np.ndarray        # float64 (N, n_position)
-    velocity: np.ndarray        # float64 (N, n_velocity)
-    effort: np.ndarray          # float64 (N, n_effort)
+# ---------------------------------------------------------------------------------------------- sensor_msgs/JointState
+JOINT_STATE_ARRAYS = ('position', 'velocity', 'effort')
 
 
 def _joint_state_template(c: _Cursor) -> dict:
     stamp = c.values(8, 4, 'header.stamp')
     frame_id = c.string('header.frame_id')
-    names = tuple(c.string(f'name[{i}]') for i in range(c.uint32('name count')))
+    names = tuple(c.string(f'name[{i}]') for i in range(c.count('name count')))
     arrays = {}
-    for field in ('position', 'velocity', 'effort'):
-        count = c.uint32(f'{field} count')
+    for field in JOINT_STATE_ARRAYS:
+        count = c.count(f'{field} count')
         arrays[field] = (c.values(8 * count, 8, field), count)
     return {'stamp': stamp, 'frame_id': frame_id, 'names': names, **arrays}
 
 
-def decode_joint_states(payloads: Payloads) -> JointStateColumns:
-    """Decode N JointState messages at once. CdrError if a message is malformed or joint names/lengths vary."""
-    n = len(payloads)
-    sec = np.zeros(n, np.int32)
-    nanosec = np.zeros(n, np.uint32)
-    first = None
-    out: dict[str, np.ndarray] = {}
-    for layout, endian, indices, rows in _layout_groups(payloads, _joint_state_template):
-        shape = (layout['frame_id'], layout['names'], tuple(layout[f][1] for f in ('position', 'velocity', 'effort')))
-        if first is None:
-            first = (shape, int(indices[0]))
-            out = {f: np.zeros((n, layout[f][1])) for f in ('position', 'velocity', 'effort')}
-        _same_across_groups('joint_states (frame_id, names, array lengths)', first[0], first[1], shape,
-                            int(indices[0]))
-        sec[indices] = _column(rows, layout['stamp'], endian + 'i4')[:, 0]
-        nanosec[indices] = _column(rows, layout['stamp'] + 4, endian + 'u4')[:, 0]
-        for field in ('position', 'velocity', 'effort'):
-            offset, count = layout[field]
-            out[field][indices] = _column(rows, offset, endian + 'f8', count)
-    if first is None:
-        empty = np.zeros((0, 0))
-        return JointStateColumns(sec, nanosec, '', (), empty, empty.copy(), empty.copy())
-    frame_id, names, _ = first[0]
-    return JointStateColumns(sec, nanosec, frame_id, names, out['position'], out['velocity'], out['effort'])
+def _joint_state_shape(layout: dict) -> tuple:
+    """(frame_id, names, (n_position, n_velocity, n_effort))."""
+    return layout['frame_id'], layout['names'], tuple(layout[f][1] for f in JOINT_STATE_ARRAYS)
 
 
-@dataclass(frozen=True)
-class MultiArrayColumns:
-    """std_msgs/msg/Float64MultiArray columns; layout (dims, data_offset) and length are the same in every message."""
+def _joint_state_values(layout: dict, endian: str, rows: np.ndarray) -> dict:
+    out = {'stamp_sec': _column(rows, layout['stamp'], endian + 'i4')[:, 0].astype(np.int32),
+           'stamp_nanosec': _column(rows, layout['stamp'] + 4, endian + 'u4')[:, 0].astype(np.uint32)}
+    for field in JOINT_STATE_ARRAYS:
+        offset, count = layout[field]
+        out[field] = _column(rows, offset, endian + 'f8', count).astype(np.float64)
+    return out
 
-    dims: tuple[tuple[str, int, int], ...]   # (label, size, stride) per MultiArrayDimension
-    data_offset: int
-    data: np.ndarray                          # float64 (N, n)
+
+def split_joint_states(payloads: Payloads) -> Split:
+    """Decode N JointState messages at once. Shape: (frame_id, names, array lengths); values: stamp_sec (int32),
+    stamp_nanosec (uint32), position/velocity/effort (float64 (n, count))."""
+    return _split(payloads, _joint_state_template, _joint_state_shape, _joint_state_values)
 
 
+# ---------------------------------------------------------------------------------------- std_msgs/Float64MultiArray
 def _multi_array_template(c: _Cursor) -> dict:
     dims = []
-    for i in range(c.uint32('layout.dim count')):
+    for i in range(c.count('layout.dim count')):
         label = c.string(f'layout.dim[{i}].label')
         dims.append((label, c.uint32(f'layout.dim[{i}].size'), c.uint32(f'layout.dim[{i}].stride')))
     data_offset = c.uint32('layout.data_offset')
-    count = c.uint32('data count')
+    count = c.count('data count')
     return {'dims': tuple(dims), 'data_offset': data_offset, 'data': (c.values(8 * count, 8, 'data'), count)}
 
 
-def decode_float64_multi_arrays(payloads: Payloads) -> MultiArrayColumns:
-    """Decode N Float64MultiArray messages at once. CdrError if malformed or if the layout/length varies."""
-    n = len(payloads)
-    first = None
-    data = np.zeros((n, 0))
-    for layout, endian, indices, rows in _layout_groups(payloads, _multi_array_template):
-        shape = (layout['dims'], layout['data_offset'], layout['data'][1])
-        if first is None:
-            first = (shape, int(indices[0]))
-            data = np.zeros((n, layout['data'][1]))
-        _same_across_groups('Float64MultiArray (layout, data length)', first[0], first[1], shape, int(indices[0]))
-        offset, count = layout['data']
-        data[indices] = _column(rows, offset, endian + 'f8', count)
-    if first is None:
-        return MultiArrayColumns((), 0, data)
-    return MultiArrayColumns(first[0][0], first[0][1], data)
+def _multi_array_shape(layout: dict) -> tuple:
+    """(dims ((label, size, stride), ...), data_offset, data length)."""
+    return layout['dims'], layout['data_offset'], layout['data'][1]
 
 
-def decode_float64(payloads: Payloads) -> np.ndarray:
-    """Decode N std_msgs/msg/Float64 messages: float64 (N,)."""
-    data = np.zeros(len(payloads))
-    for offset, endian, indices, rows in _layout_groups(payloads, lambda c: c.values(8, 8, 'data')):
-        data[indices] = _column(rows, offset, endian + 'f8')[:, 0]
-    return data
+def _multi_array_values(layout: dict, endian: str, rows: np.ndarray) -> dict:
+    offset, count = layout['data']
+    return {'data': _column(rows, offset, endian + 'f8', count).astype(np.float64)}
 
 
-def decode_clock(payloads: Payloads) -> tuple[np.ndarray, np.ndarray]:
-    """Decode N rosgraph_msgs/msg/Clock messages: (sec int32 (N,), nanosec uint32 (N,))."""
-    sec = np.zeros(len(payloads), np.int32)
-    nanosec = np.zeros(len(payloads), np.uint32)
-    for offset, endian, indices, rows in _layout_groups(payloads, lambda c: c.values(8, 4, 'clock')):
-        sec[indices] = _column(rows, offset, endian + 'i4')[:, 0]
-        nanosec[indices] = _column(rows, offset + 4, endian + 'u4')[:, 0]
-    return sec, nanosec
+def split_float64_multi_arrays(payloads: Payloads) -> Split:
+    """Decode N Float64MultiArray messages at once. Shape: (dims, data_offset, data length); values: data."""
+    return _split(payloads, _multi_array_template, _multi_array_shape, _multi_array_values)
+
+
+# ------------------------------------------------------------------------------------------------ Float64, Clock
+def split_float64(payloads: Payloads) -> Split:
+    """Decode N std_msgs/msg/Float64 messages: one shape (); values: data (float64 (n,))."""
+    return _split(payloads, lambda c: c.values(8, 8, 'data'), lambda offset: (),
+                  lambda offset, endian, rows: {'data': _column(rows, offset, endian + 'f8')[:, 0].astype(np.float64)})
+
+
+def split_clock(payloads: Payloads) -> Split:
+    """Decode N rosgraph_msgs/msg/Clock messages: one shape (); values: sec (int32), nanosec (uint32)."""
+    def values(offset, endian, rows):
+        return {'sec': _column(rows, offset, endian + 'i4')[:, 0].astype(np.int32),
+                'nanosec': _column(rows, offset + 4, endian + 'u4')[:, 0].astype(np.uint32)}
+    return _split(payloads, lambda c: c.values(8, 4, 'clock'), lambda offset: (), values)

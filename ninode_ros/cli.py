@@ -49,7 +49,7 @@ INPUT_ERRORS = {'plant_sim.chain.ChainDescriptionError', 'plant_sim.parameter_fi
                 'ninode_ros.mcap_schema.SessionDescriptionError', 'ninode_ros.analysis.AnalysisError',
                 'ninode_ros.identification.IdentificationError',
                 'ninode_ros.offline_training.OfflineTrainingError', 'ninode_ros.cdr.CdrError',
-                'ninode_ros.replay.ReplayError'}
+                'ninode_ros.replay.ReplayError', 'ninode_ros.train_cli.TrainConfigError'}
 MAX_MESSAGE_CHARS = 500
 
 

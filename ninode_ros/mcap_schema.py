@@ -268,6 +268,7 @@ KEY_CONTROLLER_CERTIFICATE = 'ninode.controller_certificate'  # JSON of controll
 KEY_CONTROLLER_METADATA = 'ninode.controller_metadata'        # JSON of controller.metadata, if in the file
 KEY_CONTROLLER_HASH = 'ninode.controller_content_hash'        # controller.content_hash, if in the file
 KEY_PACKAGE_VERSION = 'ninode.package_version'                # ninode_ros version of the recording process
+KEY_SESSION_ID = 'ninode.session_id'                          # the session's id ('' or absent: none)
 
 
 class SessionDescriptionError(ValueError):
@@ -345,13 +346,15 @@ def package_version() -> str:
 
 
 def session_custom_data(*, start_ns: int, topics: Sequence[str], plant_params_file=None,
-                        controller_params_file=None) -> dict[str, str]:
+                        controller_params_file=None, session_id: str = '') -> dict[str, str]:
     """Everything the recorder stores about a session at its start (SessionDescriptionError for an unusable file)."""
     seconds, ns = divmod(int(start_ns), 1_000_000_000)
     start_utc = datetime.datetime.fromtimestamp(seconds, datetime.timezone.utc).replace(microsecond=ns // 1000)
     out = {KEY_FORMAT: FORMAT_VERSION, KEY_START_NS: str(int(start_ns)),
            KEY_START_UTC: start_utc.isoformat(timespec='microseconds'), KEY_TOPICS: _json(list(topics)),
            KEY_PACKAGE_VERSION: package_version()}
+    if session_id:
+        out[KEY_SESSION_ID] = session_id
     if plant_params_file:
         out.update(plant_description(plant_params_file))
     if controller_params_file:

@@ -11,6 +11,13 @@
    in the recordings (the first measurement of each session).
 4. Write the parameter file with the identified plant (`param_file.save_controller(plant=identified)`): its
    certificate is computed against the identified eta, and it records where it came from in its metadata.
+
+Recordings are data, not trusted: a session the reader cannot read, whose /joint_states stamps go backwards or
+repeat a stamp with other values (a plant reset, two plants, a forgery), or that holds a non-finite recorded value is
+refused with one line naming the file and the problem (exit status 2) -- training never runs on part of a session
+chosen silently. Messages the reader left out as inconsistent with the session (another length, frame_id or
+session id; `Session.rejected`) are not data of the session: training goes on without them and says how many, as it
+says every metadata problem the reader found (`Session.problems`) and a suspect plant report.
 """
 from __future__ import annotations
 
@@ -45,6 +52,7 @@ class FineTuneResult:
     cost_after: float
     sources: tuple
     recorded_plant: object
+    notes: tuple = ()             # one line per session about messages left out or the plant report
 
 
 def retarget(params, eta: float, stiffness=None):
@@ -79,7 +87,7 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
     from plant_sim.dynamics import chain_arrays
     from ninode_ros import training
     from ninode_ros.analysis import AnalysisError, load_session_controller, session_record
-    from ninode_ros.session_reader import SessionFileError, read_session
+    from ninode_ros.session_reader import NO_PLANT_REPORT, SessionFileError, describe_rejected, read_session
 
     paths = [Path(p) for p in sessions]
     if not paths:
@@ -90,6 +98,17 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
         controller = load_session_controller(loaded[0], start_controller)
     except (SessionFileError, AnalysisError) as e:
         raise OfflineTrainingError(str(e)) from None
+    notes = []
+    for session, record in zip(loaded, records):
+        problems = record.stamp_problems() + list(record.non_finite)
+        if problems:
+            raise OfflineTrainingError(f'{record.path}: {problems[0]}: refusing to train on this recording')
+        skipped = describe_rejected(session.rejected)
+        if skipped:
+            notes.append(f'{record.path}: {skipped}')
+        if session.plant_report_problem is not None and session.plant_report_problem != NO_PLANT_REPORT:
+            notes.append(f'{record.path}: plant report: {session.plant_report_problem}')
+        notes += [f'{record.path}: file problem: {problem}' for problem in session.problems]
     if start_controller is None:
         others = {s.metadata.controller_content_hash for s in loaded}
         if len(others) > 1:
@@ -125,7 +144,7 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
     return FineTuneResult(params=params, start_params=start, original_params=controller.params,
                           identification=identification, initial_states=(q0s, v0s), history=history,
                           cost_before=cost_before, cost_after=cost_after, sources=tuple(str(p) for p in paths),
-                          recorded_plant=records[0].chain)
+                          recorded_plant=records[0].chain, notes=tuple(notes))
 
 
 def save_result(result: FineTuneResult, out, plant_out=None) -> None:
@@ -163,15 +182,23 @@ def run_from_mcap(sessions, out, config=None, start_controller=None, with_dampin
     exit status (2 with a message naming the problem when the recordings cannot be used).
     config / train_overrides: as in fine_tune_from_sessions (overrides: TrainConfig field -> value, e.g. steps)."""
     from ninode_ros.jax_config import configure_jax
+    from ninode_ros.session_reader import one_line_warnings
 
     configure_jax()
     from ninode_ros.certificate import describe
 
     try:
-        result = fine_tune_from_sessions(sessions, config, start_controller, with_damping, progress, train_overrides)
+        with one_line_warnings('ninode train --from-mcap'):
+            result = fine_tune_from_sessions(sessions, config, start_controller, with_damping, progress,
+                                             train_overrides)
     except OfflineTrainingError as e:
         print(f'ninode train --from-mcap: {e}', file=sys.stderr)
         return 2
+    except MemoryError:
+        print('ninode train --from-mcap: not enough memory to read the sessions', file=sys.stderr)
+        return 2
+    for note in result.notes:
+        print(f'note: {note}')
     ident = result.identification
     print(format_identification(ident, result.recorded_plant))
     if ident.relative_errors is not None:

@@ -268,7 +268,8 @@ class Recorder(Node):
         try:
             custom_data = ms.session_custom_data(start_ns=time.time_ns(), topics=entries,
                                                  plant_params_file=plant_file or None,
-                                                 controller_params_file=controller_file or None)
+                                                 controller_params_file=controller_file or None,
+                                                 session_id=self.session_id)
         except ms.SessionDescriptionError as e:
             raise RecorderError(str(e)) from None
         self.session = SessionWriter(output or self._free_default_output(), custom_data)

@@ -48,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     offline_training.add_from_mcap_arguments(parser)
 
 
+class TrainConfigError(ValueError):
+    """A --config file that cannot be used; the message names the file and the problem."""
+
+
 def load_train_config_file(path) -> tuple[dict, dict]:
     """(controller config overrides, training config overrides) from a YAML file (both optional mappings)."""
     if path is None:
@@ -58,12 +62,12 @@ def load_train_config_file(path) -> tuple[dict, dict]:
         check_structure(data, path)
         doc = yaml.safe_load(data.decode('utf-8')) or {}
     except (ParameterFileError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise ValueError(str(e).splitlines()[0][:300]) from None
+        raise TrainConfigError(str(e).splitlines()[0][:300]) from None
     if not isinstance(doc, dict) or set(doc) - {'controller', 'training'}:
-        raise ValueError(f'{path}: expected a mapping with optional keys controller and training')
+        raise TrainConfigError(f'{path}: expected a mapping with optional keys controller and training')
     controller, training = doc.get('controller') or {}, doc.get('training') or {}
     if not isinstance(controller, dict) or not isinstance(training, dict):
-        raise ValueError(f'{path}: controller and training must be mappings')
+        raise TrainConfigError(f'{path}: controller and training must be mappings')
     return controller, training
 
 

@@ -12,7 +12,7 @@ from ninode_ros.certified_loop import lyapunov
 from ninode_ros.param_file import load_controller
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
-from test_replay import PLANT, shared_recordings
+from test_replay import PLANT, rewrite, shared_recordings
 
 REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
                  'messages', 'duration_s')
@@ -41,7 +41,8 @@ def test_report_has_every_field_for_both_sessions(report):
         assert 0.0 < s['W_max_increase'] <= W_TOLERANCE and s['W_within_tolerance']
     lockstep = sessions[0]
     assert lockstep['dropped_messages'] == 0 and lockstep['measurements'] == 1001 and lockstep['commands'] == 1001
-    assert lockstep['messages'] == 6 * 1001
+    reports = 0 if lockstep['plant_report'] is None else 1         # the plant's report, once (recorders since it)
+    assert lockstep['messages'] == 6 * 1001 + reports
     markdown = (report['out'] / 'report.md').read_text()
     assert '[0] lockstep.mcap' in markdown and '[1] realtime.mcap' in markdown
     for name in report['document']['plots']:
@@ -49,6 +50,14 @@ def test_report_has_every_field_for_both_sessions(report):
         assert f'({name})' in markdown
     assert set(report['document']['plots']) == {'positions_forces.png', 'convergence.png', 'storage.png',
                                                 'timing.png'}
+    for s in sessions:      # nothing left out, nothing inconsistent; the plant that ran is the one certified
+        assert s['rejected_total'] == 0 and s['rejected_messages'] == {} and s['file_problems'] == []
+        assert s['stamps_backwards'] == 0 and s['conflicting_republished'] == 0 and s['incomplete'] is None
+        assert s['plant_mismatch'] is None and s['certificate_failure'] is None and s['plant_step_problem'] is None
+        if s['plant_report'] is None:
+            assert s['plant_report_problem'] == 'no plant report recorded'
+        else:
+            assert s['plant_report']['content_hash'] == s['plant_content_hash'] and s['plant_report_problem'] is None
 
 
 def test_lockstep_figures_equal_the_offline_rollout(report):
@@ -120,3 +129,40 @@ def test_metrics_on_known_data():
     q_next = np.ones((4, 3))
     forces = np.full((4, 3), 2.0)
     assert session_cost(q_next, 2 * q_next, forces) == pytest.approx(4 * (3 + 12) + 0.1 * 4 * 12)
+
+
+def test_a_stamp_set_back_is_flagged_and_the_rest_analysed(report, tmp_path, monkeypatch):
+    """A state stamped 0 in the middle of a lockstep session (a reset, a second plant) and a foreign command: the
+    analysis still runs on the consistent messages and its summary flags both."""
+    import sys
+    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)      # the copy is written with the schemas installed
+
+    def change(messages):
+        from rclpy.serialization import deserialize_message, serialize_message
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+        states = [n for n, m in enumerate(messages) if m[0] == '/joint_states']
+        commands = [n for n, m in enumerate(messages) if m[0] == '/ninode_controller/commands']
+        reset = deserialize_message(messages[states[500]][3], JointState)
+        reset.header.stamp.sec, reset.header.stamp.nanosec = 0, 0
+        short = deserialize_message(messages[commands[700]][3], Float64MultiArray)
+        short.data = [1.0]
+        i, j = states[500], commands[700]
+        out = list(messages)
+        out.insert(j + 1, [out[j][0], out[j][1] + 1, out[j][2] + 1, serialize_message(short)])
+        out.insert(i + 1, [out[i][0], out[i][1] + 1, out[i][2] + 1, serialize_message(reset)])
+        return out
+
+    path = rewrite(report['lockstep'], tmp_path / 'reset.mcap', change)
+    out = tmp_path / 'report'
+    assert cli.main(['analyze', str(path), '--out', str(out)]) == 0
+    s = json.loads((out / 'report.json').read_text())['sessions'][0]
+    assert s['stamps_backwards'] == 1 and 'stamps go backwards' in s['stamp_problems'][0]
+    assert s['plant_step_problem'] is None          # the measurements kept are the plant's own
+    assert s['rejected_messages'] == {'/ninode_controller/commands': 1} and 'data length 1' in s['rejected_reasons']
+    assert s['mode'] == 'lockstep' and s['measurements'] == 1001 and s['commands'] == 1001
+    assert s['commands_reproduced'] is False      # the verification fails on both; the metrics are the session's
+    original = report['document']['sessions'][0]
+    assert s['J'] == original['J'] and s['W_max_increase'] == original['W_max_increase']
+    markdown = (out / 'report.md').read_text()
+    assert 'stamps go backwards' in markdown and 'skipped' in markdown

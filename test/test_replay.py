@@ -15,7 +15,7 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.analysis import load_session_controller, session_record
-from ninode_ros.replay import (ReplayError, load_recording, node_tick, playback_offsets, playback_qos,
+from ninode_ros.replay import (ReplayError, load_recording, node_tick, playback_qos, playback_schedule,
                                verify_commands)
 from ninode_ros.ros_env import node_executable, ros_environment, stop_process
 from ninode_ros.session_reader import read_session
@@ -129,10 +129,22 @@ def test_verify_refuses_a_session_without_its_controller_file(recorded, tmp_path
 
 
 def test_playback_schedule_and_qos():
-    np.testing.assert_allclose(playback_offsets([5_000_000_000, 5_500_000_000, 7_000_000_000], 2.0),
-                               [0.0, 0.25, 1.0])
-    with pytest.raises(ReplayError, match='positive factor'):
-        playback_offsets([0], 0.0)
+    schedule = playback_schedule([5_000_000_000, 5_500_000_000, 7_000_000_000], 2.0)
+    np.testing.assert_allclose(schedule.offsets, [0.0, 0.25, 1.0])
+    assert schedule.gaps_cut == 0 and schedule.recorded_s == 2.0
+    # a message logged 1e18 ns late (or at 2^64 - 1 ns) waits max_gap, not 30 years; the cut is counted
+    late = playback_schedule([0, 1_000_000, 10**18, 2**64 - 1], 1.0, max_gap=0.5)
+    np.testing.assert_allclose(late.offsets, [0.0, 0.001, 0.501, 1.001])
+    assert late.gaps_cut == 2
+    for rate in (0.0, -1.0, float('nan'), float('inf'), 1e9):
+        with pytest.raises(ReplayError, match='--rate'):
+            playback_schedule([0], rate)
+    for gap in (0.0, float('nan'), float('inf'), -1.0):
+        with pytest.raises(ReplayError, match='--max-gap'):
+            playback_schedule([0], 1.0, gap)
+    for offers in ('- {depth: -1}\n', '- {depth: 1e30}\n', '- {depth: many}\n', 'a: &a [1]\nb: *a\n'):
+        with pytest.raises(ReplayError, match='offered_qos_profiles'):
+            playback_qos(offers)
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
     reliable = playback_qos('- {history: keep_last, depth: 1000, reliability: reliable, durability: volatile}\n')
     assert reliable.reliability == ReliabilityPolicy.RELIABLE and reliable.depth == 1000
@@ -182,6 +194,95 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
     recovered = set(recording.messages)
     assert len(recovered) == len(recording.messages)
     assert recording.messages == [message for message in full.messages if message in recovered]
-    with pytest.warns(UserWarning, match='incomplete session file'):
-        assert cli.main(['replay', str(cut), '--verify']) == 0
-    assert 'OK: the recorded commands are reproduced' in capsys.readouterr().out
+    # verification says what it checked, but a cut recording does not verify unless that is asked for
+    assert cli.main(['replay', str(cut), '--verify']) == 1
+    captured = capsys.readouterr()
+    assert 'replay --verify: warning: ' in captured.err and 'incomplete session file' in captured.err
+    assert 'FAIL: the recording is incomplete' in captured.out and 'OK' not in captured.out
+    assert cli.main(['replay', str(cut), '--verify', '--allow-incomplete']) == 0
+    assert 'OK: the recorded commands are reproduced (incomplete recording' in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------- forged copies of real sessions
+def rewrite(source: Path, target: Path, change) -> Path:
+    """A copy of a recorded session written as the recorder writes it, its messages -- a list of [topic, log_time,
+    publish_time, CDR bytes] in file order -- changed by `change(messages)` first."""
+    from ninode_ros.recorder_node import SessionWriter
+    from ninode_ros.session_reader import read_raw_messages
+
+    raw = read_raw_messages(source)
+    session = read_session(source)
+    publish = {}
+    for topic, series in session.topics.items():
+        publish[topic] = list(series.publish_time)
+    messages, seen = [], dict.fromkeys(publish, 0)
+    for log, topic, data in raw.messages:
+        messages.append([topic, log, int(publish[topic][seen[topic]]), data])
+        seen[topic] += 1
+    messages = change(messages)
+    from ninode_ros import mcap_schema as ms
+    custom = {k: v for k, v in session.metadata.custom_data.items() if k != ms.KEY_END_NS}   # written on close
+    writer = SessionWriter(target, custom)
+    channels = {topic: writer.add_topic(topic, type_name, []) for topic, (type_name, _) in raw.topics.items()}
+    for topic, log, publish_time, data in messages:
+        writer.write(channels[topic], log, publish_time, data)
+    writer.close()
+    return target
+
+
+def _edit_message(messages, topic: str, index: int, change):
+    """Messages with the index-th message of `topic` deserialized, changed and serialized again."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    cls = JointState if topic == '/joint_states' else Float64MultiArray
+    rows = [i for i, m in enumerate(messages) if m[0] == topic]
+    message = deserialize_message(messages[rows[index]][3], cls)
+    change(message)
+    messages = [list(m) for m in messages]
+    messages[rows[index]][3] = serialize_message(message)
+    return messages
+
+
+def test_verify_refuses_forged_copies_of_a_realtime_session(recorded, tmp_path, capsys, monkeypatch):
+    """Realtime verification cannot be fooled either: a forged command, an extra command no controller state
+    accounts for, an applied force that is no command, a NaN measurement each make it fail, naming why."""
+    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)       # the copies are written with the schemas installed
+    record = session_record(read_session(recorded['realtime']))
+    ticks = np.flatnonzero(np.any(record.forces != 0.0, axis=1))
+    k = int(ticks[len(ticks) // 2])
+
+    def forge_command(m):
+        m.data = [x + 1e-6 for x in m.data]
+
+    def extra_command(messages):
+        # published just before command k + 1: no controller state pairs with it
+        from rclpy.serialization import deserialize_message, serialize_message
+        from std_msgs.msg import Float64MultiArray
+        i = [n for n, m in enumerate(messages) if m[0] == '/ninode_controller/commands'][k + 1]
+        extra = deserialize_message(messages[i][3], Float64MultiArray)
+        extra.data = [0.5, 0.5, 0.5]
+        return messages[:i] + [[messages[i][0], messages[i][1] - 1, messages[i][2] - 1,
+                                serialize_message(extra)]] + messages[i:]
+
+    measurement = int(np.searchsorted(record.measurement_publish_ns, record.command_publish_ns[k])) + 2
+    cases = {
+        'forged command': (lambda ms: _edit_message(ms, '/ninode_controller/commands', k, forge_command),
+                           'deviate from the recorded ones'),
+        'unaccounted command': (extra_command, 'non-zero commands were not recomputed'),
+        'forged applied force': (lambda ms: _edit_message(ms, '/joint_states', measurement,
+                                                          lambda m: setattr(m, 'effort', [7.0, 7.0, 7.0])),
+                                 'applied force that is no recorded command'),
+        'NaN measurement': (lambda ms: _edit_message(ms, '/joint_states', measurement,
+                                                     lambda m: setattr(m, 'position', [float('nan')] * 3)),
+                            'position[0] is nan'),
+    }
+    for name, (change, reason) in cases.items():
+        path = rewrite(recorded['realtime'], tmp_path / f'{name.replace(" ", "_")}.mcap', change)
+        assert cli.main(['replay', str(path), '--verify']) == 1, name
+        out = capsys.readouterr().out
+        assert 'FAIL: ' in out and reason in out and 'OK' not in out, (name, out)
+    # the unchanged copy still verifies: the forgeries, not the copying, make the difference
+    copy = rewrite(recorded['realtime'], tmp_path / 'copy.mcap', lambda ms: ms)
+    assert cli.main(['replay', str(copy), '--verify']) == 0, capsys.readouterr().out

@@ -241,19 +241,129 @@ def test_channel_without_messages_is_an_empty_series(tmp_path):
     assert session['/chatter'].messages == []
 
 
-def test_changing_joint_names_is_a_clear_error(tmp_path):
-    msgs = [encode_joint_state(0, 0, '', NAMES, [1.0] * 3, [], []),
-            encode_joint_state(0, 0, '', ['mass_1', 'mass_2', 'mass_9'], [1.0] * 3, [], [])]
-    path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', msgs)})
-    with pytest.raises(SessionFileError, match=r'/joint_states.*changes within the topic.*message 0.*message 1'):
-        read_session(path)
+def test_a_message_of_another_shape_is_skipped_and_counted(tmp_path):
+    """Read what is valid: the shape most messages have is the session's (even when the odd one comes first); the
+    others are left out of the topic and counted with the reason."""
+    odd = [encode_joint_state(0, 0, '', ['mass_1', 'mass_2', 'mass_9'], [9.0] * 3, [], []),
+           encode_joint_state(0, 1, '', NAMES, [1.0, 2.0, 3.0, 4.0], [], [])]
+    good = [encode_joint_state(1, k, '', NAMES, [float(k)] * 3, [], [], big_endian=k % 2 == 0) for k in range(5)]
+    path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', odd + good)})
+    session = read_session(path)
+    js = session.joint_states
+    assert js.names == tuple(NAMES) and np.array_equal(js.positions[:, 0], np.arange(5.0))
+    assert np.array_equal(js.sequence, np.arange(2, 7))          # the recorded index of each message kept
+    rejected = session.rejected['/joint_states']
+    assert rejected.count == 2
+    assert "message 0: joint names ('mass_1', 'mass_2', 'mass_9') where the session's messages have" in \
+        rejected.reasons[0]
+    assert 'message 1: position/velocity/effort lengths (4, 0, 0) where' in rejected.reasons[1]
+    assert session.rejected_count() == 2 and session.recovery.messages == 7
 
 
-def test_malformed_message_is_a_clear_error(tmp_path):
+def test_malformed_messages_are_skipped_and_counted(tmp_path):
     good = encode_joint_state(0, 0, '', NAMES, [1.0] * 3, [], [])
-    path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', [good, good[:30]])})
-    with pytest.raises(SessionFileError, match=r'/joint_states.*message 1.*needs bytes'):
-        read_session(path)
+    bad = [good[:30], b'', b'\x00\x07\x00\x00' + good[4:], encode_joint_state(0, 0, '\xff', NAMES, [], [], [])[:12]]
+    path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', [good] + bad + [good]),
+                                               '/chatter': ('std_msgs/msg/String', [b'\x00\x01\x00\x00\xff'])})
+    session = read_session(path)
+    assert len(session.joint_states) == 2 and session.rejected['/joint_states'].count == 4
+    reasons = ' '.join(session.rejected['/joint_states'].reasons)
+    assert 'needs bytes' in reasons and 'empty (0 bytes)' in reasons
+    assert session.rejected['/chatter'].count == 1 and 'does not decode' in session.rejected['/chatter'].reasons[0]
+
+
+def test_the_session_id_selects_the_session_s_messages(tmp_path):
+    """With ninode.session_id recorded, a JointState must carry it as frame_id and a Float64MultiArray as its first
+    layout label, even where foreign messages are the majority."""
+    from ninode_ros.mcap_schema import KEY_SESSION_ID
+    ours = [encode_joint_state(0, k, 'ours', NAMES, [1.0] * 3, [], []) for k in range(2)]
+    theirs = [encode_joint_state(0, k, 'theirs', NAMES, [2.0] * 3, [], []) for k in range(5)]
+    commands = [encode_multi_array([('ours', 3, 3)], 0, [1.0] * 3), encode_multi_array([], 0, [2.0] * 3),
+                encode_multi_array([('theirs', 3, 3)], 0, [3.0] * 3)]
+    path = tmp_path / 's.mcap'
+    custom = ms.session_custom_data(start_ns=time.time_ns(), topics=[])
+    custom[KEY_SESSION_ID] = 'ours'
+    writer = SessionWriter(path, custom)
+    js = writer.add_topic('/joint_states', 'sensor_msgs/msg/JointState', [])
+    cmd = writer.add_topic('/ninode_controller/commands', 'std_msgs/msg/Float64MultiArray', [])
+    for k, data in enumerate(theirs[:3] + ours + theirs[3:]):
+        writer.write(js, k, k, data)
+    for k, data in enumerate(commands):
+        writer.write(cmd, k, k, data)
+    writer.close()
+    session = read_session(path)
+    assert session.metadata.session_id == 'ours'
+    assert len(session.joint_states) == 2 and session.joint_states.frame_id == 'ours'
+    assert np.array_equal(session.joint_states.sequence, [3, 4])
+    assert session.rejected['/joint_states'].count == 5
+    assert "frame_id 'theirs' is not the session id 'ours'" in session.rejected['/joint_states'].reasons[0]
+    assert np.array_equal(session.commands.forces, [[1.0] * 3])
+    reasons = ' '.join(session.rejected['/ninode_controller/commands'].reasons)
+    assert 'no layout label' in reasons and "first layout label 'theirs' is not the session id" in reasons
+
+
+def test_many_distinct_layouts_cost_bounded_work(tmp_path):
+    """Every message with its own frame_id: at most cdr.MAX_TEMPLATES templates are parsed, the rest is rejected."""
+    from ninode_ros import cdr
+    msgs = [encode_joint_state(0, 0, f'f{k:05d}', NAMES, [1.0] * 3, [], []) for k in range(3000)]
+    path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', msgs)})
+    start = time.perf_counter()
+    session = read_session(path)
+    assert time.perf_counter() - start < 10
+    assert len(session.joint_states) == 1 and session.rejected['/joint_states'].count == 2999
+    assert any(f'more than {cdr.MAX_TEMPLATES} distinct layouts' in r
+               for r in session.rejected['/joint_states'].reasons)
+
+
+def test_corrupt_metadata_is_a_problem_not_a_crash(tmp_path, plant_params):
+    """Malformed custom_data values are left out and listed in Session.problems; the messages are still read."""
+    from ninode_ros.session_reader import MAX_PLANT_MASSES
+    topics = session_messages(20)
+    for value, expected in (('{"masses": [1,', 'ninode.plant_description is not valid JSON'),
+                            ('[' * 50_000 + ']' * 50_000, 'ninode.plant_description is not valid JSON'),
+                            (json.dumps({'masses': [-1.0], 'k_linear': [1.0], 'k_cubic': [0.0], 'timestep': 0.002}),
+                             'chain.masses[0] = -1.0 must be positive'),
+                            (json.dumps({'masses': [1.0] * (MAX_PLANT_MASSES + 1)}), 'more than the 1000 accepted'),
+                            ('x' * (3 << 19), 'characters, more than')):
+        path = tmp_path / f'meta_{len(value)}.mcap'
+        custom = ms.session_custom_data(start_ns=time.time_ns(), topics=[], plant_params_file=plant_params)
+        custom[ms.KEY_PLANT_DESCRIPTION] = value
+        custom[ms.KEY_START_NS] = '9' * 5000
+        writer = SessionWriter(path, custom)
+        channel = writer.add_topic('/clock', 'rosgraph_msgs/msg/Clock', [])
+        for k, data in enumerate(topics['/clock'][1]):
+            writer.write(channel, k, k, data)
+        writer.custom_data = {**custom, ms.KEY_PLANT_FILE: '/elsewhere.yaml'}     # the closing record disagrees
+        writer.close()
+        session = read_session(path)
+        assert len(session.clock) == 20
+        assert session.metadata.plant is None and expected in session.metadata.plant_problem, session.problems
+        assert any(expected in p for p in session.problems)
+        assert session.metadata.start_ns is None
+        assert any('is not an integer' in p for p in session.problems)
+        assert any('differ between the ninode_session record and the rosbag2 record' in p for p in session.problems)
+        with pytest.raises(SessionFileError):
+            session.metadata.plant_chain()
+        assert all(len(p) <= 500 for p in session.problems)
+
+
+def test_decompression_is_capped(tmp_path):
+    """A chunk may not decompress past its record's size nor past the reader's limit: reading stops before it."""
+    path = write_session(tmp_path / 's.mcap', session_messages(300, seed=3), chunk_size=8 * 1024)
+    with pytest.warns(UserWarning, match='past the reader.s limit'):
+        part = read_session(path, max_decompressed_bytes=40_000)
+    assert 0 < part.recovery.messages < read_session(path).recovery.messages
+
+
+def test_raw_messages_are_the_recorded_bytes(tmp_path):
+    from ninode_ros.session_reader import read_raw_messages
+    path = write_session(tmp_path / 's.mcap', session_messages(50, seed=4), chunk_size=4 * 1024)
+    raw = read_raw_messages(path)
+    with open(path, 'rb') as f:
+        expected = [(m.log_time, c.topic, bytes(m.data)) for _, c, m in make_reader(f).iter_messages(
+            log_time_order=False)]
+    assert raw.messages == expected and raw.recovery.complete and raw.skipped == 0
+    assert raw.topics['/joint_states'][0] == 'sensor_msgs/msg/JointState'
 
 
 def _read_quietly(path):
@@ -323,5 +433,11 @@ def test_not_mcap_is_a_clear_error(tmp_path):
     empty.write_bytes(b'')
     with pytest.raises(SessionFileError, match='not an MCAP file'):
         read_session(empty)
-    with pytest.raises(SessionFileError, match='missing.mcap: cannot read'):
+    with pytest.raises(SessionFileError, match='missing.mcap: no such file'):
         read_session(tmp_path / 'missing.mcap')
+    with pytest.raises(SessionFileError, match='is a directory, not a session file'):
+        read_session(tmp_path)
+    with pytest.raises(SessionFileError, match=r'not an MCAP file .*first bytes'):
+        latin = tmp_path / 'latin.mcap'
+        latin.write_bytes('déjà vu'.encode('latin-1'))
+        read_session(latin)

@@ -8,13 +8,20 @@ export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test install benchmarks clean
+.PHONY: demo test test-quick lint install benchmarks clean
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/ninode demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q test
+
+# The edit loop: everything that starts no ROS process and takes under ~10 s (markers in test/conftest.py).
+test-quick: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not ros and not slow" test
+
+lint: $(VENV)/.requirements
+	$(VENV)/bin/ruff check .
 
 install: $(VENV)/.installed
 

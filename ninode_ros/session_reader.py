@@ -857,25 +857,10 @@ def _check_counts(scan: _Scan, recovery: Recovery, metadata: SessionMetadata, co
 
 # ------------------------------------------------------------------------------------------------ the plant report
 def parse_plant_report(text):
-    """A recorded plant report (PlantReport), checked by plant_sim.plant_report; PlantReportError with a one-line
-    reason otherwise (also for a plant of more than MAX_PLANT_MASSES masses, refused before any eigenproblem)."""
-    from plant_sim.plant_report import MAX_REPORT_BYTES, PlantReport, PlantReportError
-    if not isinstance(text, str):
-        raise PlantReportError(f'plant report: expected text, got {type(text).__name__}')
-    if len(text) > MAX_REPORT_BYTES:
-        raise PlantReportError(f'plant report: {len(text)} characters, more than {MAX_REPORT_BYTES}')
-    try:
-        doc = json.loads(text, parse_constant=_refuse_constant)
-    except (ValueError, RecursionError) as e:
-        raise PlantReportError(f'plant report: not valid JSON ({clip(str(e) or type(e).__name__, 120)})') from None
-    description = doc.get('description') if isinstance(doc, dict) else None
-    masses = description.get('masses') if isinstance(description, dict) else None
-    if isinstance(masses, list) and len(masses) > MAX_PLANT_MASSES:
-        raise PlantReportError(f'plant report: {len(masses)} masses, more than the {MAX_PLANT_MASSES} accepted')
-    try:
-        return PlantReport.from_dict(doc)
-    except RecursionError:
-        raise PlantReportError('plant report: nested too deeply') from None
+    """A recorded plant report (PlantReport), checked by plant_sim.plant_report (size, JSON, at most 1000 masses
+    before any eigenproblem, numbers recomputed); PlantReportError with a one-line reason otherwise."""
+    from plant_sim.plant_report import PlantReport
+    return PlantReport.from_json(text)
 
 
 def _plant_report(topics: dict, rejected: dict):

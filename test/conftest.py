@@ -49,6 +49,18 @@ def ros_env(tmp_path):
     lock.close()
 
 
+# Markers (registered in setup.cfg): `ros` -- the test starts ROS 2 processes (it uses one of these fixtures, which
+# hold a domain or record sessions with node processes); `slow` -- set on the test itself (> 10 s of CPU).
+# `make test-quick` runs `-m "not ros and not slow"`; `make test` (CI) runs everything.
+ROS_FIXTURES = {'ros_env', 'recorded', 'report', 'perturbed_session'}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if ROS_FIXTURES & set(getattr(item, 'fixturenames', ())):
+            item.add_marker(pytest.mark.ros)
+
+
 @pytest.fixture
 def plant_params():
     return REPO / 'params' / 'plant_3mass.yaml'

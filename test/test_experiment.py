@@ -4,6 +4,8 @@ import json
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
+
 from ninode_ros import cli, closed_loop, experiment, param_file
 from ninode_ros.certificate import check_certificate
 from plant_sim.chain import paper_chain

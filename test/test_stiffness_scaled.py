@@ -125,6 +125,7 @@ def test_closed_loop_jacobian_at_origin_is_hurwitz_for_random_weights():
     assert max(largest) < 0, largest
 
 
+@pytest.mark.slow
 def test_training_keeps_the_certificate():
     params = scaled_ninode(1)
     config = training.TrainConfig.from_dict({'steps': 3, 'warmup_steps': 1, 'learning_rate': 0.1, 'horizon': 300})
@@ -190,6 +191,7 @@ def test_init_and_certify_commands(tmp_path, capsys):
     assert math.isclose(param_file.load_controller(out)[1]['certificate'].eta, 1.0, rel_tol=1e-12)
 
 
+@pytest.mark.slow
 def test_train_command_with_stiffness_scaled(tmp_path, capsys):
     plant = tmp_path / 'plant.yaml'
     save_chain(CHAIN, plant)

@@ -45,6 +45,7 @@ def generated_controller(folder: Path, plant_file: Path) -> Path:
 
 def plant_with_timestep(folder: Path, plant_file: Path, timestep: float) -> Path:
     import dataclasses
+
     from plant_sim.chain import load_chain, save_chain
     path = folder / f'plant_h{timestep:g}.yaml'
     save_chain(dataclasses.replace(load_chain(plant_file), timestep=timestep), path)

@@ -8,7 +8,8 @@ one warm-up call (compile time reported separately). Then it prints the wall tim
 in results/paper/timings.json and results/paper_stiffness_scaled/timings.json (the two committed runs of
 `ninode experiment paper`), or times the quick experiment with --quick-experiment.
 
-    .venv/bin/python benchmarks/bench_training.py [--population 6] [--repeats 3] [--kinds ninode lstm] [--quick-experiment]
+    .venv/bin/python benchmarks/bench_training.py [--population 6] [--repeats 3] [--kinds ninode lstm]
+    [--quick-experiment]
 """
 from __future__ import annotations
 

@@ -6,13 +6,14 @@ Per session (report.json `sessions[i]`):
   each step (JointState.effort of the state the step ended in).
 * q_final_ratio: |q_final| / |q_0| (`closed_loop.q_final_ratio`).
 * convergence_rate (1/s): lambda of the least-squares fit log|q(t)| = a - lambda t over the session.
-* W_max_increase: the closed-loop storage W = H1 + H2 - q^T C2 (`certified_loop.lyapunov`, math §1.4) recomputed at
-  every measurement from the recorded plant state and the recorded controller state (H1 with the recorded plant
-  description; H2, C2 from the controller loaded from the session's parameter file), and its largest rise above its
+* W_max_increase: the closed-loop storage W = H1 + H2 - q^T C2 (`certified_loop.lyapunov`, docs/model.md §4)
+  recomputed at every measurement from the recorded plant state and the recorded controller state (H1 with the
+  recorded plant description; H2, C2 from the controller loaded from the session's parameter file), and its largest rise above its
   running minimum, max_j (W_j - min_{i<=j} W_i), relative to W_0. For a certified controller the continuous-time W
   never increases; MuJoCo's semi-implicit Euler only conserves a modified energy, so the sampled W oscillates by a
-  bounded amount (math §5.2: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to 3.1 %).
-  Hence `W_TOLERANCE` = 5 % of W_0, the bound math §5.3 item 3 sets for MuJoCo/MJX trajectories; a larger rise under
+  bounded amount (docs/model.md §7.6: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to
+  3.1 %).
+  Hence `W_TOLERANCE` = 5 % of W_0, the bound docs/model.md §7.6 sets for MuJoCo/MJX trajectories; a larger rise under
   a certified controller means energy entered the loop from outside the guarantee (timing fault, wrong plant, a
   controller that is not the one certified).
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
@@ -346,8 +347,8 @@ def _controller_settings(path, custom: dict, chain, commands: int, measurements:
 
 def _recorded_chain(session):
     """(chain, where it comes from): the recording's plant description, else the plant's own report."""
-    from plant_sim.chain import ChainDescriptionError
     from ninode_ros.session_reader import SessionFileError, clip
+    from plant_sim.chain import ChainDescriptionError
     try:
         return session.metadata.plant_chain(), 'the recorded plant description'
     except (SessionFileError, ChainDescriptionError) as e:
@@ -533,11 +534,11 @@ def _plant_text(chain) -> str:
 
 def check_plant(session, controller: SessionController | None) -> PlantCheck:
     """Compare the plant that ran with the plant certified and the plant described (see PlantCheck); pure."""
-    from plant_sim.chain import ChainDescriptionError
-    from plant_sim.dynamics import plant_eta, plant_stiffness
     from ninode_ros import controllers
     from ninode_ros.certificate import CertificateError, describe
     from ninode_ros.session_reader import SessionFileError
+    from plant_sim.chain import ChainDescriptionError
+    from plant_sim.dynamics import plant_eta, plant_stiffness
 
     report = session.plant_report
     try:
@@ -639,9 +640,9 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
     `session` the record came from, the summary also reports the plant check and what the reader left out.
     AnalysisError for a record holding non-finite values (every metric needs finite data; replay --verify names
     them)."""
-    from plant_sim.dynamics import chain_arrays
     from ninode_ros import controllers
     from ninode_ros.replay import ReplayError, verify_commands
+    from plant_sim.dynamics import chain_arrays
 
     if record.non_finite:
         raise AnalysisError(f'{record.path}: {record.non_finite[0]}: the metrics need finite recorded values')
@@ -898,7 +899,7 @@ def report_markdown(analyses: list[SessionAnalysis], plots: list[str]) -> str:
               '* W = H1 + H2 - q^T C2 is recomputed from the recorded plant and controller states with the controller '
               'file. "W max rise" is max_j (W_j - min_{i<=j} W_i) / W0. For a certified controller W cannot grow in '
               f'continuous time; MuJoCo\'s semi-implicit Euler makes the sampled W oscillate by a few % of W0 '
-              f'(ninode-math §5.2), so a rise above {W_TOLERANCE:.0%} of W0 is flagged as growth beyond integration '
+              f'(docs/model.md §7.5), so a rise above {W_TOLERANCE:.0%} of W0 is flagged as growth beyond integration '
               'error.',
               f'* Late tick: a tick period longer than {LATE_FACTOR} x nominal (the controller step in realtime mode, '
               'the median period in lockstep mode). Latency: controller publish time - publish time of the measurement '

@@ -33,7 +33,8 @@ class BiLipConfig:
         if self.depth < 1:
             raise ValueError(f'bilipnet: depth = {self.depth} must be >= 1')
         if not (math.isfinite(self.lower) and math.isfinite(self.upper) and 0.0 < self.lower < self.upper):
-            raise ValueError(f'bilipnet: bounds lower = {self.lower}, upper = {self.upper} must satisfy 0 < lower < upper')
+            raise ValueError(f'bilipnet: bounds lower = {self.lower}, upper = {self.upper} must satisfy '
+                             '0 < lower < upper')
         self.layer_config()   # validates dim, widths, activation
 
     def layer_config(self) -> monlipnet.MonLipConfig:

@@ -5,7 +5,8 @@ to CHECK the guarantee (tests, diagnostics); training and the nodes use closed_l
 
 * `closed_loop_field`: the continuous-time vector field on (q, v, x2).
 * `lyapunov`: W = H1(q, v) + H2(x2) - q^T C2(x2) (Theorem 2's Lyapunov function).
-* `dissipative_step` / `dissipative_rollout`: the discrete loop of docs/model.md §7.5 (controller discrete-gradient step with q held,
+* `dissipative_step` / `dissipative_rollout`: the discrete loop of docs/model.md §7.5 (controller discrete-gradient
+step with q held,
   u = C2(x2_next), energy-consistent chain step with u held), along which W never increases (to solver tolerance).
 """
 from __future__ import annotations
@@ -40,7 +41,8 @@ def lyapunov(params, chain: ChainArrays, q, v, x2):
 
 
 def dissipative_step(params, chain: ChainArrays, q, v, x2, h, plant_iterations: int = 10):
-    """One step of the exactly dissipative loop (docs/model.md §7.5); params must use the 'discrete_gradient' integrator.
+    """One step of the exactly dissipative loop (docs/model.md §7.5); params must use the 'discrete_gradient'
+    integrator.
 
     Returns (q_next, v_next, x2_next, force) with W(q_next, v_next, x2_next) <= W(q, v, x2) up to solver tolerance.
     """

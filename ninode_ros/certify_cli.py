@@ -39,7 +39,7 @@ def run(args) -> int:
     print(f'controller: {args.controller} (kind {params.kind}, content hash {metadata["content_hash"][:16]})')
     same_plant = metadata['plant_hash'] == chain.content_hash()
     print(f'plant:      {args.plant} (content hash {chain.content_hash()[:16]}; '
-          f'{"the plant the controller was saved with" if same_plant else "not the plant the controller was saved with"})')
+          f'{"the" if same_plant else "not the"} plant the controller was saved with)')
     if cert is None:
         print(f'eta = {eta:.6f}')
         print(f'no certificate: a {params.kind} controller has no stability guarantee')

@@ -12,8 +12,9 @@ scan over plant_step) and `cost`; the open-loop reference drives the same plant_
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

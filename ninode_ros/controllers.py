@@ -189,7 +189,8 @@ def _check_shapes(params, x2, q=None):
         raise ValueError(f'{params.kind}: controller state x2 must have shape ({params.config.state_dim},), '
                          f'got {jnp.shape(x2)}')
     if q is not None and jnp.shape(q) != (params.config.n,):
-        raise ValueError(f'{params.kind}: measured positions q must have shape ({params.config.n},), got {jnp.shape(q)}')
+        raise ValueError(f'{params.kind}: measured positions q must have shape ({params.config.n},), '
+                         f'got {jnp.shape(q)}')
 
 
 def step(params, x2, q, z, h):

@@ -46,6 +46,7 @@ def controller_for(name: str, chain, directory: Path, seed: int = 0):
     """(params, description, path): the committed trained file params/<name>_3mass_r1.yaml, else a random certified
     controller of training.NAMED_CONTROLLERS[name] (path None)."""
     import jax
+
     from ninode_ros import controllers, param_file, training
     from plant_sim.dynamics import plant_eta, plant_stiffness
     path = directory / f'{name}_3mass_r1.yaml'

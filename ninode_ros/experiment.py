@@ -1,4 +1,5 @@
-"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (docs/model.md §8), every controller at every r.
+"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (docs/model.md §8), every controller at
+every r.
 
 For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
 J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
@@ -12,8 +13,8 @@ J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
 Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
 trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
 `--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
-`--stiffness-scaled` trains the stiffness-scaled NINODE (docs/model.md §5, certified against the plant's stiffness matrix)
-in place of the paper's; results/paper_stiffness_scaled/ holds that full run.
+`--stiffness-scaled` trains the stiffness-scaled NINODE (docs/model.md §5, certified against the plant's stiffness
+matrix) in place of the paper's; results/paper_stiffness_scaled/ holds that full run.
 """
 from __future__ import annotations
 
@@ -210,9 +211,9 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     by = {(row['r'], row['controller']): row for row in rows}
     lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
     if plan.stiffness_scaled:
-        lines += ['NINODE: the stiffness-scaled variant (docs/model.md §5): C2 = K_c^{1/2} C_bar2 with K_c = K, the plant\'s '
-                  'stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) '
-                  '(= 1 on this plant).', '']
+        lines += ['NINODE: the stiffness-scaled variant (docs/model.md §5): C2 = K_c^{1/2} C_bar2 with K_c = K, '
+                  'the plant\'s stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, '
+                  'eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (= 1 on this plant).', '']
     lines += ['## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
     for r in r_values:
         lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"]:.5g}' if (r, k) in by else '-' for k in names)
@@ -235,7 +236,8 @@ def results_markdown(rows, timings, plan: Plan) -> str:
         lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample '
                   '(q held): a check that the trained performance is that of the continuous-time controller, not a '
                   'step-size artefact.', '']
-    lines += ['| r | controller | certified | margin | J | J(substeps) | params file |', '|---|---|---|---|---|---|---|']
+    lines += ['| r | controller | certified | margin | J | J(substeps) | params file |',
+              '|---|---|---|---|---|---|---|']
     for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
         fine = f'{row[substep_key]:.6g}' if substep_key in row else '-'
         lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '

@@ -18,7 +18,8 @@ def add_arguments(parser) -> None:
     parser.add_argument('--m', type=int, default=None,
                         help='controller state size m >= n (ninode, linear_ni; default 6)')
     parser.add_argument('--stiffness-scaled', action='store_true',
-                        help='ninode: the stiffness-scaled variant (docs/model.md §5; design_stiffness = the plant\'s K)')
+                        help='ninode: the stiffness-scaled variant (docs/model.md §5; design_stiffness = the '
+                        'plant\'s K)')
 
 
 def run(args) -> int:

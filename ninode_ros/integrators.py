@@ -1,4 +1,5 @@
-"""Fixed-step integrators for the controllers (docs/model.md §7.2–7.4) and the energy-consistent chain step of docs/model.md §7.5.
+"""Fixed-step integrators for the controllers (docs/model.md §7.2–7.4) and the energy-consistent chain step of
+docs/model.md §7.5.
 
 * `rk4_step`: classic RK4 for x' = f(x) (the controllers hold q inside f over the step). Explicit, 4 evaluations.
 * `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R)(x) grad Phi(x), J and R taken at the
@@ -6,11 +7,12 @@
   Fixed iteration count, so it jits and differentiates like a loop.
 * `implicit_midpoint_linear_step`: x' = x + h (A (x + x')/2 + b), solved exactly; for a quadratic storage it IS the
   discrete gradient step.
-* `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly (docs/model.md §7.5).
+* `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly
+  (docs/model.md §7.5).
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

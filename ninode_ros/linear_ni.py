@@ -1,4 +1,5 @@
-"""The paper's linear NI controller (docs/model.md §6.2), and the linear Hamiltonian machinery PPF shares (docs/model.md §6.3).
+"""The paper's linear NI controller (docs/model.md §6.2), and the linear Hamiltonian machinery PPF shares
+(docs/model.md §6.3).
 
 A linear Hamiltonian controller: x2' = (J - R)(Q x2 - C^T q), y2 = C x2, storage 1/2 x2^T Q x2, DC gain
 Gs(0) = C Q^-1 C^T (independent of J and R). For the paper's form H2 = x2^T P x2 (no 1/2): Q = 2P.

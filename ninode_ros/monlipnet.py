@@ -20,14 +20,16 @@ import jax.numpy as jnp
 
 from ninode_ros.cayley import frobenius_norm, glorot_normal, normalized_cayley
 
-# Smooth activations with slopes in [0, 1] (docs/model.md §3.10). tanh(0) = 0; the others do not vanish at 0, which is fine:
+# Smooth activations with slopes in [0, 1] (docs/model.md §3.10). tanh(0) = 0; the others do not vanish at 0, which is
+# fine:
 # every map that needs F(0) = 0 subtracts its value at 0 (docs/model.md §3.5).
 ACTIVATIONS = {'tanh': jnp.tanh, 'softplus': jax.nn.softplus, 'sigmoid': jax.nn.sigmoid}
 
 
 def activation_function(name: str):
     if name not in ACTIVATIONS:
-        raise ValueError(f'activation {name!r} is not allowed; allowed (smooth, slope in [0, 1]): {sorted(ACTIVATIONS)}')
+        raise ValueError(f'activation {name!r} is not allowed; allowed (smooth, slope in [0, 1]): '
+                         f'{sorted(ACTIVATIONS)}')
     return ACTIVATIONS[name]
 
 

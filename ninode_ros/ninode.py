@@ -1,4 +1,5 @@
-"""The NINODE controller (docs/model.md §3.1, §3.5, §3.9, §3.8): a negative imaginary neural ODE with a stability certificate.
+"""The NINODE controller (docs/model.md §3.1, §3.5, §3.9, §3.8): a negative imaginary neural ODE with a stability
+certificate.
 
     x2' = [J2(x2, z) - R2(x2, z)] grad_x2 Phi(x2, q),   Phi(x2, q) = H2(x2) - q^T C2(x2),   y2 = C2(x2)
 

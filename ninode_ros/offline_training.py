@@ -84,10 +84,10 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
                             progress: bool = True, train_overrides: dict | None = None) -> FineTuneResult:
     """Steps 1-3 of the module docstring on the session files `sessions`. config: a training.TrainConfig, or None
     for the defaults of the controller's kind (training.train_config_values) updated with `train_overrides`."""
-    from plant_sim.dynamics import chain_arrays
     from ninode_ros import training
     from ninode_ros.analysis import AnalysisError, load_session_controller, session_record
     from ninode_ros.session_reader import NO_PLANT_REPORT, SessionFileError, describe_rejected, read_session
+    from plant_sim.dynamics import chain_arrays
 
     paths = [Path(p) for p in sessions]
     if not paths:
@@ -149,8 +149,8 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
 
 def save_result(result: FineTuneResult, out, plant_out=None) -> None:
     """Write the trained controller (certificate against the identified eta) and, if asked, the identified plant."""
-    from plant_sim.chain import save_chain
     from ninode_ros.param_file import content_hash, save_controller
+    from plant_sim.chain import save_chain
 
     metadata = {'created_by': 'ninode train --from-mcap', 'identified_from': list(result.sources),
                 'identified_eta': result.identification.eta,

@@ -21,7 +21,8 @@ doubles are always written with a decimal point (repr, so they round-trip exactl
 `values_0`, `values_1`, ... (rcl's YAML parser is slow on long arrays).
 
 `plant.stiffness` (the plant's stiffness matrix K, row-major; files written before it existed lack it) is what a
-stiffness-scaled NINODE (config.design_stiffness, docs/model.md §5) is certified against when no plant is given; its stored
+stiffness-scaled NINODE (config.design_stiffness, docs/model.md §5) is certified against when no plant is given; its
+stored
 `certificate.eta` is then eta_S = lambda_min(K_c^-1/2 K K_c^-1/2).
 """
 from __future__ import annotations
@@ -39,8 +40,8 @@ import yaml
 from ninode_ros import controllers, ninode
 from ninode_ros.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
 from plant_sim.chain import ChainDescription
-from plant_sim.parameter_file import ParameterFileError, nested, read_parameters
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.parameter_file import ParameterFileError, nested, read_parameters
 
 NODE_NAME = 'ninode_controller'
 FORMAT_VERSION = 2

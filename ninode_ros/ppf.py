@@ -17,8 +17,14 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ninode_ros.linear_ni import (LinearSystem, linear_certified_bounds, linear_output, linear_step, linear_storage,
-                                  linear_vector_field)
+from ninode_ros.linear_ni import (
+    LinearSystem,
+    linear_certified_bounds,
+    linear_output,
+    linear_step,
+    linear_storage,
+    linear_vector_field,
+)
 from ninode_ros.ninode import check_integrator, extra_input
 
 
@@ -56,7 +62,8 @@ class PPFConfig:
 
 
 def init(key, config: PPFConfig) -> dict:
-    """Every channel starts at (omega_init, zeta_init, gain_init); `key` is unused (the filter bank is deterministic)."""
+    """Every channel starts at (omega_init, zeta_init, gain_init); `key` is unused (the filter bank is
+    deterministic)."""
     del key
     n = config.n
     return {'log_omega': jnp.full(n, math.log(config.omega_init)),

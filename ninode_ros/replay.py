@@ -511,8 +511,7 @@ def _run_verify(args) -> int:
     from ninode_ros.jax_config import configure_jax
 
     configure_jax()
-    from ninode_ros.analysis import (AnalysisError, check_plant, describe_plant, load_session_controller,
-                                     session_record)
+    from ninode_ros.analysis import AnalysisError, check_plant, describe_plant, load_session_controller, session_record
     from ninode_ros.session_reader import SessionFileError, clip, describe_rejected, read_session
 
     try:

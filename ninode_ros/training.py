@@ -1,6 +1,7 @@
 """Training controllers on the closed-loop cost by backpropagation through the whole 5000-step rollout.
 
-    loss(params) = mean_i J_i(params) / J_norm,i,   J_i = closed_loop.cost(closed_loop.rollout(params, chain, q0_i, v0_i))
+    loss(params) = mean_i J_i(params) / J_norm,i,   J_i = closed_loop.cost(closed_loop.rollout(params, chain, q0_i,
+    v0_i))
 
 over a set of initial states (the experiment uses one state per controller), normalised by the zero-control cost
 J_open (default), by r^2 = |q0|^2/|(1,2,3)|^2, or not at all; the history records the raw J. Optimiser: Adam with a
@@ -46,7 +47,8 @@ CHECKPOINT_NAME = 'checkpoint.npz'
 class TrainConfig:
     """steps: gradient steps; learning_rate: peak Adam rate, reached after warmup_steps, then cosine decay to
     learning_rate * end_lr_fraction at `steps`; clip_norm: global gradient-norm clip; horizon: rollout length (5000
-    = 10 s at h = 2 ms); normaliser: 'open_loop' | 'r2' | 'none'; q_weight, r_weight, reading: the cost (closed_loop.cost);
+    = 10 s at h = 2 ms); normaliser: 'open_loop' | 'r2' | 'none'; q_weight, r_weight, reading: the cost
+    (closed_loop.cost);
     remat_block: rematerialise the rollout in blocks of this many steps (0: store everything); checkpoint_every:
     gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given)."""
 
@@ -74,7 +76,7 @@ class TrainConfig:
             raise ValueError(f'train config: reading = {self.reading!r}; allowed {list(closed_loop.READINGS)}')
 
     @classmethod
-    def from_dict(cls, values: dict) -> 'TrainConfig':
+    def from_dict(cls, values: dict) -> TrainConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:

@@ -1,7 +1,8 @@
 """Chain description: a line of masses joined by hardening springs, loaded from a ROS 2 parameter file.
 
 wall - k_1 - m_1 - k_2 - m_2 - ... - k_n - m_n, each mass pushed by its own force, positions measured.
-Spring i stretches by Delta_i = q_i - q_{i-1} (q_0 = 0, the wall) and pulls back with k_linear_i*Delta + k_cubic_i*Delta^3.
+Spring i stretches by Delta_i = q_i - q_{i-1} (q_0 = 0, the wall) and pulls back with k_linear_i*Delta +
+k_cubic_i*Delta^3.
 """
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ class ChainDescription:
         physical = {k: v for k, v in self.to_dict().items() if not k.startswith('initial_')}
         return hashlib.sha256(json.dumps(physical, sort_keys=True).encode()).hexdigest()
 
-    def with_initial_state(self, q0, v0=None) -> 'ChainDescription':
+    def with_initial_state(self, q0, v0=None) -> ChainDescription:
         v0 = [0.0] * self.n if v0 is None else v0
         return dataclasses.replace(self, initial_positions=tuple(float(x) for x in q0),
                                    initial_velocities=tuple(float(x) for x in v0))

@@ -40,7 +40,7 @@ def chain_mjcf(chain: ChainDescription) -> str:
             f'  </option>\n'
             f'  <worldbody>\n' + '\n'.join(bodies) + '\n  </worldbody>\n'
             '  <actuator>\n' + '\n'.join(motors) + '\n  </actuator>\n'
-            f'</mujoco>\n')
+            '</mujoco>\n')
 
 
 MJ_MAXVAL = 1e10     # MuJoCo's bound on qpos/qvel/qacc/ctrl magnitudes (mjMAXVAL): beyond it, see the module docstring

@@ -62,7 +62,7 @@ class PlantReport:
         return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False)
 
     @classmethod
-    def from_json(cls, text) -> 'PlantReport':
+    def from_json(cls, text) -> PlantReport:
         """Parse and check a report (PlantReportError with a one-line reason)."""
         if isinstance(text, bytes):
             if len(text) > MAX_REPORT_BYTES:
@@ -82,7 +82,7 @@ class PlantReport:
         return cls.from_dict(doc)
 
     @classmethod
-    def from_dict(cls, doc) -> 'PlantReport':
+    def from_dict(cls, doc) -> PlantReport:
         if not isinstance(doc, dict):
             raise PlantReportError('plant report: expected a JSON object')
         if doc.get('format') != REPORT_FORMAT:

@@ -53,12 +53,77 @@ def ros_env(tmp_path):
 # hold a domain or record sessions with node processes); `slow` -- set on the test itself (> 10 s of CPU).
 # `make test-quick` runs `-m "not ros and not slow"`; `make test` (CI) runs everything.
 ROS_FIXTURES = {'ros_env', 'recorded', 'report', 'perturbed_session'}
+# Tests that start no ROS process but take about a second or more (compiling JAX, training, generated hostile
+# cases): `pytest -m "not ros" --durations=0` on the 2-core machine, 2026-12-15. Parametrized tests by function.
+SLOW_TESTS = {
+    'test/test_analysis.py::test_storage_rise_separates_integration_error_from_energy_injection',
+    'test/test_baselines.py::test_certified_baselines_are_stable_by_the_harness',
+    'test/test_baselines.py::test_implicit_midpoint_dissipates_exactly_and_is_the_discrete_gradient',
+    'test/test_baselines.py::test_linear_ni_dc_gain_bounded_for_any_weights',
+    'test/test_baselines.py::test_lstm_controller',
+    'test/test_baselines.py::test_negative_control_linear_controller_violating_the_dc_gain_condition',
+    'test/test_baselines.py::test_negative_control_ppf_threshold_at_eta',
+    'test/test_baselines.py::test_ppf_is_the_second_order_filter_bank',
+    'test/test_certificate.py::test_lstm_has_no_certificate',
+    'test/test_certificate.py::test_ninode_margin_is_one_minus_rho_for_any_weights',
+    'test/test_cli_certify.py::test_certify_against_a_softer_plant_fails',
+    'test/test_cli_certify.py::test_certify_as_a_subprocess',
+    'test/test_cli_certify.py::test_init_then_certify_holds',
+    'test/test_closed_loop.py::test_controller_substeps_integrate_the_controller_with_q_held',
+    'test/test_closed_loop.py::test_linearisation_is_semi_implicit_euler',
+    'test/test_closed_loop.py::test_open_loop_optimum_improves_on_lqr_on_the_nonlinear_chain',
+    'test/test_closed_loop.py::test_open_loop_optimum_reaches_the_finite_horizon_riccati_optimum_on_the_linear_chain',
+    'test/test_closed_loop.py::test_rollout_batch_and_remat_blocks_give_the_same_values_and_gradients',
+    'test/test_closed_loop.py::test_rollout_matches_python_loop_over_step_and_plant_step',
+    'test/test_hostile_files.py::test_hostile_plant_and_controller_files',
+    'test/test_hostile_recordings.py::test_generated_hostile_recordings',
+    'test/test_hostile_recordings.py::test_the_real_command_line_under_memory_and_time_limits',
+    'test/test_hostile_recordings.py::test_verify_names_the_tick_of_a_nan_and_ignores_nothing',
+    'test/test_layers.py::test_bilipnet_centered_is_exactly_zero_at_zero',
+    'test/test_layers.py::test_bilipnet_jacobian_singular_values_inside_certified_bounds',
+    'test/test_layers.py::test_cayley_has_orthonormal_columns_or_rows',
+    'test/test_layers.py::test_cayley_orthonormal_for_any_matrix',
+    'test/test_layers.py::test_monlipnet_lmi_monotonicity_and_lipschitz_bounds',
+    'test/test_layers.py::test_plnet_is_a_sum_not_a_mean',
+    'test/test_layers.py::test_plnet_zero_growth_and_pl_inequality',
+    'test/test_ninode.py::test_closed_loop_jacobian_at_origin_is_hurwitz_for_many_random_weights',
+    'test/test_ninode.py::test_discrete_gradient_step_decreases_phi_exactly',
+    'test/test_ninode.py::test_exactly_dissipative_closed_loop_never_increases_w',
+    'test/test_ninode.py::test_extra_input_z',
+    'test/test_ninode.py::test_gradient_through_the_discrete_gradient_step',
+    'test/test_ninode.py::test_hessian_of_w_at_origin_is_positive_definite_and_w_is_bounded_below',
+    'test/test_ninode.py::test_integrators_converge_at_their_order',
+    'test/test_ninode.py::test_jacobians_of_g_and_c_bar_inside_certified_bounds',
+    'test/test_ninode.py::test_jitted_step_and_its_gradient',
+    'test/test_ninode.py::test_prepared_controller_gives_the_same_results',
+    'test/test_ninode.py::test_storage_output_and_field_vanish_exactly_at_the_origin',
+    'test/test_ninode.py::test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs',
+    'test/test_ninode.py::test_vector_field_is_the_paper_form',
+    'test/test_package_build.py::test_colcon_build_installs_ros2_run_layout',
+    'test/test_param_file.py::test_long_arrays_are_chunked',
+    'test/test_plant.py::test_energy_is_nearly_conserved_without_control_or_damping',
+    'test/test_plant.py::test_jax_plant_matches_mujoco_c_over_5000_steps',
+    'test/test_plant.py::test_mjx_backend_matches_mujoco_c',
+    'test/test_plant.py::test_spring_force_is_minus_grad_of_potential',
+    'test/test_session_reader.py::test_corrupt_metadata_is_a_problem_not_a_crash',
+    'test/test_stiffness_scaled.py::test_closed_loop_jacobian_at_origin_is_hurwitz_for_random_weights',
+    'test/test_stiffness_scaled.py::test_committed_scaled_controller_is_certified_and_reproduces_its_cost',
+    'test/test_stiffness_scaled.py::test_output_is_the_stiffness_root_times_the_paper_output',
+    'test/test_stiffness_scaled.py::test_plant_stiffness_bounds_the_chain_energy',
+    'test/test_training.py::test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length',
+    'test/test_training.py::test_checkpoint_resume_reproduces_the_uninterrupted_run',
+    'test/test_training.py::test_ninode_train_command_writes_a_certified_parameter_file',
+    'test/test_training.py::test_population_members_train_independently',
+    'test/test_training.py::test_training_lowers_the_cost_and_keeps_the_certificate',
+}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if ROS_FIXTURES & set(getattr(item, 'fixturenames', ())):
             item.add_marker(pytest.mark.ros)
+        if item.nodeid.split('[')[0] in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture

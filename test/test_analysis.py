@@ -4,15 +4,24 @@ import json
 
 import numpy as np
 import pytest
+from test_replay import PLANT, rewrite, shared_recordings
 
 from ninode_ros import cli, closed_loop, controllers
-from ninode_ros.analysis import (AnalysisError, W_TOLERANCE, analyze_session, convergence_fit, max_storage_increase,
-                                 session_cost, stamp_gaps, storage_trace, tick_timing)
+from ninode_ros.analysis import (
+    W_TOLERANCE,
+    AnalysisError,
+    analyze_session,
+    convergence_fit,
+    max_storage_increase,
+    session_cost,
+    stamp_gaps,
+    storage_trace,
+    tick_timing,
+)
 from ninode_ros.certified_loop import lyapunov
 from ninode_ros.param_file import load_controller
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
-from test_replay import PLANT, rewrite, shared_recordings
 
 REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
                  'messages', 'duration_s')

@@ -1,4 +1,5 @@
-"""The baselines (docs/model.md §6.2, §6.3): the linear NI controller, PPF in Hamiltonian form and the LSTM; exact discrete
+"""The baselines (docs/model.md §6.2, §6.3): the linear NI controller, PPF in Hamiltonian form and the LSTM; exact
+discrete
 dissipation of implicit midpoint; and the negative controls: controllers violating the DC-gain condition are detected
 unstable by the same harness that passes the certified ones."""
 import jax
@@ -6,12 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from test_layers import randomized
 
 from ninode_ros import certified_loop, controllers, linear_ni, ppf
 from ninode_ros.integrators import discrete_gradient_step, implicit_midpoint_linear_step
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, stiffness_matrix
-from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)

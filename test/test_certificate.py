@@ -1,16 +1,17 @@
-"""The certificate (docs/model.md §4, §3.9, §6.2, §6.3): computed from the configuration and weights, checked against the
+"""The certificate (docs/model.md §4, §3.9, §6.2, §6.3): computed from the configuration and weights, checked against
+the
 plant's eta, refused with the numbers named."""
 import math
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_layers import randomized
 
 from ninode_ros import controllers, linear_ni
 from ninode_ros.certificate import Certificate, CertificateError, certificate, check_certificate
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import plant_eta, stiffness_matrix
-from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)

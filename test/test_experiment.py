@@ -4,12 +4,12 @@ import json
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
-
 from ninode_ros import cli, closed_loop, experiment, param_file
 from ninode_ros.certificate import check_certificate
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
+
+pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
 
 CHAIN = paper_chain()
 NAMES = ('ninode', 'linear_ni', 'ppf', 'lstm', 'lqr_full_state', 'open_loop_optimum', 'zero')

@@ -12,8 +12,9 @@ import resource
 import subprocess
 import sys
 
-from conftest import REPO
 from plant_sim.chain import MAX_MASSES
+
+from conftest import REPO
 
 PLANT = (REPO / 'params' / 'plant_3mass.yaml').read_text()
 CONTROLLER = REPO / 'params' / 'ninode_3mass_r1.yaml'
@@ -143,6 +144,7 @@ def absurd_scale_controller(path):
     """A NINODE whose file is consistent (hash, certificate) but whose log_scale is 800: exp(800) overflows."""
     import jax
     import jax.numpy as jnp
+
     from ninode_ros import controllers, param_file
     from plant_sim.chain import paper_chain
     from plant_sim.dynamics import plant_eta

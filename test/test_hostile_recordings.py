@@ -413,17 +413,18 @@ def generate_cases(base: Base, folder: Path, seed: int = 0) -> list[Case]:
         entries = base.entries
         new_force = []
 
-        def shift(m, i=i, delta=delta):
+        def shift(m, i=i, delta=delta, new_force=new_force):
             values = list(m.data)
             values[i] += delta
             m.data = values
             new_force[:] = values
         entries = _edit(entries, commands[k], shift)
         if j % 2:       # the plant's applied force forged to match: the pairing still holds
-            entries = _edit(entries, base.measurements[k + 1], lambda m: setattr(m, 'effort', list(new_force)))
+            entries = _edit(entries, base.measurements[k + 1],
+                            lambda m, new_force=new_force: setattr(m, 'effort', list(new_force)))
         add('forged command', f'command {k}[{i}] + {delta:.2g}' + (' (effort too)' if j % 2 else ''),
             file(entries), analyze=(0, 2) if j == 0 else None)
-    for j in range(3):
+    for _ in range(3):
         k = tick()
         entries = _edit(base.entries, states[k], lambda m: setattr(m, 'data', [x + 1e-3 for x in m.data]))
         add('forged controller state', f'state {k} + 1e-3', file(entries), output='controller states deviate')

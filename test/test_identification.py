@@ -4,11 +4,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from ninode_ros.identification import IdentificationError, format_identification, identify_chain, regression_matrix
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
-from ninode_ros.identification import (IdentificationError, format_identification, identify_chain,
-                                       regression_matrix)
 
 
 def perturbed_chain(seed, spread=0.3, damping=(0.0, 0.0, 0.0)):
@@ -107,9 +106,10 @@ PERTURBATION = {'masses': (1.25, 0.8, 1.1), 'k_linear': (0.75, 1.3, 0.9), 'k_cub
 def perturbed_session(tmp_path_factory):
     """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant whose masses and springs differ
     from the paper's by up to 30 %."""
-    from plant_sim.chain import save_chain
-    from ninode_ros import cli
     from test_replay import record_session
+
+    from ninode_ros import cli
+    from plant_sim.chain import save_chain
 
     folder = tmp_path_factory.mktemp('identification')
     base = paper_chain(1.0)

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ninode_ros import bilipnet, cayley, mlp, monlipnet, plnet
 from ninode_ros.bilipnet import BiLipConfig

@@ -1,4 +1,5 @@
-"""Guarantees of the NINODE controller (docs/model.md §3.5–3.10, §4, §3.8, §7, §10): structure, exact zeros, certified Jacobian
+"""Guarantees of the NINODE controller (docs/model.md §3.5–3.10, §4, §3.8, §7, §10): structure, exact zeros, certified
+Jacobian
 bounds, positive definite W, exact discrete dissipation, Hurwitz linearisation, differentiable jitted step.
 
 The guarantees hold for EVERY weight value, so the checks run on randomised weights. Jitted functions take the
@@ -7,12 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_layers import randomized
 
 from ninode_ros import bilipnet, certified_loop, controllers, ninode
 from ninode_ros.integrators import discrete_gradient, rk4_step
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, potential_energy
-from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)

@@ -10,12 +10,12 @@ import jax
 import numpy as np
 import pytest
 import yaml
+from test_layers import randomized
 
 from ninode_ros import controllers
 from ninode_ros.param_file import CHUNK, NODE_NAME, ControllerFileError, content_hash, load_controller, save_controller
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import plant_eta
-from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)

@@ -13,9 +13,10 @@ import textwrap
 
 import pytest
 
-from conftest import REPO
 from plant_sim.chain import ChainDescriptionError, load_chain
-from plant_sim.parameter_file import (MAX_SEQUENCE_LENGTH, ParameterFileError, node_entry_applies, read_parameters)
+from plant_sim.parameter_file import MAX_SEQUENCE_LENGTH, ParameterFileError, node_entry_applies, read_parameters
+
+from conftest import REPO
 
 RCLPY_READER = textwrap.dedent('''
     import json, sys
@@ -72,7 +73,7 @@ def adversarial_file(rng: random.Random, index: int) -> str:
     lines = [f'# adversarial file {index}']
     for position, entry in enumerate(entries):
         k = [0.25 * (position + 1), 1.0 + position, 2.0]
-        body = [f'    chain:', f'      k_linear: {k}', f'      from_entry_{position}: {position}',
+        body = ['    chain:', f'      k_linear: {k}', f'      from_entry_{position}: {position}',
                 f'    shared: {float(position)}']
         if rng.random() < 0.3:
             body.append(rng.choice(['    odd: 1e3', '    odd: yes', '    odd: 010', "    odd: '1.0'", '    odd: .inf',

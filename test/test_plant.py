@@ -5,10 +5,23 @@ import numpy as np
 import pytest
 import yaml
 
-from plant_sim.chain import (ChainDescription, ChainDescriptionError, chain_from_dict, load_chain, paper_chain,
-                             save_chain)
-from plant_sim.dynamics import (chain_arrays, plant_energy, plant_eta, plant_rollout, potential_energy,
-                                spring_force, stiffness_matrix)
+from plant_sim.chain import (
+    ChainDescription,
+    ChainDescriptionError,
+    chain_from_dict,
+    load_chain,
+    paper_chain,
+    save_chain,
+)
+from plant_sim.dynamics import (
+    chain_arrays,
+    plant_energy,
+    plant_eta,
+    plant_rollout,
+    potential_energy,
+    spring_force,
+    stiffness_matrix,
+)
 from plant_sim.mujoco_plant import MjxPlant, MujocoPlant, chain_mjcf
 
 

@@ -15,8 +15,7 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.analysis import load_session_controller, session_record
-from ninode_ros.replay import (ReplayError, load_recording, node_tick, playback_qos, playback_schedule,
-                               verify_commands)
+from ninode_ros.replay import ReplayError, load_recording, node_tick, playback_qos, playback_schedule, verify_commands
 from ninode_ros.ros_env import node_executable, ros_environment, stop_process
 from ninode_ros.session_reader import read_session
 

@@ -18,8 +18,15 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 
 from ninode_ros import mcap_schema as ms
 from ninode_ros.recorder_node import SessionWriter
-from ninode_ros.session_reader import (ClockSeries, Float64Arrays, Float64Series, JointStates, MessageList,
-                                       SessionFileError, read_session)
+from ninode_ros.session_reader import (
+    ClockSeries,
+    Float64Arrays,
+    Float64Series,
+    JointStates,
+    MessageList,
+    SessionFileError,
+    read_session,
+)
 from plant_sim.chain import load_chain
 
 NAMES = ['mass_1', 'mass_2', 'mass_3']

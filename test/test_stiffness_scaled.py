@@ -10,13 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_layers import randomized
 
 from ninode_ros import certified_loop, controllers, ninode, param_file, training
 from ninode_ros.certificate import CertificateError, certificate, check_certificate, checked_constant
 from ninode_ros.cli import main
 from plant_sim.chain import load_chain, paper_chain, save_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness, potential_energy
-from test_layers import randomized
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)

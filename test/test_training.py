@@ -1,8 +1,7 @@
 """Training: it lowers J, members of a population are independent, checkpoint/resume is exact, `ninode train` works."""
+import jax
 import numpy as np
 import pytest
-
-import jax
 
 from ninode_ros import cli, closed_loop, controllers, param_file, training
 from ninode_ros.certificate import check_certificate

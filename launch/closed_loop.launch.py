@@ -1,19 +1,21 @@
 """Closed loop on a ROS 2 install with `launch`/`launch_ros`: plant, controller and (optionally) recorder.
 
     ros2 launch ninode_ros closed_loop.launch.py controller_params:=/path/to/controller.yaml \\
-        [plant_params:=...] [mode:=lockstep] [duration:=10.0] [record:=true] [output:=sessions/run.mcap]
+        [plant_params:=...] [mode:=lockstep] [duration:=10.0] [record:=true] [output:=sessions/run.mcap] \
+        [wait_for_controller:=true]
 
 The same three nodes, parameters and topics as `ninode session` (ninode_ros/session.py), which is the tested way to
 run a session from a pip/venv install (no `launch` package there). The plant stops after `duration` sim seconds
-(0 = run until Ctrl-C) and its exit ends the launch. In lockstep the plant starts at once and repeats its first
-state until the controller answers (plant_sim.plant_node, handshake step 3); the recorder may miss the first
-messages -- `ninode session` waits for the graph and unpauses the plant instead.
+(0 = run until Ctrl-C) and its exit ends the launch. The plant takes no step before the controller reports ready
+(wait_for_controller, default true: compiled, plant report matched, its topics matched; the plant's parameter of the
+same name), so a realtime run does not start open loop; wait_for_controller:=false gives the old start (the plant
+steps at once, zero force until the controller's first command). The recorder may still miss the first messages --
+`ninode session` also waits for the recorder. Ctrl-C (launch sends SIGINT, maybe twice) stops every node cleanly.
 
 This file imports without `launch` installed (the package's tests byte-compile and import it);
 generate_launch_description() then raises an ImportError saying what is missing.
 """
 try:
-    from launch import LaunchDescription
     from launch.actions import DeclareLaunchArgument, EmitEvent, RegisterEventHandler
     from launch.conditions import IfCondition
     from launch.event_handlers import OnProcessExit
@@ -21,6 +23,8 @@ try:
     from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
     from launch_ros.actions import Node
     from launch_ros.substitutions import FindPackageShare
+
+    from launch import LaunchDescription
     LAUNCH_IMPORT_ERROR = None
 except ImportError as error:  # a pip/venv install: use `ninode session`
     LAUNCH_IMPORT_ERROR = error
@@ -37,7 +41,8 @@ def generate_launch_description():
     mode = LaunchConfiguration('mode')
     duration = LaunchConfiguration('duration')
     plant = Node(package=PACKAGE, executable='plant', name='plant', output='screen',
-                 parameters=[plant_params, {'mode': mode, 'duration': duration}])
+                 parameters=[plant_params, {'mode': mode, 'duration': duration,
+                                            'wait_for_controller': LaunchConfiguration('wait_for_controller')}])
     controller = Node(package=PACKAGE, executable='controller', name='ninode_controller', output='screen',
                       parameters=[controller_params, {'controller_file': controller_params,
                                                       'plant_params_file': plant_params, 'mode': mode}])
@@ -51,6 +56,8 @@ def generate_launch_description():
             [FindPackageShare(PACKAGE), 'params', 'plant_3mass.yaml']), description='plant parameter file'),
         DeclareLaunchArgument('mode', default_value='realtime', description='realtime | lockstep'),
         DeclareLaunchArgument('duration', default_value='0.0', description='sim seconds; 0.0 = until Ctrl-C'),
+        DeclareLaunchArgument('wait_for_controller', default_value='true',
+                              description='the plant takes no step before the controller reports ready'),
         DeclareLaunchArgument('record', default_value='true', description='start the MCAP recorder'),
         DeclareLaunchArgument('output', default_value='', description='recording path (default: sessions/...)'),
         recorder,

@@ -8,14 +8,13 @@ Per session (report.json `sessions[i]`):
 * convergence_rate (1/s): lambda of the least-squares fit log|q(t)| = a - lambda t over the session.
 * W_max_increase: the closed-loop storage W = H1 + H2 - q^T C2 (`certified_loop.lyapunov`, docs/model.md §4)
   recomputed at every measurement from the recorded plant state and the recorded controller state (H1 with the
-  recorded plant description; H2, C2 from the controller loaded from the session's parameter file), and its largest rise above its
-  running minimum, max_j (W_j - min_{i<=j} W_i), relative to W_0. For a certified controller the continuous-time W
-  never increases; MuJoCo's semi-implicit Euler only conserves a modified energy, so the sampled W oscillates by a
-  bounded amount (docs/model.md §7.6: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to
-  3.1 %).
-  Hence `W_TOLERANCE` = 5 % of W_0, the bound docs/model.md §7.6 sets for MuJoCo/MJX trajectories; a larger rise under
-  a certified controller means energy entered the loop from outside the guarantee (timing fault, wrong plant, a
-  controller that is not the one certified).
+  recorded plant description; H2, C2 from the controller loaded from the session's parameter file), and its largest
+  rise above its running minimum, max_j (W_j - min_{i<=j} W_i), relative to W_0. For a certified controller the
+  continuous-time W never increases; MuJoCo's semi-implicit Euler only conserves a modified energy, so the sampled W
+  oscillates by a bounded amount (docs/model.md §7.6: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed
+  loop 0.6 % to 3.1 %). Hence `W_TOLERANCE` = 5 % of W_0, the bound docs/model.md §7.6 sets for MuJoCo/MJX
+  trajectories; a larger rise under a certified controller means energy entered the loop from outside the guarantee
+  (timing fault, wrong plant, a controller that is not the one certified).
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
   histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
   late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in

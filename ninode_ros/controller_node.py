@@ -10,17 +10,20 @@ certificate). The node declares `controller.type` (the family), `controller.cont
 `controller.config.*`, `controller.certificate.*` and `controller.plant.*` (read-only, so `ros2 param get/dump` show
 what runs); a value given on the command line that disagrees with the file is refused.
 
-Parameters (all read-only: they act at start). A parameter override this node does not know, outside the
-controller file's `controller.*` tables (read by param_file.load_controller), e.g. `mdoe` or `plant_params_fil`,
-ends the process with exit code 2 and one line naming it (use_sim_time and qos_overrides.* are allowed).
-  controller_file       see above
+Parameters (all read-only: they act at start; declared from CONTROLLER_PARAMETERS, so `ros2 param describe` shows
+each one's description). A parameter override this node does not know, outside the controller file's
+`controller.*` tables (read by param_file.load_controller), e.g. `mdoe` or `plant_params_fil`, ends the process
+with exit code 2 and one line naming it (qos_overrides.* are allowed).
+  use_sim_time          (rclpy's; read-only here) realtime ticks on /clock instead of the steady clock
+  controller_file       see above; reads the file that runs, also when it came by --params-file
   plant_params_file     the plant's parameter file: the certificate is checked against its eta, its content hash
                         against the one recorded in the controller file, its n and timestep against the controller;
                         the plant report must describe this chain (same content hash)
   plant_eta             the plant constant when there is no plant file (0 = unset); without either, the eta recorded
                         in the controller file (`controller.plant.eta`) is used, with a warning. A stiffness-scaled
-                        NINODE (config.design_stiffness, math §1.8) is certified against the plant's stiffness matrix:
-                        from plant_params_file, else the recorded `controller.plant.stiffness`; plant_eta is refused
+                        NINODE (config.design_stiffness, docs/model.md §5) is certified against the plant's
+                        stiffness matrix: from plant_params_file, else the recorded `controller.plant.stiffness`;
+                        plant_eta is refused
   strict                refuse a plant whose content hash differs from the recorded one (default false: warn)
   require_certificate   refuse a controller without a certificate, i.e. lstm (default true)
   mode                  'realtime' (default): tick at rate_hz from the latest measurement held over the step, on
@@ -51,7 +54,9 @@ the plant the controller is certified for: with plant_params_file, the same chai
 the certificate must hold against the reported eta (and stiffness matrix for a stiffness-scaled NINODE). Until one
 matched, no control is applied: lockstep does not answer a state (the plant publishes it again every
 lockstep_resend_period, so the loop starts with the first state after the report, deterministically), realtime
-publishes zero force. A report that does not match -- at any time -- is logged as an error naming both plants, zero
+publishes zero force. Realtime publishes nothing before its first measurement (the plant applies zero force until
+its first valid command; a plant with wait_for_controller starts stepping half a period after it). A report that
+does not match -- at any time -- is logged as an error naming both plants, zero
 force is published, and the node exits with code 2 and `controller: error: plant report: ...`.
 
 Topics (all reliable): subscribes `state_topic` (sensor_msgs/JointState; positions matched to mass_1..mass_n by
@@ -59,6 +64,14 @@ name, or taken in order when names are empty); publishes `/ninode_controller/com
 per joint), `/ninode_controller/state` (Float64MultiArray: x2 after the step), `/ninode_controller/storage`
 (Float64: H2(x2)) and `/ninode_controller/tick_time` (Float64: compute seconds of the tick) on every tick.
 Service `~/reset` (std_srvs/Trigger): x2 back to the initial state.
+
+The controller report (ninode_ros.ros_env.CONTROLLER_REPORT_TOPIC = /ninode_controller/report, std_msgs/String
+JSON, reliable + transient local, depth 1; parsed by ros_env.parse_controller_report): how this controller runs --
+{format: 1, session_id, mode, h, rate_hz, use_sim_time, z (list or null), type, content_hash, plant_hash,
+controller_file}. Published once, when the controller is ready to control: the step compiled, the plant report
+matched (or require_plant_report is false), and its command publisher and measurement subscription are matched
+with a peer. A plant with wait_for_controller takes no step before it; the recorder writes its mode, h and z into
+the session's custom_data (what replay --verify recomputes the commands with).
 
 Guarantees: nothing runs unless the file validates (shapes, finite weights, hash, certificate against the plant
 eta; exit code 2 and a message naming the numbers otherwise) and, with require_plant_report, the running plant's
@@ -74,19 +87,15 @@ the measurements and reports not used, ...). Exit codes: 0, or 2 for a refusal (
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import math
 import sys
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -95,7 +104,15 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 from std_srvs.srv import Trigger
 
-from ninode_ros.ros_env import spin_until_done, stopped_by_signal
+from ninode_ros.ros_env import (
+    CONTROLLER_REPORT_FORMAT,
+    CONTROLLER_REPORT_TOPIC,
+    ParameterSpec,
+    declare_parameter_table,
+    describe_unknown,
+    run_node,
+    unknown_parameter_overrides,
+)
 from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport, PlantReportError, mismatch
 
 NODE_NAME = 'ninode_controller'
@@ -109,7 +126,28 @@ REPORT_QUEUE_DEPTH = 10             # reports kept for the callback: one per pla
 # param_file.load_controller) and rclpy's QoS overrides.
 ALLOWED_EXTRA_PARAMETER_PREFIXES = ('controller.', 'qos_overrides.')
 EXIT_REFUSED = 2
-RCLError = _rclpy.RCLError
+READY_CHECK_PERIOD = 0.02           # s between checks whether the controller is ready to report so
+
+# Every parameter of the node (all read-only: they act at start). The module docstring describes each at length.
+CONTROLLER_PARAMETERS = (
+    ParameterSpec('controller_file', '', 'the controller file that runs (default: the --params-file holding a '
+                  'controller section)'),
+    ParameterSpec('plant_params_file', '', 'the plant parameter file the certificate is checked on'),
+    ParameterSpec('plant_eta', 0.0, 'plant constant eta when there is no plant file (0 = unset)'),
+    ParameterSpec('strict', False, 'refuse a plant whose hash differs from the recorded one'),
+    ParameterSpec('require_certificate', True, 'refuse a controller without a certificate (lstm)'),
+    ParameterSpec('mode', 'realtime', "'realtime' (tick at rate_hz) or 'lockstep' (one step per new measurement)"),
+    ParameterSpec('rate_hz', 500.0, 'ticks per second; h = 1 / rate_hz (lockstep with a plant file: its timestep)'),
+    ParameterSpec('measurement_timeout', 0.05, 's after which the last measurement is stale (zero force)'),
+    ParameterSpec('z', None, 'constant extra input (default zeros)', dynamic_typing=True),
+    ParameterSpec('state_topic', '/joint_states', 'measurement topic (sensor_msgs/JointState)'),
+    ParameterSpec('qos_depth', 1000, 'history depth of the publishers and the subscription'),
+    ParameterSpec('session_id', '', 'session: JointState frame_id used, command label sent; at most 256 characters'),
+    ParameterSpec('require_plant_report', True, 'apply no force before the plant report matched the certified plant'),
+    ParameterSpec('max_abs_position', DEFAULT_MAX_ABS_POSITION, 'm; a measured |position| beyond it is invalid'),
+)
+USE_SIM_TIME_DESCRIPTION = ('read-only: realtime ticks once per period of /clock (sim time) instead of the steady '
+                            'clock; lockstep checks measurement stamps against it')
 
 
 class ControllerStartError(ValueError):
@@ -183,25 +221,18 @@ class ControllerNode(Node):
         from plant_sim.dynamics import plant_eta
 
         log = self.get_logger()
-        controller_file = self._declare('controller_file', '', 'the controller file (default: the --params-file '
-                                        'holding a controller section)')
-        plant_file = self._declare('plant_params_file', '', 'the plant parameter file the certificate is checked on')
-        eta_param = float(self._declare('plant_eta', 0.0, 'plant constant eta when there is no plant file (0 = unset)'))
-        strict = self._declare('strict', False, 'refuse a plant whose hash differs from the recorded one')
-        require_certificate = self._declare('require_certificate', True, 'refuse a controller without a certificate')
-        self.mode = self._declare('mode', 'realtime', "'realtime' or 'lockstep'")
-        rate_hz = float(self._declare('rate_hz', 500.0, 'ticks per second; h = 1 / rate_hz'))
-        self.measurement_timeout = float(self._declare('measurement_timeout', 0.05,
-                                                       's after which the last measurement is stale'))
-        z_param = self.declare_parameter('z', None, ParameterDescriptor(
-            dynamic_typing=True, read_only=True, description='constant extra input (default zeros)')).value
-        state_topic = self._declare('state_topic', '/joint_states', 'measurement topic (sensor_msgs/JointState)')
-        qos_depth = self._declare('qos_depth', 1000, 'history depth of the publishers and the subscription')
-        self.session_id = self._declare('session_id', '', 'session: JointState frame_id used, command label sent')
-        require_plant_report = self._declare('require_plant_report', True,
-                                             'apply no force before the plant report matched the certified plant')
-        self.max_abs_position = float(self._declare('max_abs_position', DEFAULT_MAX_ABS_POSITION,
-                                                    'm; a measured |position| beyond it is invalid'))
+        argv = sys.argv if argv is None else argv
+        # controller_file reads the file that runs: the default is the --params-file holding the controller
+        table = [dataclasses.replace(spec, default=self._controller_file_default(argv))
+                 if spec.name == 'controller_file' else spec for spec in CONTROLLER_PARAMETERS]
+        p = declare_parameter_table(self, table, USE_SIM_TIME_DESCRIPTION)
+        controller_file, plant_file = p['controller_file'], p['plant_params_file']
+        eta_param, strict, require_certificate = float(p['plant_eta']), p['strict'], p['require_certificate']
+        self.mode, rate_hz = p['mode'], float(p['rate_hz'])
+        self.measurement_timeout = float(p['measurement_timeout'])
+        z_param, state_topic, qos_depth = p['z'], p['state_topic'], p['qos_depth']
+        self.session_id, require_plant_report = p['session_id'], p['require_plant_report']
+        self.max_abs_position = float(p['max_abs_position'])
         self._refuse_unknown_parameters()
         if self.mode not in MODES:
             raise ControllerStartError(f'mode = {self.mode!r}: must be one of {list(MODES)}')
@@ -221,7 +252,7 @@ class ControllerNode(Node):
 
         # -- the controller file, validated against the plant ------------------------------------------------------
         if not controller_file:
-            controller_file = controller_file_from_args(sys.argv if argv is None else argv)
+            controller_file = controller_file_from_args(argv)    # ControllerStartError saying why there is none
         self.controller_file = controller_file
         chain = None
         if plant_file:
@@ -307,6 +338,9 @@ class ControllerNode(Node):
             if z.shape != (z_dim,) or not np.all(np.isfinite(z)):
                 raise ControllerStartError(f'z = {list(z_param)}: the controller needs {z_dim} finite extra inputs')
         self.z_dim = z_dim
+        self.z = z
+        self.rate_hz = rate_hz
+        self.content_hash = metadata['content_hash']
 
         # -- compile the tick once (AOT) ----------------------------------------------------------------------------
         t0 = time.perf_counter()
@@ -325,7 +359,9 @@ class ControllerNode(Node):
         self.state_pub = self.create_publisher(Float64MultiArray, '~/state', qos)
         self.storage_pub = self.create_publisher(Float64, '~/storage', qos)
         self.tick_time_pub = self.create_publisher(Float64, '~/tick_time', qos)
-        self.create_subscription(JointState, state_topic, self.on_measurement, qos)
+        self.measurement_sub = self.create_subscription(JointState, state_topic, self.on_measurement, qos)
+        self.report_pub = self.create_publisher(String, CONTROLLER_REPORT_TOPIC, QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         report_qos = QoSProfile(depth=REPORT_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, PLANT_REPORT_TOPIC, self.on_plant_report, report_qos)
@@ -335,6 +371,7 @@ class ControllerNode(Node):
         self.state_layout = self._session_layout(self.x2.size)
         self.zero_command = Float64MultiArray(layout=self.command_layout, data=[0.0] * n)
         self.latest_q = None          # last valid positions (np array)
+        self.measurement_seen = False  # realtime: a measurement of this session arrived (ticks publish from then on)
         self.latest_stamp_ns = None   # its header stamp
         self.latest_received = None   # steady time (s) when it arrived
         self.last_used_stamp_ns = None   # stamp of the last measurement used (lockstep: answered)
@@ -364,9 +401,13 @@ class ControllerNode(Node):
             # lost): realtime ticks on a reliable /clock subscription instead, once per period boundary the clock
             # crosses; in lockstep the subscription only gives the sim time the measurement stamps are checked on
             self.create_subscription(ClockMsg, '/clock', self.on_clock, qos)
-        elif self.mode == 'realtime':
+        self.timer = None             # the wall-clock tick timer (realtime without use_sim_time)
+        if self.mode == 'realtime' and not self.use_sim_time:
             self.timer = self.create_timer(1.0 / rate_hz, self.on_timer,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.ready_reported = False   # the controller report (ready) was published
+        self.ready_timer = self.create_timer(READY_CHECK_PERIOD, self.report_when_ready,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
         if not require_plant_report:
             log.warn(f'require_plant_report is false: control starts without a plant report on {PLANT_REPORT_TOPIC}, '
                      'so nothing checks that the running plant is the certified one (a report that arrives is '
@@ -386,24 +427,30 @@ class ControllerNode(Node):
         self.get_logger().info(f'certificate holds: {describe(cert)} ({eta_source})')
         return cert
 
-    def _declare(self, name, default, description):
-        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
-                                                                         description=description)).value
+    def _controller_file_default(self, argv) -> str:
+        """The default of controller_file: the single --params-file holding a controller section ('' when there is
+        none or several -- the reason is kept and raised if controller_file is not set either)."""
+        self.controller_file_problem = None
+        if 'controller_file' in self._parameter_overrides:
+            return ''
+        try:
+            return controller_file_from_args(argv)
+        except ControllerStartError as e:
+            self.controller_file_problem = e
+            return ''
 
     def _refuse_unknown_parameters(self) -> None:
         """ControllerStartError naming the first parameter override (-p or params file) that this node does not
         declare; names under `controller.` belong to the controller file and are read by its loader."""
-        unknown = sorted(name for name in self._parameter_overrides
-                         if name not in self._parameters and not name.startswith(ALLOWED_EXTRA_PARAMETER_PREFIXES))
+        unknown = unknown_parameter_overrides(self, ALLOWED_EXTRA_PARAMETER_PREFIXES)
         if unknown:
-            raise ControllerStartError(f'unknown parameter {unknown[0]!r}'
-                                       + (f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1
-                                          else '')
-                                       + f'; known: {sorted(self._parameters)} and controller.* from the file')
+            raise ControllerStartError(describe_unknown(unknown, self._parameters, ' and controller.* from the file'))
 
     def _declare_configuration(self, values: dict) -> None:
         for name, value in values.items():
-            declared = self.declare_parameter(name, value, ParameterDescriptor(read_only=True)).value
+            what = name.removeprefix('controller.').replace('.', ' ')
+            declared = self.declare_parameter(name, value, ParameterDescriptor(
+                read_only=True, description=f'{what}, as the running controller file records it')).value
             if not same_value(declared, value):
                 raise ControllerStartError(f'parameter {name} = {declared!r} disagrees with {self.controller_file} '
                                            f'({value!r}); pass that file as --params-file')
@@ -490,6 +537,28 @@ class ControllerNode(Node):
         if not self.finished.done():
             self.finished.set_result(None)
 
+    # -- the controller report -------------------------------------------------------------------------------------
+    def report(self) -> dict:
+        """How this controller runs (see the module docstring; ros_env.parse_controller_report reads it)."""
+        return {'format': CONTROLLER_REPORT_FORMAT, 'session_id': self.session_id, 'mode': self.mode, 'h': self.h,
+                'rate_hz': self.rate_hz, 'use_sim_time': bool(self.use_sim_time),
+                'z': None if self.z is None else [float(v) for v in self.z], 'type': self.params.kind,
+                'content_hash': self.content_hash,
+                'plant_hash': self.plant_report.content_hash if self.plant_report is not None else None,
+                'controller_file': str(self.controller_file)}
+
+    def report_when_ready(self) -> None:
+        """Publish the controller report once, when control is enabled (the plant report matched) and the command
+        publisher and the measurement subscription are matched with a peer."""
+        if self.ready_reported or not self.control_enabled or self.failure is not None:
+            return
+        if self.command_pub.get_subscription_count() == 0 or self.measurement_sub.get_publisher_count() == 0:
+            return
+        self.ready_reported = True
+        self.ready_timer.cancel()
+        self.report_pub.publish(String(data=json.dumps(self.report(), sort_keys=True, allow_nan=False)))
+        self.get_logger().info(f'ready: controller report published on {CONTROLLER_REPORT_TOPIC}')
+
     # -- measurements and ticks -----------------------------------------------------------------------------------
     def measurement_problem(self, msg: JointState):
         """(positions, None) for a usable measurement, or (None, why not)."""
@@ -545,6 +614,7 @@ class ControllerNode(Node):
             return
         if not self.stamp_usable(stamp_ns):
             return
+        self.measurement_seen = True
         q, problem = self.measurement_problem(msg)
         if problem is not None:
             self.stats['invalid_measurements'] += 1
@@ -589,9 +659,11 @@ class ControllerNode(Node):
         self.stats['releases'] = self.last_slot + 1
 
     def tick(self) -> None:
-        """One realtime tick from the latest measurement held (zero force if there is none, it is stale, or no plant
-        report matched yet)."""
-        if self.failure is not None:
+        """One realtime tick from the latest measurement held (zero force if it is invalid or stale, or no plant
+        report matched yet). Before the first measurement a tick publishes nothing: the plant applies zero force
+        until its first valid command anyway, and so the first command a plant receives after publishing its
+        initial state is computed from that state (a plant with wait_for_controller starts its clock on it)."""
+        if self.failure is not None or not self.measurement_seen:
             return
         if not self.control_enabled:
             self.publish_zero(f'no plant report yet (waiting for {PLANT_REPORT_TOPIC})')
@@ -665,6 +737,18 @@ class ControllerNode(Node):
         from rclpy.duration import Duration
         self.command_pub.wait_for_all_acked(Duration(seconds=timeout))
 
+    def end_run(self, interrupted: bool) -> int:
+        """After spinning (context still valid): a failed controller publishes its zero force to the end and exits
+        2 with one line `controller: error: ...`; otherwise 0."""
+        if self.failure is not None:
+            self.flush()
+            print(f'controller: error: {self.failure}', file=sys.stderr)
+            return EXIT_REFUSED
+        return 0
+
+    def summary_line(self) -> str:
+        return f'controller: summary {json.dumps(self.summary())}'
+
     def summary(self) -> dict:
         """Counters and figures of the run. late_ticks: wall-clock releases not served on time; missed_releases:
         sim-time period boundaries without a tick; compute_*: the compiled step, over the last COMPUTE_TIMES_KEPT;
@@ -687,35 +771,7 @@ class ControllerNode(Node):
 
 
 def main(args=None) -> int:
-    try:
-        rclpy.init(args=args)
-    except RCLError as e:
-        print(f'controller: error: {e}', file=sys.stderr)
-        return EXIT_REFUSED
-    node = None
-    code = 0
-    try:
-        node = ControllerNode(args)
-        executor = EventsExecutor()
-        executor.add_node(node)
-        spin_until_done(executor, node.finished)
-        if node.failure is not None:
-            node.flush()
-            print(f'controller: error: {node.failure}', file=sys.stderr)
-            code = EXIT_REFUSED
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ControllerStartError, InvalidParameterTypeException, InvalidParameterValueException) as e:
-        print(f'controller: error: {e}', file=sys.stderr)
-        return EXIT_REFUSED
-    except Exception:
-        if not stopped_by_signal():
-            raise
-    finally:
-        if node is not None and hasattr(node, 'stats'):
-            print(f'controller: summary {json.dumps(node.summary())}', file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
-    return code
+    return run_node('controller', ControllerNode, args, start_errors=(ControllerStartError,))
 
 
 if __name__ == '__main__':

@@ -1,6 +1,6 @@
 """What rosbag2 writes into an MCAP file, as pure functions: schema text, type hash, QoS YAML, bag metadata YAML.
 
-Everything here reproduces rosbag2 (Jazzy, BagMetadata version 9; docs/ros2-conventions.md §2.1) so that a file
+Everything here reproduces rosbag2 (Jazzy, BagMetadata version 9; docs/sessions.md) so that a file
 written by `ninode_ros.recorder_node` reads in `ros2 bag info/play`, Foxglove, `rosbags` and `mcap_ros2`:
 
 * `message_definition(type)` -- the `ros2msg` schema text: the root `.msg` file verbatim, then every dependency not
@@ -20,9 +20,9 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import yaml
 
@@ -59,7 +59,7 @@ class TypeName:
     name: str
 
     @classmethod
-    def parse(cls, text: str) -> 'TypeName':
+    def parse(cls, text: str) -> TypeName:
         match = _TYPE_NAME.match(text)
         if not match:
             raise MessageDefinitionError(f'{text!r} is not a ROS message type (expected pkg/msg/Type or pkg/Type)')
@@ -269,6 +269,11 @@ KEY_CONTROLLER_METADATA = 'ninode.controller_metadata'        # JSON of controll
 KEY_CONTROLLER_HASH = 'ninode.controller_content_hash'        # controller.content_hash, if in the file
 KEY_PACKAGE_VERSION = 'ninode.package_version'                # ninode_ros version of the recording process
 KEY_SESSION_ID = 'ninode.session_id'                          # the session's id ('' or absent: none)
+# Written on close from the controller's own report (/ninode_controller/report), when the recorder got one:
+KEY_CONTROLLER_REPORT = 'ninode.controller_report'            # the report's JSON, verbatim
+KEY_CONTROLLER_MODE = 'ninode.controller_mode'                # 'realtime' | 'lockstep'
+KEY_CONTROLLER_H = 'ninode.controller_h'                      # the controller step h in s, repr(float)
+KEY_CONTROLLER_Z = 'ninode.controller_z'                      # JSON list of the constant extra input (when z_dim > 0)
 
 
 class SessionDescriptionError(ValueError):
@@ -349,7 +354,7 @@ def session_custom_data(*, start_ns: int, topics: Sequence[str], plant_params_fi
                         controller_params_file=None, session_id: str = '') -> dict[str, str]:
     """Everything the recorder stores about a session at its start (SessionDescriptionError for an unusable file)."""
     seconds, ns = divmod(int(start_ns), 1_000_000_000)
-    start_utc = datetime.datetime.fromtimestamp(seconds, datetime.timezone.utc).replace(microsecond=ns // 1000)
+    start_utc = datetime.datetime.fromtimestamp(seconds, datetime.UTC).replace(microsecond=ns // 1000)
     out = {KEY_FORMAT: FORMAT_VERSION, KEY_START_NS: str(int(start_ns)),
            KEY_START_UTC: start_utc.isoformat(timespec='microseconds'), KEY_TOPICS: _json(list(topics)),
            KEY_PACKAGE_VERSION: package_version()}

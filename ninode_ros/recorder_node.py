@@ -1,8 +1,12 @@
 """ROS 2 node `recorder`: records the session topics into ONE rosbag2-compatible MCAP file.
 
-Parameters (all read-only: they act at start)
+Parameters (all read-only: they act at start; declared from RECORDER_PARAMETERS, so `ros2 param describe` shows
+each one's description; use_sim_time is read-only too and changes nothing: log times are wall time). A parameter
+override the recorder does not know (`outptu`) ends it with exit code 2 and one line naming it, like any bad
+parameter (`recorder: error: ...`).
   output                  path of the .mcap file (default sessions/session_<UTC timestamp>.mcap); never overwritten
-  topics                  string array of "name:type" (default mcap_schema.DEFAULT_SESSION_TOPICS)
+  topics                  string array of "name:type" (default DEFAULT_TOPICS: mcap_schema.DEFAULT_SESSION_TOPICS and
+                          the controller report /ninode_controller/report:std_msgs/msg/String)
   plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
   controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
   flush_period            s between forced chunk boundaries (default 0.5, at most 1.0)
@@ -12,23 +16,30 @@ Parameters (all read-only: they act at start)
                           line `recorder: closed ...: messages {...}, foreign dropped {...}`), decided from the raw CDR
                           bytes without deserializing: sensor_msgs/JointState by header.frame_id, std_msgs/
                           Float64MultiArray by the label of the first layout dimension (a message without one is not
-                          of the session), the plant report (/plant/description) by its JSON session_id. Messages of
+                          of the session), the plant and controller reports by their JSON session_id. Messages of
                           other types (/clock, the Float64 diagnostics) carry no session and are all recorded: sessions
                           that share a domain share those topics.
 
-The file (docs/ros2-conventions.md §2): profile `ros2`; one `ros2msg` schema per type with the full dependency text
-(mcap_schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles` (the QoS the
-publishers offered when the recorder subscribed, v9 YAML) and `topic_type_hash`; messages are the raw wire bytes
-(encapsulation header included) with log_time = receive time (ns since the epoch), publish_time = the publisher's
-source timestamp, sequence = 0, 1, 2, ... per channel (the index of the message on its topic). A metadata record
-`ninode_session` holding the session description (custom_data) is written first, so that a killed recording keeps it;
-on close the `rosbag2` record (BagMetadata v9 with the same custom_data) and the summary (statistics, indexes) follow.
+The file (rosbag2's MCAP layout, docs/sessions.md): profile `ros2`; one `ros2msg` schema per type with the full
+dependency text (mcap_schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles`
+(the QoS the publishers offered when the recorder subscribed, v9 YAML) and `topic_type_hash`; messages are the raw
+wire bytes (encapsulation header included) with log_time = receive time (ns since the epoch), publish_time = the
+publisher's source timestamp, sequence = 0, 1, 2, ... per channel (the index of the message on its topic). A metadata
+record `ninode_session` holding the session description (custom_data) is written first, so that a killed recording
+keeps it; on close the `rosbag2` record (BagMetadata v9 with the same custom_data) and the summary (statistics,
+indexes) follow.
 
 Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
 paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that
 finishes the chunk, writes it and its message indexes and flushes the stream -- and the file is fsync'ed. After
 `kill -9` every chunk flushed before the kill is on disk and readable (session_reader.read_session recovers them);
 SIGINT/SIGTERM close a valid file with summary and statistics.
+
+The controller report (ninode_ros.ros_env.CONTROLLER_REPORT_TOPIC, recorded like any topic): the last valid one of
+the session also goes into the custom_data of the closing rosbag2 record -- ninode.controller_report (its JSON),
+ninode.controller_mode, ninode.controller_h (repr of the float) and, when the controller has an extra input,
+ninode.controller_z (JSON list) -- the keys ninode_ros.analysis reads to recompute the commands (replay --verify).
+A killed recording has no closing record: the report is still in the file, on its topic.
 
 QoS, as rosbag2 adapts it: a topic is subscribed once a publisher of the configured type appears (polled every
 0.1 s); the subscription is reliable if every publisher offers reliable, otherwise best effort (which matches both),
@@ -44,24 +55,30 @@ import functools
 import importlib
 import json
 import os
-import signal
 import struct
 import sys
 import time
 from pathlib import Path
 
-import rclpy
+from mcap.writer import CompressionType, Writer
 from rclpy.clock import Clock, ClockType
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-from mcap.writer import CompressionType, Writer
+from rclpy.task import Future
 
 from ninode_ros import mcap_schema as ms
-from ninode_ros.ros_env import stopped_by_signal
+from ninode_ros.ros_env import (
+    CONTROLLER_REPORT_TOPIC,
+    CONTROLLER_REPORT_TYPE,
+    ControllerReportError,
+    ParameterSpec,
+    declare_parameter_table,
+    describe_unknown,
+    parse_controller_report,
+    run_node,
+    unknown_parameter_overrides,
+)
 from plant_sim.plant_report import PLANT_REPORT_TOPIC
 
 DEFAULT_FLUSH_PERIOD = 0.5
@@ -74,6 +91,21 @@ MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
 ENCAPSULATION = 4                 # CDR encapsulation header bytes
 JOINT_STATE_FRAME_ID_AT = ENCAPSULATION + 8        # after header.stamp (int32 sec, uint32 nanosec)
 MULTI_ARRAY_DIM_COUNT_AT = ENCAPSULATION           # layout.dim: uint32 count, then the first label
+DEFAULT_TOPICS = tuple(ms.DEFAULT_SESSION_TOPICS) + (f'{CONTROLLER_REPORT_TOPIC}:{CONTROLLER_REPORT_TYPE}',)
+REPORT_TOPICS = (PLANT_REPORT_TOPIC, CONTROLLER_REPORT_TOPIC)     # std_msgs/String JSON with a session_id
+
+# Every parameter of the node (all read-only: they act at start). The module docstring describes each at length.
+RECORDER_PARAMETERS = (
+    ParameterSpec('output', '', '.mcap path (default sessions/session_<UTC>.mcap); never overwritten'),
+    ParameterSpec('topics', list(DEFAULT_TOPICS), 'topics to record, "name:type"'),
+    ParameterSpec('plant_params_file', '', 'plant parameter file described in the metadata'),
+    ParameterSpec('controller_params_file', '', 'controller file described in the metadata'),
+    ParameterSpec('flush_period', DEFAULT_FLUSH_PERIOD, f's between forced chunk boundaries (at most '
+                  f'{MAX_FLUSH_PERIOD})'),
+    ParameterSpec('queue_depth', DEFAULT_QUEUE_DEPTH, 'subscription history depth'),
+    ParameterSpec('session_id', '', "record only this session's joint states, arrays and reports"),
+)
+USE_SIM_TIME_DESCRIPTION = 'read-only and without effect: log times are wall time (receive time)'
 
 
 class RecorderError(ValueError):
@@ -81,7 +113,7 @@ class RecorderError(ValueError):
 
 
 def default_output(now: datetime.datetime | None = None) -> Path:
-    now = now or datetime.datetime.now(datetime.timezone.utc)
+    now = now or datetime.datetime.now(datetime.UTC)
     return Path('sessions') / f'session_{now.strftime("%Y%m%d_%H%M%S")}.mcap'
 
 
@@ -99,6 +131,17 @@ def _cdr_strings(text: str) -> tuple[bytes, bytes]:
     """`text` as a CDR string (uint32 length incl. the NUL, bytes, NUL), little and big endian."""
     encoded = text.encode('utf-8') + b'\0'
     return struct.pack('<I', len(encoded)) + encoded, struct.pack('>I', len(encoded)) + encoded
+
+
+def cdr_string(data: bytes) -> str:
+    """The string of a raw std_msgs/String message (ValueError if the bytes are not one)."""
+    try:
+        (length,) = struct.unpack_from('<I' if data[1:2] == b'\x01' else '>I', data, ENCAPSULATION)
+    except struct.error:
+        raise ValueError('not a CDR string') from None
+    if length < 1 or ENCAPSULATION + 4 + length > len(data):
+        raise ValueError('not a CDR string')
+    return data[ENCAPSULATION + 4: ENCAPSULATION + 4 + length - 1].decode('utf-8')
 
 
 def session_filter(topic: str, type_name: str, session_id: str):
@@ -119,7 +162,7 @@ def session_filter(topic: str, type_name: str, session_id: str):
             return (data[MULTI_ARRAY_DIM_COUNT_AT:count_end] not in (b'', b'\0\0\0\0')
                     and data[start:end] == (little if data[1:2] == b'\x01' else big))
         return multi_array_of_session
-    if topic == PLANT_REPORT_TOPIC and type_name == 'std_msgs/msg/String':
+    if topic in REPORT_TOPICS and type_name == 'std_msgs/msg/String':
         def report_of_session(data: bytes) -> bool:
             """False only for a report that names another session; anything unreadable is kept as evidence."""
             try:
@@ -221,6 +264,11 @@ class SessionWriter:
         return ms.bag_metadata(file_name=self.path.name, starting_time_ns=start, duration_ns=duration, topics=topics,
                                custom_data=custom, ros_distro=os.environ.get('ROS_DISTRO', 'jazzy'))
 
+    def add_closing_custom_data(self, entries: dict[str, str]) -> None:
+        """Entries (str -> str) for the custom_data of the rosbag2 record written on close (not in the record written
+        at start)."""
+        self.custom_data.update(entries)
+
     def close(self, end_ns: int | None = None) -> None:
         if self.closed:
             return
@@ -238,14 +286,15 @@ class Recorder(Node):
 
     def __init__(self):
         super().__init__('recorder')
-        output = self._declare('output', '', '.mcap path (default sessions/session_<UTC>.mcap); never overwritten')
-        entries = self._declare('topics', list(ms.DEFAULT_SESSION_TOPICS), 'topics to record, "name:type"')
-        plant_file = self._declare('plant_params_file', '', 'plant parameter file described in the metadata')
-        controller_file = self._declare('controller_params_file', '', 'controller file described in the metadata')
-        flush_period = self._declare('flush_period', DEFAULT_FLUSH_PERIOD, 's between forced chunk boundaries')
-        self.queue_depth = self._declare('queue_depth', DEFAULT_QUEUE_DEPTH, 'subscription history depth')
-        self.session_id = self._declare('session_id', '', "record only this session's joint states, arrays and "
-                                                          'plant report')
+        p = declare_parameter_table(self, RECORDER_PARAMETERS, USE_SIM_TIME_DESCRIPTION)
+        unknown = unknown_parameter_overrides(self, ('qos_overrides.',))
+        if unknown:
+            raise RecorderError(describe_unknown(unknown, self._parameters))
+        output, entries = p['output'], p['topics']
+        plant_file, controller_file = p['plant_params_file'], p['controller_params_file']
+        flush_period, self.queue_depth, self.session_id = p['flush_period'], p['queue_depth'], p['session_id']
+        self.finished = Future()        # never done: the recorder runs until SIGINT/SIGTERM
+        self.controller_report = None   # the last valid controller report of the session (its JSON text)
         if len(self.session_id) > MAX_SESSION_ID_LENGTH:
             raise RecorderError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
         if not 0 < flush_period <= MAX_FLUSH_PERIOD:
@@ -282,11 +331,6 @@ class Recorder(Node):
         self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
         self.get_logger().info(f'recording {sorted(self.wanted)} to {self.session.path}')
         self.discover()
-
-    def _declare(self, name, default, description):
-        """A read-only parameter: every recorder parameter acts at start only."""
-        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
-                                                                         description=description)).value
 
     @staticmethod
     def _free_default_output() -> Path:
@@ -348,40 +392,60 @@ class Recorder(Node):
         received = info.get('received_timestamp') or time.time_ns()
         published = info.get('source_timestamp') or received
         self.session.write(channel_id, received, published, data)
+        if self.session.topics[channel_id].name == CONTROLLER_REPORT_TOPIC:
+            self.note_controller_report(data)
+
+    def note_controller_report(self, data: bytes) -> None:
+        """Keep a valid controller report of this session (custom_data at close); others are recorded only."""
+        try:
+            text = cdr_string(data)
+            report = parse_controller_report(text)
+        except (ValueError, ControllerReportError) as e:
+            self.get_logger().warn(f'{CONTROLLER_REPORT_TOPIC}: not a valid controller report ({e}); recorded only')
+            return
+        if report['session_id'] == self.session_id or not self.session_id:
+            self.controller_report = (text, report)
+
+    def controller_custom_data(self) -> dict[str, str]:
+        """The closing custom_data entries from the controller report (none without one)."""
+        if self.controller_report is None:
+            return {}
+        text, report = self.controller_report
+        out = {ms.KEY_CONTROLLER_REPORT: text, ms.KEY_CONTROLLER_MODE: report['mode'],
+               ms.KEY_CONTROLLER_H: repr(float(report['h']))}
+        if report.get('z'):
+            out[ms.KEY_CONTROLLER_Z] = json.dumps([float(v) for v in report['z']])
+        return out
 
     def close(self) -> None:
         counts = {t.name: self.session.message_count(cid) for cid, t in self.session.topics.items()}
         foreign = {self.session.topics[cid].name: n for cid, n in self.foreign.items()}
+        self.session.add_closing_custom_data(self.controller_custom_data())
         self.session.close()
-        # printed, not logged: after SIGINT/SIGTERM the context that publishes /rosout is already shut down
-        print(f'recorder: closed {self.session.path}: messages {counts}'
-              + (f', foreign dropped {json.dumps(foreign)} (session {self.session_id!r})' if self.session_id else ''),
-              file=sys.stderr, flush=True)
+        self.closed_line = (f'recorder: closed {self.session.path}: messages {counts}'
+                            + (f', foreign dropped {json.dumps(foreign)} (session {self.session_id!r})'
+                               if self.session_id else ''))
+
+    def end_run(self, interrupted: bool) -> int:
+        """After spinning: close the file (summary, statistics, the rosbag2 record). Exit code 0."""
+        self.close()
+        return 0
+
+    def destroy_node(self) -> None:
+        """The file is closed whatever ended the run (end_run not reached: an unexpected exception)."""
+        if not self.session.closed:
+            self.close()
+        super().destroy_node()
+
+    def summary_line(self) -> str | None:
+        """`recorder: closed <path>: messages {...}[, foreign dropped {...}]` (printed, not logged)."""
+        return getattr(self, 'closed_line', None)
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Recorder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (RecorderError, LookupError, InvalidParameterTypeException) as e:
-        print(f'recorder: {e}', file=sys.stderr)
-        return 1
-    except Exception:
-        if not stopped_by_signal():
-            raise
-    finally:
-        # A second Ctrl-C or SIGTERM must not interrupt writing the summary.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    # rclpy's EventsExecutor cannot deliver raw (bytes) subscriptions: the recorder spins a SingleThreadedExecutor
+    return run_node('recorder', lambda _: Recorder(), args, start_errors=(RecorderError, LookupError),
+                    executor_class=SingleThreadedExecutor)
 
 
 if __name__ == '__main__':

@@ -6,13 +6,21 @@
 * `node_executable(name)`: `<prefix>/lib/ninode_ros/<name>` resolved exactly as `ros2 run ninode_ros <name>` does
   (ament index -> package prefix -> executable file in lib/<package>).
 * `stop_process(proc)`: SIGINT, wait, then SIGTERM, wait, then SIGKILL -- the clean way to end a node process.
+* `ParameterSpec`, `declare_parameter_table(node, table)`, `unknown_parameter_overrides(node, allowed)`: every node
+  declares its parameters from one table (name, default, description, read-only), use_sim_time included.
+* `run_node(name, make_node, start_errors)`: the main() of every node (init, construct, spin, clean stop, summary).
+* `StopRequest`: SIGINT/SIGTERM handling of a node process (the first asks for a stop, later ones are ignored).
 * `spin_until_done(executor, done)`: the spin loop of every ninode_ros node (see its docstring for why not spin()).
-* `stopped_by_signal()`: whether an exception in a node's main is just the fallout of Ctrl-C / SIGTERM.
+* `CONTROLLER_REPORT_TOPIC`, `parse_controller_report(text)`: the controller's report of how it runs (mode, h, z,
+  content hash), published once it is ready to control; the plant waits for it, the recorder records it.
 
 Nothing here imports JAX; plant_sim.plant_node uses it too.
 """
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
 import os
 import signal
 import subprocess
@@ -21,7 +29,8 @@ from pathlib import Path
 
 PACKAGE = 'ninode_ros'
 NODE_EXECUTABLES = ('plant', 'controller', 'recorder')
-# Fast DDS on Linux with the default port mapping accepts domain ids 0..101 (docs/ros2-conventions.md §5).
+# Fast DDS on Linux with the default port mapping accepts domain ids 0..101 (higher ids collide with the ephemeral
+# port range; ROS 2 documents 0..101 as the safe range).
 MAX_DOMAIN_ID = 101
 
 
@@ -114,7 +123,7 @@ def node_executable(name: str, package: str = PACKAGE, env: dict | None = None) 
         os.environ['AMENT_PREFIX_PATH'] = env.get('AMENT_PREFIX_PATH', '')
     try:
         prefix = Path(get_package_prefix(package))
-    except (PackageNotFoundError, EnvironmentError) as e:
+    except (OSError, PackageNotFoundError) as e:
         raise ExecutableNotFound(f'package {package!r} not found on AMENT_PREFIX_PATH='
                                  f'{os.environ.get("AMENT_PREFIX_PATH", "")!r} ({e}); run `make install`') from None
     finally:
@@ -143,11 +152,12 @@ def stop_process(proc: subprocess.Popen, interrupt_timeout: float = 10.0, termin
     return proc.wait()
 
 
-def spin_until_done(executor, done=None, poll_period: float = 0.5) -> None:
-    """Spin `executor` until rclpy shuts down (Ctrl-C, SIGTERM) or the future `done` completes.
+def spin_until_done(executor, done=None, stop=None, poll_period: float = 0.1) -> None:
+    """Spin `executor` until the future `done` completes, `stop` (a StopRequest) is requested or rclpy shuts down.
 
     rclpy 7.1.6's experimental EventsExecutor never fires timers and ignores SIGINT inside a bare spin() (measured);
-    spinning with a timeout does both correctly, so every node spins through this loop.
+    spinning with a timeout does both correctly, so every node spins through this loop. A stop request is seen
+    within `poll_period` s; no callback runs after this returns.
 
     Before spinning, gc.freeze() moves everything allocated during start-up (rclpy, JAX, the compiled model) out of
     the cyclic collector's reach: a full collection inside the loop then scans only what the loop allocated, instead
@@ -160,19 +170,186 @@ def spin_until_done(executor, done=None, poll_period: float = 0.5) -> None:
     gc.collect()
     gc.freeze()
     done = Future() if done is None else done
-    while rclpy.ok() and not done.done():
+    while rclpy.ok() and not done.done() and not (stop is not None and stop.requested):
         executor.spin_until_future_complete(done, timeout_sec=poll_period)
 
 
-def stopped_by_signal() -> bool:
-    """True once rclpy's signal handler has shut the default context down (Ctrl-C, SIGTERM).
+# ----------------------------------------------------------------------------------------------- node parameters
+@dataclasses.dataclass(frozen=True)
+class ParameterSpec:
+    """One row of a node's parameter table. default None needs dynamic_typing (the value's type is free)."""
+    name: str
+    default: object
+    description: str
+    read_only: bool = True       # acts at start only: `ros2 param set` is refused
+    dynamic_typing: bool = False
 
-    A signal that arrives while a node is still starting (declaring parameters, compiling) shuts the context down
-    under the call in flight, which then raises (rclpy: RCLError "publisher's context is invalid"; JAX: whatever
-    the interrupted compile raises). A node's main treats any exception raised after that as a clean stop.
-    """
+
+def declare_parameter_table(node, table, use_sim_time_description: str) -> dict:
+    """Declare every row of `table` on `node` (with its description and read-only flag); returns name -> value.
+
+    use_sim_time, which rclpy declares itself, gets `use_sim_time_description` and is made read-only: every ninode_ros
+    node reads it once at start, so a change at run time would be silently ignored."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    values = {}
+    for spec in table:
+        descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only,
+                                         dynamic_typing=spec.dynamic_typing)
+        values[spec.name] = node.declare_parameter(spec.name, spec.default, descriptor).value
+    node.set_descriptor('use_sim_time', ParameterDescriptor(
+        type=ParameterType.PARAMETER_BOOL, read_only=True, description=use_sim_time_description))
+    return values
+
+
+def parameter_table_names(table) -> list[str]:
+    return [spec.name for spec in table]
+
+
+def unknown_parameter_overrides(node, allowed_prefixes=()) -> list[str]:
+    """The parameter overrides (-p or a params file section for this node) the node did not declare, sorted
+    (use_sim_time and names under `allowed_prefixes` excepted)."""
+    return sorted(name for name in node._parameter_overrides
+                  if name not in node._parameters and not name.startswith(tuple(allowed_prefixes)))
+
+
+def describe_unknown(unknown: list[str], known, extra: str = '') -> str:
+    """One line naming the first unknown parameter (and how many more), and the known ones."""
+    return (f'unknown parameter {unknown[0]!r}'
+            + (f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else '')
+            + f'; known: {sorted(known)}{extra}')
+
+
+# ---------------------------------------------------------------------------------------------- running a node
+EXIT_REFUSED = 2
+
+
+class StopRequest:
+    """SIGINT/SIGTERM handling of a node process, installed before rclpy.init (which then installs none).
+
+    The first signal only records the request: the spin loop (spin_until_done) ends at its next poll, and no timer
+    or subscription callback runs after it, so nothing publishes on a context that is shutting down. Every later
+    signal is ignored (ros2 launch sends SIGINT to the process group, and maybe again): a stop, once begun, runs to
+    its end and exits 0. release() leaves both signals ignored for the rest of the process (interpreter exit, JAX's
+    atexit hooks): Python restores the default action for its own handlers at exit, not for SIG_IGN."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: int | None = None
+        for sig in self.SIGNALS:
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.signal is None:
+            self.signal = signum
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def release(self) -> None:
+        for sig in self.SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+
+
+def run_node(name: str, make_node, args=None, start_errors: tuple = (), executor_class=None) -> int:
+    """The main() of a ninode_ros node process; returns its exit code.
+
+    rclpy.init (rcl refusing the command line, e.g. a params file it cannot parse: one line `<name>: error: ...`,
+    exit 2); node = make_node(args) (an exception of `start_errors`, or rclpy's invalid-parameter exceptions: one
+    line `<name>: error: ...`, exit 2, nothing else printed); spin it on an EventsExecutor until `node.finished`
+    (a Future) completes or SIGINT/SIGTERM arrives (StopRequest: a second signal is ignored; executor_class
+    replaces the EventsExecutor, e.g. for raw subscriptions, which it does not support); then
+    `code = node.end_run(interrupted)` with the context still valid (flush, the node's own error line); then
+    `node.summary_line()` (if not None) is printed on stderr, the node destroyed and rclpy shut down. A signal
+    never produces a traceback or a FATAL log: a stopped node exits with end_run's code (0 unless it failed).
+    An exception that is not the fallout of a stop request propagates (a bug: its traceback is wanted)."""
     import rclpy
-    return not rclpy.ok()
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+    from rclpy.experimental import EventsExecutor
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+    from rclpy.signals import SignalHandlerOptions
+
+    stop = StopRequest()
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except rclpy_implementation.RCLError as e:
+        print(f'{name}: error: {e}', file=sys.stderr)
+        stop.release()
+        return EXIT_REFUSED
+    node = None
+    code = 0
+    try:
+        try:
+            node = make_node(args)
+        except tuple(start_errors) + (InvalidParameterTypeException, InvalidParameterValueException) as e:
+            print(f'{name}: error: {e}', file=sys.stderr)
+            return EXIT_REFUSED
+        if not stop.requested:
+            executor = (EventsExecutor if executor_class is None else executor_class)()
+            executor.add_node(node)
+            spin_until_done(executor, node.finished, stop)
+        code = node.end_run(stop.requested)
+    except Exception:
+        if not stop.requested:
+            raise
+    finally:
+        stop.release()
+        if node is not None:
+            line = node.summary_line()
+            if line:
+                print(line, file=sys.stderr, flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+# ------------------------------------------------------------------------------------------- controller report
+CONTROLLER_REPORT_TOPIC = '/ninode_controller/report'
+CONTROLLER_REPORT_TYPE = 'std_msgs/msg/String'
+CONTROLLER_REPORT_FORMAT = 1
+MAX_CONTROLLER_REPORT_CHARS = 1 << 20
+
+
+class ControllerReportError(ValueError):
+    """A controller report that is malformed; the message says what is wrong."""
+
+
+def parse_controller_report(text) -> dict:
+    """The controller's report (JSON, published by ninode_ros.controller_node once it is ready to control), checked:
+    {'format': 1, 'session_id': str, 'mode': 'realtime'|'lockstep', 'h': step s (finite, > 0), 'rate_hz': float,
+    'use_sim_time': bool, 'z': list of finite floats or None, 'type': family, 'content_hash': str,
+    'plant_hash': str or None, 'controller_file': str}. ControllerReportError (one line) otherwise."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode('utf-8')
+        except UnicodeDecodeError:
+            raise ControllerReportError('controller report: not UTF-8') from None
+    if not isinstance(text, str) or len(text) > MAX_CONTROLLER_REPORT_CHARS:
+        raise ControllerReportError('controller report: not a string of at most 1 MiB')
+    try:
+        doc = json.loads(text)
+    except (ValueError, RecursionError) as e:
+        raise ControllerReportError(f'controller report: not JSON ({e})') from None
+    if not isinstance(doc, dict) or doc.get('format') != CONTROLLER_REPORT_FORMAT:
+        raise ControllerReportError(f'controller report: not a format {CONTROLLER_REPORT_FORMAT} report')
+    problems = []
+    if not isinstance(doc.get('session_id'), str):
+        problems.append('session_id')
+    if doc.get('mode') not in ('realtime', 'lockstep'):
+        problems.append('mode')
+    h = doc.get('h')
+    if not (isinstance(h, (int, float)) and not isinstance(h, bool) and math.isfinite(h) and h > 0):
+        problems.append('h')
+    z = doc.get('z')
+    if z is not None and not (isinstance(z, list) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in z)):
+        problems.append('z')
+    if not isinstance(doc.get('content_hash'), str):
+        problems.append('content_hash')
+    if problems:
+        raise ControllerReportError(f'controller report: invalid {", ".join(problems)}')
+    return doc
 
 
 class Participant:

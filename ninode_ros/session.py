@@ -9,17 +9,23 @@ What it does, in order:
 2. Chooses the domain: --domain-id, else the environment's ROS_DOMAIN_ID (--domain-id wins, and says so), else the
    first free one from an id derived from the process id; holds it for the whole session (a lock file, see
    ros_env.hold_domain), and refuses to start (exit 2) when another session holds it or the domain already has
-   session nodes or publishers. Starts recorder, controller and plant (paused) with
+   session nodes or publishers. Starts recorder, controller and plant (paused, and with wait_for_controller: it takes
+   no step before the controller reports ready on /ninode_controller/report) with
    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, that domain and a fresh session id (every node accepts only messages of
    its own session), logs of each process in <out>/<name>.logs/.
 3. Waits until they see each other: the graph, as seen from this process, must show every publisher and subscriber
-   of the session topics (recorder subscribed to all seven, controller and plant to each other and to the plant report), then lets matching
-   settle (0.5 s) and unpauses the plant through `/plant/set_pause`.
+   of the session topics (recorder subscribed to all eight, controller and plant to each other and to each other's
+   report), then lets matching settle (0.5 s) and unpauses the plant through `/plant/set_pause`. The plant starts
+   stepping when the controller is ready: compiled, the plant report matched, its command publisher and measurement
+   subscription matched -- so a realtime run has no open-loop start. --no-wait-for-controller gives the old start:
+   the plant steps from the unpause on, with zero force until the controller's first command.
 4. The plant stops by itself after --duration sim seconds (its `duration` parameter); then the controller and the
    recorder get SIGINT (SIGTERM and SIGKILL if they do not end), and the recorder closes the file.
 5. Reads the file with ninode_ros.session_reader and prints one paragraph: messages per topic, the cost J of the run
-   (closed_loop.cost over the recorded states and applied forces), |q| at the start and the end, controller ticks,
-   late ticks and compute time (from the controller's summary line), rejected commands.
+   (closed_loop.cost over the recorded states and applied forces), |q| at the start and the end, controller ticks
+   while the plant ran (recorded commands from the plant's first state up to the first after its last state; the
+   zero-force ticks before and the stale ticks after are named apart, not counted as control), late ticks and
+   compute time (from the controller's summary line), rejected commands.
 
 Exit status: 0 if every process ran and ended cleanly, 1 if one failed (its log tail is printed), 2 for bad
 arguments, 130 after Ctrl-C (children are stopped; a partial recording is still summarised).
@@ -36,9 +42,17 @@ import sys
 import time
 from pathlib import Path
 
+from ninode_ros.ros_env import (
+    CONTROLLER_REPORT_TOPIC,
+    MAX_DOMAIN_ID,
+    DomainInUse,
+    ExecutableNotFound,
+    hold_domain,
+    node_executable,
+    ros_environment,
+    stop_process,
+)
 from plant_sim.plant_report import PLANT_REPORT_TOPIC
-from ninode_ros.ros_env import (MAX_DOMAIN_ID, DomainInUse, ExecutableNotFound, hold_domain, node_executable,
-                                ros_environment, stop_process)
 
 TOPICS = {  # topic -> (publisher node, subscriber nodes)
     '/joint_states': ('plant', {'ninode_controller', 'recorder'}),
@@ -48,6 +62,7 @@ TOPICS = {  # topic -> (publisher node, subscriber nodes)
     '/ninode_controller/storage': ('ninode_controller', {'recorder'}),
     '/ninode_controller/tick_time': ('ninode_controller', {'recorder'}),
     PLANT_REPORT_TOPIC: ('plant', {'ninode_controller', 'recorder'}),
+    CONTROLLER_REPORT_TOPIC: ('ninode_controller', {'plant', 'recorder'}),
 }
 SETTLE_S = 0.5
 LOG_TAIL = 2000
@@ -83,6 +98,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--domain-id', type=int, default=None,
                         help=f'ROS_DOMAIN_ID 0..{MAX_DOMAIN_ID} (overrides the environment\'s; default: the '
                         'environment\'s, else one derived from the process id)')
+    parser.add_argument('--no-wait-for-controller', dest='wait_for_controller', action='store_false',
+                        help='the plant steps from the unpause on (zero force until the controller\'s first command) '
+                        'instead of waiting until the controller reports ready (the default)')
     parser.add_argument('--startup-timeout', type=float, default=180.0, help='s to wait for the nodes to connect')
 
 
@@ -100,7 +118,7 @@ def run(args) -> int:
     if problem:
         print(f'ninode session: {problem}', file=sys.stderr)
         return 2
-    name = args.name or 'session_' + datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%d_%H%M%S')
+    name = args.name or 'session_' + datetime.datetime.now(datetime.UTC).strftime('%Y%m%d_%H%M%S')
     args.out.mkdir(parents=True, exist_ok=True)
     mcap_path = args.out / f'{name}.mcap'
     if mcap_path.exists():
@@ -149,7 +167,8 @@ MAX_DURATION_S = 1e6        # sim seconds of one session (5e8 steps at 2 ms)
 def argument_problem(args) -> str | None:
     """Why the numeric arguments cannot run a session (None if they can): finite, positive, bounded."""
     import math
-    checks = [('--duration', args.duration, 0.0, MAX_DURATION_S), ('--startup-timeout', args.startup_timeout, 0.0, 3600.0),
+    checks = [('--duration', args.duration, 0.0, MAX_DURATION_S),
+              ('--startup-timeout', args.startup_timeout, 0.0, 3600.0),
               ('--real-time-factor', args.real_time_factor, -math.inf, 1e4)]   # <= 0: as fast as possible
     if args.rate_hz is not None:
         checks.append(('--rate-hz', args.rate_hz, 0.0, 1e5))
@@ -184,7 +203,8 @@ def session_domain_id(requested: int | None, environ=None) -> tuple[int, str | N
     from_env = None
     if text:
         if not text.isdigit() or not 0 <= int(text) <= MAX_DOMAIN_ID:
-            raise ValueError(f'ROS_DOMAIN_ID={text[:40]!r} in the environment: must be an integer in 0..{MAX_DOMAIN_ID}')
+            raise ValueError(f'ROS_DOMAIN_ID={text[:40]!r} in the environment: must be an integer in '
+                             f'0..{MAX_DOMAIN_ID}')
         from_env = int(text)
     if requested is not None:
         if not 0 <= requested <= MAX_DOMAIN_ID:
@@ -210,7 +230,8 @@ def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain
     commands = node_commands(exes, args.plant, args.controller, mcap_path, args.mode, args.duration,
                              rate_hz=args.rate_hz or 1.0 / chain.timestep, real_time_factor=args.real_time_factor,
                              use_sim_time=args.use_sim_time, strict=args.strict,
-                             allow_uncertified=args.allow_uncertified, session_id=session_id)
+                             allow_uncertified=args.allow_uncertified, session_id=session_id,
+                             wait_for_controller=getattr(args, 'wait_for_controller', True))
     print(f'ninode session {name}: {args.mode}, {args.duration} s, ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
           f'session id {session_id}, logs in {log_dir}', flush=True)
     session = Session(commands, env, log_dir)
@@ -256,9 +277,11 @@ def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain
 
 def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str, duration: float, rate_hz: float,
                   real_time_factor: float = 1.0, use_sim_time: bool = False, strict: bool = False,
-                  allow_uncertified: bool = False, prefix: dict | None = None, session_id: str = '') -> dict:
+                  allow_uncertified: bool = False, prefix: dict | None = None, session_id: str = '',
+                  wait_for_controller: bool = True) -> dict:
     """The command lines of a session's nodes, in start order (recorder, controller, plant; no recorder when
-    mcap_path is None). The plant starts paused and stops after `duration` sim seconds. prefix: node -> argv to put
+    mcap_path is None). The plant starts paused and stops after `duration` sim seconds; with wait_for_controller it
+    takes no step before the controller reports ready (see the module docstring). prefix: node -> argv to put
     in front (e.g. ['chrt', '-f', '50']). session_id: given to every node, which then accept only each other's
     messages (JointState frame_id, command layout label, plant report)."""
     prefix = prefix or {}
@@ -274,7 +297,8 @@ def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str,
         '-p', f'use_sim_time:={str(use_sim_time and mode == "realtime").lower()}']
     commands['plant'] = [str(exes['plant']), '--ros-args', '--params-file', str(plant_file), '-p', f'mode:={mode}',
                          '-p', f'duration:={float(duration)!r}', '-p', 'start_paused:=true',
-                         '-p', f'real_time_factor:={float(real_time_factor)!r}']
+                         '-p', f'real_time_factor:={float(real_time_factor)!r}',
+                         '-p', f'wait_for_controller:={str(bool(wait_for_controller)).lower()}']
     if session_id:
         commands = {node: argv + ['-p', f'session_id:={session_id}'] for node, argv in commands.items()}
     return {node: list(prefix.get(node, [])) + argv for node, argv in commands.items()}
@@ -364,7 +388,7 @@ class Session:
         names = [name for name, _ in self.participant.node.get_node_names_and_namespaces()]
         found = [f'{names.count(name)} nodes named {name}' for name in sorted(SESSION_NODE_NAMES)
                  if names.count(name) > 1]
-        for topic, (publisher, _) in self.topics.items():
+        for topic in self.topics:
             count = self.participant.node.count_publishers(topic)
             if count > 1:
                 found.append(f'{count} publishers on {topic}')
@@ -427,12 +451,38 @@ def recorded_trajectory(session):
     """The run as a closed_loop.Trajectory from the recorded joint states (first message of each stamp): row k is
     the state after step k and the force the plant applied during it (JointState.effort); plus the initial q."""
     import numpy as np
+
     from ninode_ros.closed_loop import Trajectory
     js = session.joint_states
     _, first = np.unique(js.stamp_ns, return_index=True)
     first = np.sort(first)
     q, v, effort = js.positions[first], js.velocities[first], js.efforts[first]
     return Trajectory(q[1:], v[1:], effort[1:], np.zeros((len(q) - 1, 0))), q[0]
+
+
+class ControlWindow:
+    """The recorded commands counted as control: from the plant's first state (publish time) up to the first command
+    published after its last state (the answer to it). ticks / zero_force: inside; before / after: outside (zero
+    force while the plant waited, stale ticks after it stopped)."""
+
+    def __init__(self, ticks: int, zero_force: int, before: int, after: int):
+        self.ticks, self.zero_force, self.before, self.after = ticks, zero_force, before, after
+
+
+def control_window(session) -> ControlWindow:
+    import numpy as np
+    commands = session.topics.get('/ninode_controller/commands')
+    if commands is None or not len(commands) or not len(session.joint_states):
+        return ControlWindow(0, 0, 0, 0)
+    first, last = session.joint_states.publish_time.min(), session.joint_states.publish_time.max()
+    published = commands.publish_time
+    before = published < first
+    late = np.nonzero(published > last)[0]
+    after = np.zeros(len(published), bool)
+    after[late[1:]] = True                     # late[0] answers the last state
+    inside = ~before & ~after
+    zero = np.all(commands.forces == 0.0, axis=1)
+    return ControlWindow(int(inside.sum()), int((zero & inside).sum()), int(before.sum()), int(after.sum()))
 
 
 # The controller summary's counts of measurements, outputs and reports it did not use (controller_node.stats).
@@ -445,6 +495,7 @@ def summarize(path, chain, mode: str, wall: float | None, controller: dict | Non
               recorder: str | None = None) -> str:
     """One paragraph about a recorded session, with what each node dropped and why."""
     import numpy as np
+
     from ninode_ros.closed_loop import cost
     from ninode_ros.session_reader import read_session
     session = read_session(path)
@@ -464,11 +515,15 @@ def summarize(path, chain, mode: str, wall: float | None, controller: dict | Non
                      if q_start else f'cost J = {j:.8g}; final |q| = {q_end:.4g}')
     if controller:
         late = controller['late_ticks'] + controller['missed_releases']
-        parts.append(f'controller: {controller["ticks"]} ticks, {late} late'
+        window = control_window(session)
+        parts.append(f'controller: {window.ticks} ticks, {late} late'
                      + (f' ({100 * (1 - controller["on_time_fraction"]):.2f} %)'
                         if controller.get('on_time_fraction') is not None else '')
-                     + f', {controller["zero_force_ticks"]} zero-force, compute p50 '
+                     + f', {window.zero_force} zero-force, compute p50 '
                      f'{1e6 * controller["compute_p50_s"]:.0f} us / p99 {1e6 * controller["compute_p99_s"]:.0f} us')
+        if window.before or window.after:
+            parts.append(f'not control (the plant was not running): {window.before} ticks before its first state, '
+                         f'{window.after} after its last')
         dropped = {name: controller[name] for name in CONTROLLER_DROPS if controller.get(name)}
         parts.append(f'controller dropped {json.dumps(dropped)}' if dropped else 'controller dropped nothing')
     if plant:

@@ -5,7 +5,8 @@
 Parameters (all read-only: they act at start; the chain from the `chain.*` namespace of the params file, everything
 else optional). A parameter override the node does not know (`chain.k_lineer`, `mdoe`; given with -p or in a params
 file section for this node) ends the process with exit code 2 and one line naming it; allowed besides the table:
-use_sim_time and qos_overrides.*.
+use_sim_time (read-only, ignored: the plant publishes /clock) and qos_overrides.*. `ros2 param describe` shows the
+descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
   chain.masses, chain.k_linear, chain.k_cubic, chain.timestep, [chain.damping, chain.initial_positions,
   chain.initial_velocities]   the ChainDescription (plant_sim.chain.chain_from_dict validates it; a bad description
                               ends the process with exit code 2 and a message naming the field)
@@ -15,6 +16,13 @@ use_sim_time and qos_overrides.*.
   on_invalid_command    'hold' (default: keep applying the last valid command) or 'zero' (apply zero force)
   max_steps, duration   stop (exit 0) after this many steps / this many sim seconds; 0 = no limit (default)
   start_paused          start paused (default false); `~/set_pause false` starts stepping
+  wait_for_controller   (default false) take no step before the controller reported that it is ready (its report
+                        on /ninode_controller/report, ninode_ros.ros_env.CONTROLLER_REPORT_TOPIC, of this session);
+                        until then the plant is paused and a `~/set_pause false` is kept for that moment. Realtime:
+                        the initial state is published then, and step 1 comes half a period after the first valid
+                        command (the controller's answer to that state), so every step falls between two commands.
+                        `ninode session` and launch/closed_loop.launch.py set it, so a realtime run never steps open
+                        loop while the controller compiles, waits for the plant report or its first measurement
   lockstep_resend_period  lockstep: wall seconds without an answer after which the state is published again (0.2)
   qos_depth             history depth of the reliable publishers and the command subscription (default 1000, so a
                         recorder that falls behind for a moment loses nothing)
@@ -88,15 +96,9 @@ import time
 
 import mujoco
 import numpy as np
-import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -105,7 +107,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.ros_env import spin_until_done, stopped_by_signal
+from ninode_ros.ros_env import (
+    CONTROLLER_REPORT_TOPIC,
+    ControllerReportError,
+    ParameterSpec,
+    declare_parameter_table,
+    describe_unknown,
+    parse_controller_report,
+    run_node,
+    unknown_parameter_overrides,
+)
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
 from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
@@ -120,11 +131,30 @@ FORCE_LIMIT_MULTIPLE = 100.0      # default force_limit: this many times ...
 FORCE_LIMIT_EXTENSION = 1.0       # ... the force of the stiffest spring stretched by this many metres
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
 ALLOWED_EXTRA_PARAMETER_PREFIXES = ('qos_overrides.',)
-EXIT_REFUSED = 2
 EXIT_DIVERGED = 3
+READY_CHECK_PERIOD = 0.02 # s between checks of the controller's readiness (wait_for_controller)
 # Why a command is rejected (the keys of the summary's `rejected` counts).
 WRONG_LENGTH, NON_FINITE, OVER_FORCE_LIMIT = 'wrong_length', 'non_finite', 'over_force_limit'
-RCLError = _rclpy.RCLError
+
+# Every parameter of the node (all read-only: they act at start). The module docstring describes each at length.
+PLANT_PARAMETERS = tuple(
+    ParameterSpec(f'chain.{name}', None, f'ChainDescription.{name} (from the plant params file)', dynamic_typing=True)
+    for name in CHAIN_FIELDS) + (
+    ParameterSpec('mode', 'realtime', "'realtime' (wall-clock schedule) or 'lockstep' (one step per answer)"),
+    ParameterSpec('real_time_factor', 1.0, 'realtime: sim seconds per wall second; <= 0 as fast as possible'),
+    ParameterSpec('command_topic', DEFAULT_COMMAND_TOPIC, 'force command topic (std_msgs/Float64MultiArray)'),
+    ParameterSpec('on_invalid_command', 'hold', "force applied instead of a rejected command: 'hold' or 'zero'"),
+    ParameterSpec('max_steps', 0, 'stop (exit 0) after this many steps (0 = no limit)'),
+    ParameterSpec('duration', 0.0, 'stop (exit 0) after this many sim seconds (0 = no limit)'),
+    ParameterSpec('start_paused', False, 'start paused; ~/set_pause false starts stepping'),
+    ParameterSpec('wait_for_controller', False, 'take no step before the controller report of this session says it '
+                  'is ready (on /ninode_controller/report)'),
+    ParameterSpec('lockstep_resend_period', 0.2, 'lockstep: wall seconds without an answer before a resend'),
+    ParameterSpec('qos_depth', 1000, 'history depth of the publishers and the command subscription'),
+    ParameterSpec('session_id', '', 'session of this plant (header.frame_id, command label); at most 256 characters'),
+    ParameterSpec('force_limit', 0.0, 'largest accepted |force| per joint, N (0 = derived from the chain)'),
+)
+USE_SIM_TIME_DESCRIPTION = 'read-only and ignored: the plant keeps sim time itself and publishes /clock'
 
 
 class PlantConfigError(ValueError):
@@ -184,23 +214,19 @@ class PlantNode(Node):
 
     def __init__(self):
         super().__init__(PLANT_NODE_NAME)
-        chain_fields = self._declare_chain_fields()
-        mode = self._declare('mode', 'realtime', "'realtime' or 'lockstep'")
-        on_invalid_command = self._declare('on_invalid_command', 'hold',
-                                           "force applied instead of a rejected command: 'hold' or 'zero'")
-        self.real_time_factor = float(self._declare('real_time_factor', 1.0,
-                                                    'realtime: sim seconds per wall second; <= 0 as fast as possible'))
-        self.command_topic = command_topic = self._declare('command_topic', DEFAULT_COMMAND_TOPIC,
-                                                           'force command topic (std_msgs/Float64MultiArray)')
-        max_steps = self._declare('max_steps', 0, 'stop after this many steps (0 = no limit)')
-        duration = float(self._declare('duration', 0.0, 'stop after this many sim seconds (0 = no limit)'))
-        start_paused = self._declare('start_paused', False, 'start paused; ~/set_pause false starts stepping')
-        self.resend_period = float(self._declare('lockstep_resend_period', 0.2,
-                                                 'lockstep: wall seconds without an answer before a resend'))
-        qos_depth = self._declare('qos_depth', 1000, 'history depth of the publishers and the command subscription')
-        self.session_id = self._declare('session_id', '', 'session of this plant (header.frame_id, command label)')
-        force_limit = float(self._declare('force_limit', 0.0, 'largest accepted |force| per joint, N (0 = derived)'))
-        self._refuse_unknown_parameters()
+        p = declare_parameter_table(self, PLANT_PARAMETERS, USE_SIM_TIME_DESCRIPTION)
+        unknown = unknown_parameter_overrides(self, ALLOWED_EXTRA_PARAMETER_PREFIXES)
+        if unknown:
+            raise PlantConfigError(describe_unknown(unknown, self._parameters))
+        chain_fields = {name: (value if isinstance(value, (bool, int, float, str)) else list(value))
+                        for name in CHAIN_FIELDS if (value := p[f'chain.{name}']) is not None}
+        mode, on_invalid_command = p['mode'], p['on_invalid_command']
+        self.real_time_factor = float(p['real_time_factor'])
+        self.command_topic = command_topic = p['command_topic']
+        max_steps, duration, start_paused = p['max_steps'], float(p['duration']), p['start_paused']
+        self.wait_for_controller = p['wait_for_controller']
+        self.resend_period = float(p['lockstep_resend_period'])
+        qos_depth, self.session_id, force_limit = p['qos_depth'], p['session_id'], float(p['force_limit'])
 
         if not chain_fields:
             raise ChainDescriptionError('no chain.* parameters: start the plant with '
@@ -246,6 +272,13 @@ class PlantNode(Node):
         self.next_warning = {}               # kind -> monotonic time before which that warning is not logged again
         self.paused = True
         self.first_resume_wall = None
+        # wait_for_controller: no step before the controller's report of this session (and its commands reach us)
+        self.controller_ready = not self.wait_for_controller
+        self.controller_report = None        # the accepted controller report (dict), or None
+        self.resume_when_ready = False       # a resume asked for while waiting for the controller
+        self.awaiting_first_command = False  # realtime, wait_for_controller: the schedule starts on the first command
+        self.foreign_controller_reports = 0
+        self.invalid_controller_reports = 0
         self.finished = Future()
         # lockstep handshake state
         self.awaiting_answer = False
@@ -265,8 +298,12 @@ class PlantNode(Node):
         self.report_pub.publish(String(data=self.report.to_json()))
         self.joint_state_pub = self.create_publisher(JointState, '/joint_states', qos)
         self.clock_pub = self.create_publisher(ClockMsg, '/clock', qos)
-        self.create_subscription(Float64MultiArray, command_topic, self.on_command, qos,
-                                 event_callbacks=SubscriptionEventCallbacks(message_lost=self.on_commands_lost))
+        self.command_sub = self.create_subscription(
+            Float64MultiArray, command_topic, self.on_command, qos,
+            event_callbacks=SubscriptionEventCallbacks(message_lost=self.on_commands_lost))
+        controller_report_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.create_subscription(String, CONTROLLER_REPORT_TOPIC, self.on_controller_report, controller_report_qos)
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.create_service(SetBool, '~/set_pause', self.on_set_pause)
         self.joint_state = JointState()
@@ -276,48 +313,33 @@ class PlantNode(Node):
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.mode == 'realtime':
-            self.step_timer = self.create_timer(self.wall_step, self.on_step_timer, clock=steady, autostart=False)
+            # with wait_for_controller the timer runs at twice the step rate: the first step is due half a period
+            # after the controller's first command (start_schedule_after_first_command), i.e. between two calls of
+            # a timer at the step rate; steps stay on the schedule start + k h either way
+            timer_period = self.wall_step / 2 if self.wait_for_controller else self.wall_step
+            self.step_timer = self.create_timer(timer_period, self.on_step_timer, clock=steady, autostart=False)
         else:
             self.create_timer(self.resend_period / 2, self.on_resend_timer, clock=steady)
+        self.ready_timer = (self.create_timer(READY_CHECK_PERIOD, self.check_controller_ready, clock=steady)
+                            if self.wait_for_controller else None)
         self.get_logger().info(
             f'{self.n}-mass chain {self.chain.content_hash()[:12]}, h = {self.chain.timestep} s, mode {self.mode}'
             + (f', real_time_factor {self.real_time_factor}' if self.mode == 'realtime' else '')
             + (f', stops after {self.step_limit} steps' if self.step_limit else '')
             + (f', command topic {command_topic}' if command_topic != DEFAULT_COMMAND_TOPIC else '')
             + (f', session {self.session_id!r}' if self.session_id else '')
-            + f', force_limit {self.force_limit:.6g} N; plant report published on {PLANT_REPORT_TOPIC}')
+            + f', force_limit {self.force_limit:.6g} N; plant report published on {PLANT_REPORT_TOPIC}'
+            + (f'; no step before the controller reports ready on {CONTROLLER_REPORT_TOPIC}'
+               if self.wait_for_controller else ''))
         if not start_paused:
             self.resume()
 
     # -- parameters ------------------------------------------------------------------------------------------------
-    def _declare(self, name, default, description):
-        return self.declare_parameter(name, default, ParameterDescriptor(read_only=True,
-                                                                         description=description)).value
-
     @staticmethod
     def _choice(name, value, choices):
         if value not in choices:
             raise PlantConfigError(f'{name} = {value!r}: must be one of {list(choices)}')
         return value
-
-    def _declare_chain_fields(self) -> dict:
-        fields = {}
-        for name in CHAIN_FIELDS:
-            # dynamic typing: `masses: [1, 2, 3]` (integers) is a valid chain, converted by chain_from_dict
-            value = self.declare_parameter(f'chain.{name}', None, ParameterDescriptor(
-                dynamic_typing=True, read_only=True, description=f'ChainDescription.{name}')).value
-            if value is not None:
-                fields[name] = value if isinstance(value, (bool, int, float, str)) else list(value)
-        return fields
-
-    def _refuse_unknown_parameters(self) -> None:
-        """PlantConfigError naming the first parameter override (-p or params file) that this node does not declare."""
-        unknown = sorted(name for name in self._parameter_overrides
-                         if name not in self._parameters and not name.startswith(ALLOWED_EXTRA_PARAMETER_PREFIXES))
-        if unknown:
-            raise PlantConfigError(f'unknown parameter {unknown[0]!r}'
-                                   + (f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else '')
-                                   + f'; known: {sorted(self._parameters)}')
 
     def _warn_due(self, kind: str) -> bool:
         """Whether a message of this kind may be logged now (at most once per WARN_PERIOD); checked BEFORE the
@@ -388,12 +410,20 @@ class PlantNode(Node):
             self.finished.set_result(self.steps_taken)
 
     def resume(self) -> None:
+        """Start (or continue) stepping -- once the controller is ready (wait_for_controller); until then the request
+        is kept and carried out by check_controller_ready."""
         if self.finished.done() or not self.paused:
+            return
+        if not self.controller_ready:
+            self.resume_when_ready = True
             return
         self.paused = False
         self.first_resume_wall = self.first_resume_wall or time.monotonic()
         if self.mode == 'realtime':
             self.publish_state()
+            if self.wait_for_controller and self.steps_taken == 0 and self.sim_time_ticks == 0:
+                self.awaiting_first_command = True      # the first step: see start_schedule_after_first_command
+                return
             self.schedule_start = time.monotonic()
             self.scheduled_steps = 0
             self.step_timer.reset()
@@ -404,8 +434,20 @@ class PlantNode(Node):
             self.publish_state()
             self.awaiting_answer = True
 
+    def start_schedule_after_first_command(self) -> None:
+        """Realtime with wait_for_controller: the first valid command after the initial state (the controller's answer
+        to it: it publishes nothing before a measurement) starts the schedule, step 1 half a period later. The
+        controller ticks on a fixed grid and its commands arrive on it, so every step then falls halfway between
+        two commands: the command from state k is in before step k+1 (the lockstep order) with half a period of
+        margin either side, instead of racing it."""
+        self.awaiting_first_command = False
+        self.schedule_start = time.monotonic() - self.wall_step / 2     # step 1 due half a period from now
+        self.scheduled_steps = 0
+        self.step_timer.reset()
+
     def pause(self) -> None:
         self.paused = True
+        self.resume_when_ready = False
         if self.mode == 'realtime':
             self.step_timer.cancel()
 
@@ -437,14 +479,45 @@ class PlantNode(Node):
                                        f'published again ({self.resends} resends)')
             self.publish_state()
 
+    # -- the controller's readiness (wait_for_controller) ----------------------------------------------------------
+    def on_controller_report(self, msg: String) -> None:
+        """Note the controller's report of this session (another session's is counted and ignored, an invalid one
+        counted and logged); with wait_for_controller it allows the first step (check_controller_ready)."""
+        try:
+            report = parse_controller_report(msg.data)
+        except ControllerReportError as e:
+            self.invalid_controller_reports += 1
+            if self._warn_due('controller report'):
+                self.get_logger().error(f'ignored an invalid message on {CONTROLLER_REPORT_TOPIC}: {e}')
+            return
+        if report['session_id'] != self.session_id:
+            self.foreign_controller_reports += 1
+            return
+        if self.controller_report is None:
+            self.get_logger().info(f'controller ready: {report["mode"]}, h = {report["h"]} s, controller '
+                                   f'{str(report["content_hash"])[:12]}')
+        self.controller_report = report
+        self.check_controller_ready()
+
+    def check_controller_ready(self) -> None:
+        """wait_for_controller: the controller is ready once its report arrived and its commands reach this plant
+        (the command subscription has a publisher); then a resume asked for meanwhile is carried out."""
+        if self.controller_ready or self.controller_report is None or self.command_sub.get_publisher_count() == 0:
+            return
+        self.controller_ready = True
+        self.ready_timer.cancel()
+        if self.resume_when_ready:
+            self.resume_when_ready = False
+            self.resume()
+
     # -- commands and services -------------------------------------------------------------------------------------
-    def accept_command(self, msg: Float64MultiArray) -> None:
-        """Make msg the force applied from now on if it is valid; otherwise reject it (hold or zero)."""
+    def accept_command(self, msg: Float64MultiArray) -> bool:
+        """Make msg the force applied from now on if it is valid (True); otherwise reject it (hold or zero)."""
         data = msg.data
         fault = command_fault(data, self.n, self.force_limit)
         if fault is None:
             self.command = np.array(data, float)
-            return
+            return True
         self.rejected_commands += 1
         self.rejected_by_fault[fault] += 1
         if self.on_invalid_command == 'zero':
@@ -454,6 +527,7 @@ class PlantNode(Node):
             self.get_logger().warn(f'rejected command on {self.command_topic}: '
                                    f'{describe_command_fault(fault, data, self.n, self.force_limit)} '
                                    f'({self.rejected_commands} rejected so far; applying {instead})')
+        return False
 
     def on_command(self, msg: Float64MultiArray) -> None:
         if self.finished.done():
@@ -464,7 +538,8 @@ class PlantNode(Node):
                 self.foreign_commands += 1
                 return
         if self.mode == 'realtime':
-            self.accept_command(msg)
+            if self.accept_command(msg) and self.awaiting_first_command:
+                self.start_schedule_after_first_command()
             return
         if self.discard_next_command:
             self.discard_next_command = False
@@ -518,7 +593,8 @@ class PlantNode(Node):
         else:
             self.resume()
         response.success = True
-        response.message = 'paused' if self.paused else 'running'
+        response.message = ('paused' if not self.resume_when_ready else 'waiting for the controller to report ready'
+                            ) if self.paused else 'running'
         return response
 
     def summary(self) -> str:
@@ -527,7 +603,23 @@ class PlantNode(Node):
         return (f'plant: {self.steps_taken} steps, {self.rejected_commands} rejected commands, '
                 f'{self.unexpected_commands} unexpected, {self.foreign_commands} foreign, {self.resends} resends, '
                 f'{self.slipped_steps} slipped; rejected {json.dumps(self.rejected_by_fault)}, '
-                f'lost {self.lost_commands}, mujoco_warnings {json.dumps(self.mujoco_warnings)}')
+                f'lost {self.lost_commands}, mujoco_warnings {json.dumps(self.mujoco_warnings)}'
+                + (f', controller reports ignored: {self.foreign_controller_reports} foreign, '
+                   f'{self.invalid_controller_reports} invalid'
+                   if self.foreign_controller_reports or self.invalid_controller_reports else ''))
+
+    def summary_line(self) -> str:
+        return self.summary()
+
+    def end_run(self, interrupted: bool) -> int:
+        """After spinning (context still valid): flush the last states of a finished run; exit code 0, or 3 with
+        one line `plant: error: ...` when the simulation diverged."""
+        if self.finished.done():
+            self.flush()
+        if self.failure is not None:
+            print(f'plant: error: {self.failure}', file=sys.stderr)
+            return EXIT_DIVERGED
+        return 0
 
     def flush(self, timeout: float = 0.5) -> None:
         """Wait (bounded) until every reliable subscriber acknowledged the last published messages."""
@@ -536,37 +628,8 @@ class PlantNode(Node):
 
 
 def main(args=None) -> int:
-    try:
-        rclpy.init(args=args)
-    except RCLError as e:   # e.g. a params file rcl cannot parse (mixed int/float list)
-        print(f'plant: error: {e}', file=sys.stderr)
-        return EXIT_REFUSED
-    node = None
-    code = 0
-    try:
-        node = PlantNode()
-        executor = EventsExecutor()
-        executor.add_node(node)
-        spin_until_done(executor, node.finished)
-        if node.finished.done():
-            node.flush()
-        if node.failure is not None:
-            print(f'plant: error: {node.failure}', file=sys.stderr)
-            code = EXIT_DIVERGED
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ChainDescriptionError, PlantConfigError, InvalidParameterTypeException,
-            InvalidParameterValueException) as e:
-        print(f'plant: error: {e}', file=sys.stderr)
-        return EXIT_REFUSED
-    except Exception:
-        if not stopped_by_signal():
-            raise
-    finally:
-        if node is not None:
-            print(node.summary(), file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
-    return code
+    return run_node('plant', lambda _: PlantNode(), args,
+                    start_errors=(ChainDescriptionError, PlantConfigError))
 
 
 if __name__ == '__main__':

@@ -20,6 +20,7 @@ from ninode_ros.analysis import (
 )
 from ninode_ros.certified_loop import lyapunov
 from ninode_ros.param_file import load_controller
+from ninode_ros.session_reader import read_session
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -50,8 +51,9 @@ def test_report_has_every_field_for_both_sessions(report):
         assert 0.0 < s['W_max_increase'] <= W_TOLERANCE and s['W_within_tolerance']
     lockstep = sessions[0]
     assert lockstep['dropped_messages'] == 0 and lockstep['measurements'] == 1001 and lockstep['commands'] == 1001
-    reports = 0 if lockstep['plant_report'] is None else 1         # the plant's report, once (recorders since it)
-    assert lockstep['messages'] == 6 * 1001 + reports
+    topics = read_session(report['lockstep']).topics       # plus the plant's and the controller's report, once each
+    reports = sum(len(topics[t]) for t in ('/plant/description', '/ninode_controller/report') if t in topics)
+    assert reports == 2 and lockstep['messages'] == 6 * 1001 + reports
     markdown = (report['out'] / 'report.md').read_text()
     assert '[0] lockstep.mcap' in markdown and '[1] realtime.mcap' in markdown
     for name in report['document']['plots']:

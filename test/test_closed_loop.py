@@ -97,7 +97,7 @@ def test_cost_is_the_documented_sum_in_both_readings():
 
 
 def test_zero_control_cost_matches_the_spec_numbers():
-    # ninode-math.md 4.3: J_open = 9.04e4 (r = 1/8), 6.30e6 (r = 1), 2.77e8 (r = 4) for x = (q, qdot)
+    # docs/model.md §8.1: J_open = 9.04e4 (r = 1/8), 6.30e6 (r = 1), 2.77e8 (r = 4) for x = (q, qdot)
     for r, expected in [(0.125, 9.04e4), (1.0, 6.30e6), (4.0, 2.77e8)]:
         traj = closed_loop.open_loop_trajectory(ARRAYS, r * Q0, V0, jnp.zeros((5000, 3)))
         assert float(closed_loop.cost(traj)) == pytest.approx(expected, rel=5e-3)

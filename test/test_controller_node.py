@@ -176,7 +176,7 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
                 last_stamp = stamp
                 expected_answers += is_new
                 if is_new:
-                    probe.wait_for(lambda: len(commands) == expected_answers, 30, f'answer to stamp {stamp}')
+                    probe.wait_for(lambda n=expected_answers: len(commands) == n, 30, f'answer to stamp {stamp}')
                 else:
                     probe.spin_for(0.3)   # a repeated stamp: no answer may come
                     assert len(commands) == expected_answers
@@ -189,7 +189,7 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
     step = jax.jit(lambda x2, q: controllers.step(params, x2, q, None, h))
     x2 = controllers.initial_state(params)
     expected = []
-    for i, (stamp, q, names) in enumerate(script):
+    for i, (_, q, names) in enumerate(script):
         if i == 10:
             continue
         if not np.all(np.isfinite(q)) or len(q) != 3:
@@ -209,8 +209,8 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
 
 
 def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, files):
-    """At 500 Hz: no measurement, a stale one or a NaN one give zero force; valid measurements give the step's
-    (non-zero) force again. Every published force is finite."""
+    """At 500 Hz: nothing is published before the first measurement; a stale or a NaN one gives zero force; valid
+    measurements give the step's (non-zero) force again. Every published force is finite."""
     with Participant('probe', ros_env) as probe:
         commands = []
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands', commands.append, QOS)
@@ -231,9 +231,11 @@ def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, 
 
         zero = lambda d: list(d) == [0.0, 0.0, 0.0]   # noqa: E731
         try:
-            probe.wait_for(lambda: len(commands) > 0 or proc.poll() is not None, 240, 'first command')
+            probe.wait_for(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 240,
+                           'the controller subscribed')
+            probe.spin_for(0.5)
             assert proc.poll() is None, proc.stdout.read()
-            assert zero(commands[-1].data)                                  # no measurement yet
+            assert not commands                                   # no measurement yet: nothing published
             feed_until([0.5, 1.0, 1.5], lambda d: not zero(d), 'non-zero for a valid measurement')
             feed_until(None, zero, 'zero once the measurement is stale')
             feed_until([0.5, 1.0, 1.5], lambda d: not zero(d), 'non-zero again')

@@ -14,13 +14,20 @@ import numpy as np
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
+from test_controller_node import (
+    QOS,
+    REPORT_QOS,
+    controller_cmd,
+    files,  # noqa: F401 (the controller files fixture)
+    publish_report,
+    start_controller,
+    summary_of,
+)
+from test_plant_node import start_plant
 
 from ninode_ros import controllers
 from ninode_ros.ros_env import Participant, stop_process
 from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
-from test_controller_node import files  # noqa: F401 (the controller files fixture)
-from test_controller_node import QOS, REPORT_QOS, controller_cmd, publish_report, start_controller, summary_of
-from test_plant_node import start_plant
 
 WEAK_SPRINGS = 'chain.k_linear:=[0.75, 0.5, 1.0]'      # the paper's springs / 20: eta 20x smaller
 
@@ -193,8 +200,8 @@ def test_realtime_applies_no_force_before_the_plant_report(ros_env, files):
 
         nonzero = lambda msgs: [m for m in msgs if any(m.data)]   # noqa: E731
         try:
-            probe.wait_for(lambda: all(commands.values()) or any(p.poll() is not None for p in procs.values()), 240,
-                           'first commands')
+            probe.wait_for(lambda: pub.get_subscription_count() >= 2
+                           or any(p.poll() is not None for p in procs.values()), 240, 'both controllers subscribed')
             feed(1.5)
             assert nonzero(commands['f']), 'require_plant_report:=false controls without a report'
             assert commands['r'] and not nonzero(commands['r']), 'no force before the report'

@@ -17,12 +17,12 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 from std_srvs.srv import SetBool
+from test_plant_node import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
 from ninode_ros.ros_env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.plant_node import default_force_limit
 from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
-from test_plant_node import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
 REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -30,7 +30,8 @@ REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durabil
 def plant_summary(out: str) -> dict:
     """The counts of the plant's summary line."""
     match = re.search(r'plant: (\d+) steps, (\d+) rejected commands, (\d+) unexpected, (\d+) foreign, (\d+) resends, '
-                      r'(\d+) slipped; rejected (\{.*?\}), lost (\d+), mujoco_warnings (\{.*?\})$', out, re.M)
+                      r'(\d+) slipped; rejected (\{.*?\}), lost (\d+), mujoco_warnings (\{.*?\})'
+                      r'(?:, controller reports ignored: \d+ foreign, \d+ invalid)?$', out, re.M)
     assert match, out[-3000:]
     steps, rejected, unexpected, foreign, resends, slipped, by_fault, lost, warnings = match.groups()
     return {'steps': int(steps), 'rejected': int(rejected), 'unexpected': int(unexpected), 'foreign': int(foreign),
@@ -141,6 +142,7 @@ def test_mujoco_plant_reports_every_reset_it_causes(plant_params):
     """MujocoPlant.step returns MuJoCo's warnings of that step: none normally, and each BADQACC reset again (MuJoCo
     clears its counters in the reset and counts 1, so a counter compared with the last step would miss the second)."""
     import mujoco
+
     from plant_sim.mujoco_plant import MujocoPlant
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda text: None)       # no MUJOCO_LOG.TXT from this test

@@ -12,18 +12,18 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from sensor_msgs.msg import JointState
+from test_controller_node import start_controller, summary_of
+from test_node_hostile_plant import plant_summary
+from test_plant_node import QOS, offline, stamp_ns, start_plant
+from test_recorder import PROCESS_TIMEOUT, start_recorder
 
 from ninode_ros import controllers, param_file
 from ninode_ros.ros_env import Participant, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta
 from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
-from test_controller_node import start_controller, summary_of
-from test_node_hostile_plant import plant_summary
-from test_plant_node import QOS, offline, stamp_ns, start_plant
-from test_recorder import PROCESS_TIMEOUT, start_recorder
 
-N_STEPS = 150
+N_STEPS = 600      # ~1.5 s of lockstep each: the two runs overlap although the controllers start apart
 INITIAL = {'a': None, 'b': [-1.0, 0.5, 2.0]}      # session b: another initial state (same plant hash)
 
 
@@ -95,7 +95,7 @@ def test_two_sessions_share_a_domain_without_crosstalk(ros_env, tmp_path, plant_
         summary = summary_of(ctrl_out[sid])
         assert summary['foreign_measurements'] > 0 and summary['foreign_reports'] == 1, summary
         assert summary['plant_reports'] == 1 and summary['session_id'] == sid
-        assert plant_summary(plant_out[sid])['foreign'] > 0
+        assert plant_summary(plant_out[sid])['foreign'] > 0, plant_out[sid][-1500:]
 
     # the recorder of session a: only a's joint states, commands, controller states and report
     log = (tmp_path / 'recorder.log').read_text()

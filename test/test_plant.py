@@ -100,7 +100,7 @@ def test_energy_is_nearly_conserved_without_control_or_damping():
     q, v = plant_rollout(arrays, jnp.asarray(chain.initial_positions), jnp.zeros(3), jnp.zeros((5000, 3)))
     energy = np.asarray(plant_energy(arrays, q, v))
     assert plant_energy(arrays, np.asarray(chain.initial_positions), np.zeros(3)) == pytest.approx(25.0)
-    # semi-implicit Euler conserves a modified energy: bounded oscillation, no drift (ninode-math 5.2: ~1.7%)
+    # semi-implicit Euler conserves a modified energy: bounded oscillation, no drift (docs/model.md §7.6: ~1.7%)
     assert np.abs(energy / 25.0 - 1).max() < 0.03
 
 

@@ -8,6 +8,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
@@ -15,7 +16,6 @@ from std_srvs.srv import SetBool, Trigger
 from ninode_ros.ros_env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.mujoco_plant import MujocoPlant
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 COMMANDS = '/ninode_controller/commands'
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)

@@ -242,7 +242,7 @@ def test_bad_parameters_fail_before_recording(ros_env, tmp_path, params, problem
     recorder = start_recorder(ros_env, tmp_path, output, *params)
     rc = recorder.wait(timeout=PROCESS_TIMEOUT)
     log = (tmp_path / 'recorder.log').read_text()
-    assert rc == 1 and problem in log and 'Traceback' not in log, log
+    assert rc == 2 and problem in log and 'recorder: error: ' in log and 'Traceback' not in log, log
     if problem == 'exists':
         assert output.read_bytes() == b'an earlier session'
     else:

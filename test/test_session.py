@@ -107,6 +107,7 @@ def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params
 def test_session_refuses_a_controller_the_plant_does_not_cover(ros_env, tmp_path, plant_params, controller_file):
     """A plant the certificate does not cover: refused before any node starts (exit 2, one line, no recording)."""
     import dataclasses
+
     from plant_sim.chain import save_chain
     chain = load_chain(plant_params)
     weak = tmp_path / 'weak_plant.yaml'

@@ -39,7 +39,7 @@ def test_normalisers():
     np.testing.assert_allclose(training.normalisers(ARRAYS, q0s, v0s, training.TrainConfig(normaliser='r2')),
                                [1.0, 0.25], rtol=1e-15)
     open_loop = training.normalisers(ARRAYS, q0s, v0s, config)
-    assert open_loop[0] == pytest.approx(6.30e6, rel=5e-3)   # ninode-math.md 4.3
+    assert open_loop[0] == pytest.approx(6.30e6, rel=5e-3)   # docs/model.md §8.1
     assert open_loop[1] == pytest.approx(1.47e6, rel=5e-3)
 
 

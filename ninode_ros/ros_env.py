@@ -71,6 +71,18 @@ def hold_domain(domain_id: int, folder=None):
     return lock
 
 
+def claim_free_domain(start: int):
+    """(domain id, lock) for the first domain id from `start` on (1..MAX_DOMAIN_ID, wrapping) that no other process
+    holds (hold_domain); DomainInUse when every one is held."""
+    for offset in range(MAX_DOMAIN_ID):
+        candidate = 1 + (start - 1 + offset) % MAX_DOMAIN_ID
+        try:
+            return candidate, hold_domain(candidate)
+        except DomainInUse:
+            continue
+    raise DomainInUse(f'every ROS_DOMAIN_ID 1..{MAX_DOMAIN_ID} is held by another process')
+
+
 class ExecutableNotFound(FileNotFoundError):
     """A node executable that `ros2 run` would not find; the message says where it looked."""
 

@@ -47,6 +47,7 @@ from ninode_ros.ros_env import (
     MAX_DOMAIN_ID,
     DomainInUse,
     ExecutableNotFound,
+    claim_free_domain,
     hold_domain,
     node_executable,
     ros_environment,
@@ -185,13 +186,7 @@ def claim_domain(domain_id: int, chosen: bool):
     chose it (derived from the pid), the first free one after it."""
     if chosen:
         return domain_id, hold_domain(domain_id)
-    for offset in range(MAX_DOMAIN_ID):
-        candidate = 1 + (domain_id - 1 + offset) % MAX_DOMAIN_ID
-        try:
-            return candidate, hold_domain(candidate)
-        except DomainInUse:
-            continue
-    raise DomainInUse(f'every ROS_DOMAIN_ID 1..{MAX_DOMAIN_ID} is held by another ninode session')
+    return claim_free_domain(domain_id)
 
 
 def session_domain_id(requested: int | None, environ=None) -> tuple[int, str | None]:

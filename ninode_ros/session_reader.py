@@ -62,6 +62,7 @@ from mcap.records import Channel, Metadata, Schema, Statistics
 
 from ninode_ros import cdr
 from ninode_ros import mcap_schema as ms
+from plant_sim.chain import MAX_MASSES
 
 MAGIC = b'\x89MCAP0\r\n'
 _RECORD_HEADER = struct.Struct('<BQ')       # opcode, length
@@ -78,7 +79,7 @@ MAX_DECOMPRESSED_BYTES = 2 << 30       # all message records of a file together 
 MAX_METADATA_RECORD_BYTES = 64 << 20   # a metadata/schema/channel record larger than this is skipped, not parsed
 MAX_METADATA_JSON_CHARS = 1 << 20      # a custom_data JSON value longer than this is not parsed
 MAX_METADATA_YAML_CHARS = 2 << 20      # nor a rosbag2 serialized_metadata longer than this (pure-Python YAML)
-MAX_PLANT_MASSES = 1000                # a recorded plant larger than this is refused (eta needs an n x n eigenproblem)
+MAX_PLANT_MASSES = MAX_MASSES       # as for a plant file: a larger recorded plant is refused (n x n eigenproblem)
 MAX_SESSION_ID_CHARS = 256
 MAX_REASONS = 3                        # reasons kept per topic for its rejected messages
 CLIP_CHARS = 200                       # longest value quoted in a message

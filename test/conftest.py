@@ -10,9 +10,13 @@ REPO = Path(__file__).resolve().parents[1]
 VENV = Path(sys.prefix)
 
 from ninode_ros.jax_config import configure_jax  # noqa: E402
-from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, DomainInUse, hold_domain  # noqa: E402
+from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, claim_free_domain  # noqa: E402
 
-configure_jax()
+configure_jax()      # before any controller is built: float64
+
+from ninode_ros import controllers, param_file  # noqa: E402
+from plant_sim.chain import load_chain  # noqa: E402
+from plant_sim.dynamics import plant_eta  # noqa: E402
 
 # Each test that starts ROS processes holds a domain id of its own for its duration (ninode_ros.ros_env.hold_domain:
 # a lock file per id on this machine), so a second copy of the suite, a `ninode session` or anything else that takes
@@ -21,13 +25,7 @@ _next_domain = itertools.count(os.getpid() % MAX_DOMAIN_ID)
 
 
 def _claim_test_domain():
-    for _ in range(MAX_DOMAIN_ID):
-        candidate = 1 + next(_next_domain) % MAX_DOMAIN_ID
-        try:
-            return candidate, hold_domain(candidate)
-        except DomainInUse:
-            continue
-    raise RuntimeError(f'every ROS domain id 1..{MAX_DOMAIN_ID} is held by another process')
+    return claim_free_domain(1 + next(_next_domain) % MAX_DOMAIN_ID)
 
 
 @pytest.fixture
@@ -124,6 +122,17 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.ros)
         if item.nodeid.split('[')[0] in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope='module')
+def controller_file(tmp_path_factory):
+    """A certified, randomly initialised NINODE (seed 0) for the paper's chain, saved with that plant (a module that
+    needs another controller defines its own controller_file)."""
+    chain = load_chain(REPO / 'params' / 'plant_3mass.yaml')
+    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
+    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
+                               plant=chain)
+    return path
 
 
 @pytest.fixture

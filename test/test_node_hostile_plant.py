@@ -45,6 +45,22 @@ def labelled(data, label=None) -> Float64MultiArray:
     return Float64MultiArray(layout=layout, data=[float(x) for x in data])
 
 
+
+def lockstep_run(ros_env, plant_params, make_answerer, n_steps: int, *params):
+    """A lockstep plant (extra -p `params`) answered by `make_answerer(probe)` for n_steps: (the states it published,
+    its output). Asserts it exited 0 after exactly n_steps + 1 states."""
+    with Participant('probe', ros_env) as probe:
+        ctrl = make_answerer(probe)
+        plant = start_plant(ros_env, plant_params, 'mode:=lockstep', f'max_steps:={n_steps}', *params)
+        try:
+            probe.wait_for(lambda: len(ctrl.states) == n_steps + 1 or plant.poll() is not None, 60, 'lockstep run')
+            assert plant.wait(30) == 0
+        finally:
+            stop_process(plant)
+        out = plant.stdout.read()
+    assert len(ctrl.states) == n_steps + 1, out
+    return ctrl.states, out
+
 def test_plant_report_describes_the_running_chain_and_reaches_a_late_subscriber(ros_env, plant_params):
     """The report is what runs after a -p override (not the file), with the session id and the derived force
     limit; a subscriber created after the plant published it still gets it (transient local)."""
@@ -86,18 +102,8 @@ def test_force_limit_rejects_finite_but_absurd_commands(ros_env, plant_params, p
     for k in range(n_steps):
         held = (held if policy == 'hold' else np.zeros(3)) if k in bad else np.array(answers[k])
         expected.append(held)
-    with Participant('probe', ros_env) as probe:
-        ctrl = LockstepAnswerer(probe, answers)
-        plant = start_plant(ros_env, plant_params, 'mode:=lockstep', f'max_steps:={n_steps}', 'force_limit:=10.0',
-                            f'on_invalid_command:={policy}')
-        try:
-            probe.wait_for(lambda: len(ctrl.states) == n_steps + 1 or plant.poll() is not None, 60, 'lockstep run')
-            assert plant.wait(30) == 0
-        finally:
-            stop_process(plant)
-        out = plant.stdout.read()
-    states = ctrl.states
-    assert len(states) == n_steps + 1, out
+    states, out = lockstep_run(ros_env, plant_params, lambda probe: LockstepAnswerer(probe, answers), n_steps,
+                               'force_limit:=10.0', f'on_invalid_command:={policy}')
     np.testing.assert_array_equal(np.array([s.effort for s in states[1:]]), np.array(expected))
     q_ref, _ = offline(chain, expected)
     np.testing.assert_array_equal(np.array([s.position for s in states]), q_ref)
@@ -181,17 +187,8 @@ def test_commands_of_another_session_are_not_lockstep_answers(ros_env, plant_par
     chain = load_chain(plant_params)
     n_steps = 30
     answers = [[0.2 * math.sin(k), -0.1, 0.3] for k in range(n_steps)]
-    with Participant('probe', ros_env) as probe:
-        ctrl = SessionAnswerer(probe, answers, 'a')
-        plant = start_plant(ros_env, plant_params, 'mode:=lockstep', f'max_steps:={n_steps}', 'session_id:=a')
-        try:
-            probe.wait_for(lambda: len(ctrl.states) == n_steps + 1 or plant.poll() is not None, 60, 'lockstep run')
-            assert plant.wait(30) == 0
-        finally:
-            stop_process(plant)
-        out = plant.stdout.read()
-    states = ctrl.states
-    assert len(states) == n_steps + 1, out
+    states, out = lockstep_run(ros_env, plant_params, lambda probe: SessionAnswerer(probe, answers, 'a'), n_steps,
+                               'session_id:=a')
     assert {s.header.frame_id for s in states} == {'a'}
     q_ref, _ = offline(chain, answers)
     np.testing.assert_array_equal(np.array([s.position for s in states]), q_ref)

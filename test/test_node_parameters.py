@@ -6,17 +6,14 @@ recorder are refused in one line (exit 2) like the other nodes'.
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 
-from ninode_ros import controller_node, controllers, param_file, recorder_node
+from ninode_ros import controller_node, recorder_node
 from ninode_ros.ros_env import Participant, node_executable, stop_process
 from plant_sim import plant_node
-from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_eta
 
 TABLES = [(plant_node, plant_node.PLANT_PARAMETERS), (controller_node, controller_node.CONTROLLER_PARAMETERS),
           (recorder_node, recorder_node.RECORDER_PARAMETERS)]
@@ -30,15 +27,6 @@ def test_docstring_names_every_parameter_of_the_table(module, table):
         pattern = re.escape(spec.name) if spec.name.startswith('chain.') else listed
         assert re.search(pattern, doc), f'{module.__name__}: {spec.name} missing from the docstring table'
         assert spec.description and spec.read_only, spec
-
-
-@pytest.fixture(scope='module')
-def controller_file(tmp_path_factory):
-    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
-    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
-    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
-                               plant=chain)
-    return path
 
 
 def node_commands(ros_env, tmp_path, plant_params, controller_file):

@@ -7,30 +7,17 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ninode_ros import controllers, param_file
 from ninode_ros.ros_env import Participant, node_executable
-from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_eta
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 FORBIDDEN = ('FATAL', 'Traceback', 'KeyboardInterrupt')
 STOP_TIMEOUT = 60
-
-
-@pytest.fixture(scope='module')
-def controller_file(tmp_path_factory):
-    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
-    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
-    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
-                               plant=chain)
-    return path
 
 
 def start_loop(ros_env, tmp_path, plant_params, controller_file, round_index):

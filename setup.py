@@ -35,8 +35,8 @@ setup(
     entry_points={
         'console_scripts': [
             'plant = plant_sim.plant_node:main',
-            'controller = ninode_ros.controller_node:main',
-            'recorder = ninode_ros.recorder_node:main',
+            'controller = ninode_ros.ros.controller_node:main',
+            'recorder = ninode_ros.ros.recorder_node:main',
             'ninode = ninode_ros.cli:main',
         ],
     },

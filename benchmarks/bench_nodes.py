@@ -26,19 +26,20 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ninode_ros.ros_env import node_executable, ros_environment  # noqa: E402
-from ninode_ros.session import Session, node_commands, plant_controller_topics  # noqa: E402
+from ninode_ros.ros.env import node_executable, ros_environment  # noqa: E402
+from ninode_ros.ros.session import SessionProcesses, node_commands, plant_controller_topics  # noqa: E402
 
 
 def generated_controller(folder: Path, plant_file: Path) -> Path:
-    from ninode_ros.jax_config import configure_jax
+    from ninode_ros.model.jax_config import configure_jax
     configure_jax()
-    from ninode_ros import controllers, param_file
+    from ninode_ros.files import controller_file
+    from ninode_ros.model import controllers
     from plant_sim.chain import load_chain
     from plant_sim.dynamics import plant_eta
     chain = load_chain(plant_file)
     path = folder / 'ninode_random.yaml'
-    param_file.save_controller(path, controllers.init_controller('ninode', {'n': chain.n}, 0, plant_eta(chain)),
+    controller_file.save_controller(path, controllers.init_controller('ninode', {'n': chain.n}, 0, plant_eta(chain)),
                                plant=chain)
     return path
 
@@ -67,7 +68,7 @@ def run(label, folder, plant_file, controller_file, mode, steps, timestep, recor
     mcap = log_dir / 'session.mcap' if record else None
     commands = node_commands(exes, plant_file, controller_file, mcap, mode, steps * timestep, rate_hz=1.0 / timestep,
                              prefix=prefix)
-    session = Session(commands, env, log_dir, topics=None if record else plant_controller_topics())
+    session = SessionProcesses(commands, env, log_dir, topics=None if record else plant_controller_topics())
     cpu = {}
     try:
         session.start()

@@ -25,10 +25,10 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
-from ninode_ros import cdr  # noqa: E402
-from ninode_ros import mcap_schema as ms  # noqa: E402
-from ninode_ros.recorder_node import SessionWriter  # noqa: E402
-from ninode_ros.session_reader import read_session  # noqa: E402
+from ninode_ros.ros.recorder_node import SessionWriter  # noqa: E402
+from ninode_ros.sessions import cdr  # noqa: E402
+from ninode_ros.sessions import schema as ms  # noqa: E402
+from ninode_ros.sessions.reader import read_session  # noqa: E402
 
 
 def _rows(template: bytes, n: int) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Training speed: gradient steps per second through the 5000-step closed loop, for every controller kind.
 
-For each kind (the experiment's configuration, training.DEFAULT_CONTROLLER_CONFIGS; `ninode_scaled` = the
+For each kind (the experiment's configuration, engine.DEFAULT_CONTROLLER_CONFIGS; `ninode_scaled` = the
 stiffness-scaled NINODE of `--stiffness-scaled`) it times the jitted training
 update (value and gradient of J through the 5000-step rollout, clipping, Adam) for one controller and for a
 population of P controllers trained side by side (the experiment trains 6 r x k initialisations per kind), after
@@ -24,38 +24,38 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ninode_ros.jax_config import configure_jax  # noqa: E402
+from ninode_ros.model.jax_config import configure_jax  # noqa: E402
 
 configure_jax()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ninode_ros import training  # noqa: E402
+from ninode_ros.training import engine  # noqa: E402
 from plant_sim.chain import paper_chain  # noqa: E402
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness  # noqa: E402
 
 
 def time_updates(name: str, population: int, repeats: int) -> tuple[float, float]:
     """(compile + first call seconds, seconds per update) of the vmapped training update for `population` members."""
-    kind, overrides = training.NAMED_CONTROLLERS[name]
+    kind, overrides = engine.NAMED_CONTROLLERS[name]
     chain = paper_chain()
     arrays, eta = chain_arrays(chain), plant_eta(chain)
-    config = training.TrainConfig.from_dict(training.train_config_values(kind))
-    members = [training.initial_controller(kind, training.controller_config(kind, chain.n, overrides), seed, eta,
+    config = engine.TrainConfig.from_dict(engine.train_config_values(kind))
+    members = [engine.initial_controller(kind, engine.controller_config(kind, chain.n, overrides), seed, eta,
                                            stiffness=plant_stiffness(chain))
                for seed in range(population)]
-    state = jax.vmap(lambda p: training.initial_member_state(p, config))(training.stack(members))
+    state = jax.vmap(lambda p: engine.initial_member_state(p, config))(engine.stack(members))
     q0s = np.stack([[[1.0, 2.0, 3.0]]] * population)
     v0s = np.zeros_like(q0s)
-    norms = np.stack([training.normalisers(arrays, q0s[0], v0s[0], config)] * population)
+    norms = np.stack([engine.normalisers(arrays, q0s[0], v0s[0], config)] * population)
     start = time.perf_counter()
-    state = jax.block_until_ready(training.population_step(state, arrays, q0s, v0s, norms, config))[0]
+    state = jax.block_until_ready(engine.population_step(state, arrays, q0s, v0s, norms, config))[0]
     first = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        state = jax.block_until_ready(training.population_step(state, arrays, q0s, v0s, norms, config))[0]
+        state = jax.block_until_ready(engine.population_step(state, arrays, q0s, v0s, norms, config))[0]
         times.append(time.perf_counter() - start)
     return first, float(np.median(times))
 
@@ -64,8 +64,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--population', type=int, default=6)
     parser.add_argument('--repeats', type=int, default=3)
-    parser.add_argument('--kinds', nargs='+', choices=list(training.NAMED_CONTROLLERS),
-                        default=list(training.NAMED_CONTROLLERS))
+    parser.add_argument('--kinds', nargs='+', choices=list(engine.NAMED_CONTROLLERS),
+                        default=list(engine.NAMED_CONTROLLERS))
     parser.add_argument('--quick-experiment', action='store_true', help='also time `ninode experiment paper --quick`')
     args = parser.parse_args()
     print(f'gradient steps through the 5000-step closed loop (h = 2 ms), float64, {os.cpu_count()} CPU(s), '

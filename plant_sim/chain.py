@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ninode_ros.interface import PLANT_NODE
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 
 MIN_TIMESTEP = 1e-6
@@ -25,7 +26,7 @@ MAX_MASSES = 1000                 # n: the dense n x n stiffness matrix and MuJo
 # overflow the eigenvalue computation or make MuJoCo refuse the model, and describe no mechanical system.
 VALUE_RANGES = {'masses': (1e-9, 1e9), 'k_linear': (1e-9, 1e12), 'k_cubic': (0.0, 1e12), 'damping': (0.0, 1e12),
                 'initial_positions': (-1e6, 1e6), 'initial_velocities': (-1e6, 1e6)}
-PLANT_NODE_NAME = 'plant'
+PLANT_NODE_NAME = PLANT_NODE
 
 
 class ChainDescriptionError(ValueError):

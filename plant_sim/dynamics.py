@@ -16,7 +16,7 @@ def _xp(*arrays):
     """numpy for numpy inputs, jax.numpy as soon as one input is a JAX array or tracer."""
     for a in arrays:
         if type(a).__module__.startswith('jax'):
-            import jax.numpy as jnp
+            import jax.numpy as jnp  # lazy: only for JAX inputs; the plant node uses numpy and never loads JAX
             return jnp
     return np
 
@@ -105,7 +105,7 @@ def plant_step(chain: ChainArrays, q, v, force):
 
 def plant_rollout(chain: ChainArrays, q0, v0, forces):
     """States after each force of `forces` (shape (N, n)) under plant_step; returns (q, v) of shape (N, n). JAX."""
-    import jax
+    import jax  # lazy: the plant node imports this module and must start without JAX
 
     def body(carry, force):
         q, v = plant_step(chain, *carry, force)

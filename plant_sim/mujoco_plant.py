@@ -134,7 +134,7 @@ class MjxPlant:
     """
 
     def __init__(self, chain: ChainDescription):
-        from mujoco import mjx
+        from mujoco import mjx  # lazy: MJX loads JAX; the plant node uses only the C MuJoCo plant
         self.chain = chain
         self.model = mujoco.MjModel.from_xml_string(chain_mjcf(chain))
         self.mjx_model = mjx.put_model(self.model)
@@ -142,8 +142,8 @@ class MjxPlant:
 
     def rollout(self, q0, v0, forces):
         """(q, v) after each force of `forces` (N, n) from (q0, v0); jitted lax.scan over mjx.step."""
-        import jax
-        import jax.numpy as jnp
+        import jax  # lazy: as above, JAX only for the MJX plant
+        import jax.numpy as jnp  # lazy: as above
         mjx = self._mjx
         k_l = jnp.asarray(self.chain.k_linear)
         k_n = jnp.asarray(self.chain.k_cubic)

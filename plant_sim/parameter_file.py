@@ -26,6 +26,8 @@ import re
 import stat
 import tempfile
 
+import yaml
+
 MAX_FILE_BYTES = 8 << 20          # the largest committed controller file is ~0.1 MiB
 MAX_DEPTH = 64                    # nested mappings/sequences (a controller file needs ~10)
 MAX_SEQUENCE_LENGTH = 16384       # rcl's parser is quadratic in a list's length (700k entries: 235 s); controller
@@ -186,7 +188,6 @@ def read_file_bytes(path, limit: int = MAX_FILE_BYTES) -> bytes:
 def check_structure(data: bytes, path) -> None:
     """ParameterFileError if the YAML in `data` is malformed, uses aliases, or exceeds MAX_DEPTH,
     MAX_SEQUENCE_LENGTH or MAX_EVENTS. Stops at the first violation (cost bounded by the limits)."""
-    import yaml
     loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
     counts = []        # entries so far of each open collection (None for mappings)
     try:

@@ -17,7 +17,7 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
   max_steps, duration   stop (exit 0) after this many steps / this many sim seconds; 0 = no limit (default)
   start_paused          start paused (default false); `~/set_pause false` starts stepping
   wait_for_controller   (default false) take no step before the controller reported that it is ready (its report
-                        on /ninode_controller/report, ninode_ros.ros_env.CONTROLLER_REPORT_TOPIC, of this session);
+                        on /ninode_controller/report, ninode_ros.ros.env.CONTROLLER_REPORT_TOPIC, of this session);
                         until then the plant is paused and a `~/set_pause false` is kept for that moment. Realtime:
                         the initial state is published then, and step 1 comes half a period after the first valid
                         command (the controller's answer to that state), so every step falls between two commands.
@@ -75,7 +75,7 @@ Lockstep mode -- the handshake, deterministic and free of sleeps:
      as unexpected and ignored.
   3. If no answer arrives within `lockstep_resend_period` s, state k is published again with the same stamp (it
      may have been sent before the controller's subscription matched, or before the controller had the plant
-     report). A lockstep controller must answer each stamp once; ninode_ros.controller_node ignores a repeated stamp.
+     report). A lockstep controller must answer each stamp once; the controller node ignores a repeated stamp.
   4. `~/set_pause true` takes effect at a step boundary: an answer that arrives while paused is kept and applied on
      resume. `~/reset` restores the initial state at a new stamp; an answer still in flight for the previous state
      is discarded when it arrives (forgotten at the next resend).
@@ -107,7 +107,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.ros_env import (
+from ninode_ros.interface import CLOCK_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC, PLANT_REPORT_TOPIC, SET_PAUSE_SERVICE
+from ninode_ros.ros.env import (
     CONTROLLER_REPORT_TOPIC,
     ControllerReportError,
     ParameterSpec,
@@ -119,12 +120,12 @@ from ninode_ros.ros_env import (
 )
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from plant_sim.plant_report import PlantReport
 
 MODES = ('realtime', 'lockstep')
 INVALID_COMMAND_POLICIES = ('hold', 'zero')
 CHAIN_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping', 'timestep', 'initial_positions', 'initial_velocities')
-DEFAULT_COMMAND_TOPIC = '/ninode_controller/commands'
+DEFAULT_COMMAND_TOPIC = COMMANDS_TOPIC
 MAX_CATCH_UP = 25         # realtime: most steps taken in one timer callback to catch up with the schedule
 WARN_PERIOD = 1.0         # s between repeated warnings of one kind
 FORCE_LIMIT_MULTIPLE = 100.0      # default force_limit: this many times ...
@@ -296,8 +297,8 @@ class PlantNode(Node):
         self.report = PlantReport(self.chain, self.session_id, self.force_limit)
         self.report_pub = self.create_publisher(String, PLANT_REPORT_TOPIC, report_qos)
         self.report_pub.publish(String(data=self.report.to_json()))
-        self.joint_state_pub = self.create_publisher(JointState, '/joint_states', qos)
-        self.clock_pub = self.create_publisher(ClockMsg, '/clock', qos)
+        self.joint_state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, qos)
+        self.clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, qos)
         self.command_sub = self.create_subscription(
             Float64MultiArray, command_topic, self.on_command, qos,
             event_callbacks=SubscriptionEventCallbacks(message_lost=self.on_commands_lost))
@@ -305,7 +306,7 @@ class PlantNode(Node):
                                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, CONTROLLER_REPORT_TOPIC, self.on_controller_report, controller_report_qos)
         self.create_service(Trigger, '~/reset', self.on_reset)
-        self.create_service(SetBool, '~/set_pause', self.on_set_pause)
+        self.create_service(SetBool, SET_PAUSE_SERVICE, self.on_set_pause)
         self.joint_state = JointState()
         self.joint_state.name = self.chain.joint_names
         self.joint_state.header.frame_id = self.session_id

@@ -21,7 +21,6 @@ import numpy as np
 from plant_sim.chain import ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.dynamics import plant_eta, plant_stiffness
 
-PLANT_REPORT_TOPIC = '/plant/description'
 PLANT_REPORT_TYPE = 'std_msgs/msg/String'
 REPORT_FORMAT = 1
 MAX_REPORT_BYTES = 1 << 20          # a report longer than this is refused unread

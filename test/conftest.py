@@ -6,19 +6,18 @@ from pathlib import Path
 
 import pytest
 
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers
+from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.ros.env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, claim_free_domain
+from plant_sim.chain import load_chain
+from plant_sim.dynamics import plant_eta
+
 REPO = Path(__file__).resolve().parents[1]
 VENV = Path(sys.prefix)
-
-from ninode_ros.jax_config import configure_jax  # noqa: E402
-from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, claim_free_domain  # noqa: E402
-
 configure_jax()      # before any controller is built: float64
 
-from ninode_ros import controllers, param_file  # noqa: E402
-from plant_sim.chain import load_chain  # noqa: E402
-from plant_sim.dynamics import plant_eta  # noqa: E402
-
-# Each test that starts ROS processes holds a domain id of its own for its duration (ninode_ros.ros_env.hold_domain:
+# Each test that starts ROS processes holds a domain id of its own for its duration (ninode_ros.ros.env.hold_domain:
 # a lock file per id on this machine), so a second copy of the suite, a `ninode session` or anything else that takes
 # its id the same way never shares it; the children the test starts get it lent (LENT_DOMAIN_VARIABLE).
 _next_domain = itertools.count(os.getpid() % MAX_DOMAIN_ID)
@@ -130,7 +129,7 @@ def controller_file(tmp_path_factory):
     needs another controller defines its own controller_file)."""
     chain = load_chain(REPO / 'params' / 'plant_3mass.yaml')
     path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
-    param_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
+    controller_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
                                plant=chain)
     return path
 

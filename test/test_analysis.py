@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 from test_replay import PLANT, rewrite, shared_recordings
 
-from ninode_ros import cli, closed_loop, controllers
-from ninode_ros.analysis import (
+from ninode_ros import cli
+from ninode_ros.files.controller_file import load_controller
+from ninode_ros.model import controllers, objective
+from ninode_ros.model.certified_loop import lyapunov
+from ninode_ros.sessions.analysis import (
     W_TOLERANCE,
-    AnalysisError,
     analyze_session,
     convergence_fit,
     max_storage_increase,
@@ -18,9 +20,9 @@ from ninode_ros.analysis import (
     storage_trace,
     tick_timing,
 )
-from ninode_ros.certified_loop import lyapunov
-from ninode_ros.param_file import load_controller
-from ninode_ros.session_reader import read_session
+from ninode_ros.sessions.reader import read_session
+from ninode_ros.sessions.record import AnalysisError
+from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -80,8 +82,8 @@ def test_lockstep_figures_equal_the_offline_rollout(report):
     q0, v0 = np.array(chain.initial_positions), np.array(chain.initial_velocities)
     traj = closed_loop.rollout_jit(params, arrays, q0, v0, n_steps=1000)
     summary = report['document']['sessions'][0]
-    assert summary['J'] == pytest.approx(float(closed_loop.cost(traj)), rel=1e-12)
-    assert summary['q_final_ratio'] == pytest.approx(float(closed_loop.q_final_ratio(traj, q0)), rel=1e-12)
+    assert summary['J'] == pytest.approx(float(objective.cost(traj)), rel=1e-12)
+    assert summary['q_final_ratio'] == pytest.approx(float(objective.q_final_ratio(traj, q0)), rel=1e-12)
     q = np.vstack([q0, traj.q])
     v = np.vstack([v0, traj.v])
     x2 = np.vstack([np.asarray(controllers.initial_state(params)), traj.x2])

@@ -9,8 +9,8 @@ import pytest
 import scipy.linalg
 from test_layers import randomized
 
-from ninode_ros import certified_loop, controllers, linear_ni, ppf
-from ninode_ros.integrators import discrete_gradient_step, implicit_midpoint_linear_step
+from ninode_ros.model import certified_loop, controllers, linear_ni, ppf
+from ninode_ros.model.integrators import discrete_gradient_step, implicit_midpoint_linear_step
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, stiffness_matrix
 

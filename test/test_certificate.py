@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from test_layers import randomized
 
-from ninode_ros import controllers, linear_ni
-from ninode_ros.certificate import Certificate, CertificateError, certificate, check_certificate
+from ninode_ros.model import controllers, linear_ni
+from ninode_ros.model.certificate import Certificate, CertificateError, certificate, check_certificate
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import plant_eta, stiffness_matrix
 

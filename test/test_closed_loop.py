@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros import closed_loop, controllers, lqr, open_loop
+from ninode_ros.model import controllers, objective
+from ninode_ros.training import closed_loop, lqr, open_loop
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step, stiffness_matrix
 
@@ -40,7 +41,7 @@ def python_loop(params, q0, v0, n_steps, h):
         x2, u = step(x2, q)
         q, v = plant(q, v, u)
         qs.append(q), vs.append(v), us.append(u), x2s.append(x2)
-    return closed_loop.Trajectory(*(np.array(a) for a in (qs, vs, us, x2s)))
+    return objective.Trajectory(*(np.array(a) for a in (qs, vs, us, x2s)))
 
 
 @pytest.mark.parametrize('name', list(SMALL_CONFIGS))
@@ -49,7 +50,7 @@ def test_rollout_matches_python_loop_over_step_and_plant_step(name):
     n_steps = 150
     expected = python_loop(params, Q0, V0, n_steps, CHAIN.timestep)
     traj = closed_loop.rollout_jit(params, ARRAYS, Q0, V0, n_steps=n_steps)
-    for field in closed_loop.Trajectory._fields:
+    for field in objective.Trajectory._fields:
         np.testing.assert_allclose(getattr(traj, field), getattr(expected, field), rtol=1e-12, atol=1e-12,
                                    err_msg=field)
     # and the force actually moves the chain away from the uncontrolled motion (a controller that does something)
@@ -67,7 +68,7 @@ def test_rollout_batch_and_remat_blocks_give_the_same_values_and_gradients():
         np.testing.assert_allclose(batch.q[i], single.q, rtol=1e-13, atol=1e-13)
 
     def total(p, block):
-        return closed_loop.cost(closed_loop.rollout(p, ARRAYS, Q0, V0, 200, checkpoint_every=block))
+        return objective.cost(closed_loop.rollout(p, ARRAYS, Q0, V0, 200, checkpoint_every=block))
 
     params = make_controller('linear_ni', seed=3)   # (a cheap compile; the remat logic does not depend on the kind)
     j_plain, g_plain = jax.jit(jax.value_and_grad(lambda p: total(p, 0)))(params)
@@ -82,25 +83,25 @@ def test_rollout_batch_and_remat_blocks_give_the_same_values_and_gradients():
 
 def test_cost_is_the_documented_sum_in_both_readings():
     rng = np.random.default_rng(0)
-    traj = closed_loop.Trajectory(*(rng.normal(size=(7, 3)) for _ in range(3)), np.zeros((7, 2)))
+    traj = objective.Trajectory(*(rng.normal(size=(7, 3)) for _ in range(3)), np.zeros((7, 2)))
     masses = np.array(CHAIN.masses)
     expected_qv = sum(traj.q[k] @ traj.q[k] + traj.v[k] @ traj.v[k] + 0.1 * traj.force[k] @ traj.force[k]
                       for k in range(7))
     expected_qp = sum(traj.q[k] @ traj.q[k] + (masses * traj.v[k]) @ (masses * traj.v[k])
                       + 0.1 * traj.force[k] @ traj.force[k] for k in range(7))
-    assert float(closed_loop.cost(traj)) == pytest.approx(expected_qv, rel=1e-14)
-    assert float(closed_loop.cost(traj, masses, reading='qp')) == pytest.approx(expected_qp, rel=1e-14)
-    assert float(closed_loop.cost(traj, q_weight=2.0, r_weight=0.0)) == pytest.approx(
+    assert float(objective.cost(traj)) == pytest.approx(expected_qv, rel=1e-14)
+    assert float(objective.cost(traj, masses, reading='qp')) == pytest.approx(expected_qp, rel=1e-14)
+    assert float(objective.cost(traj, q_weight=2.0, r_weight=0.0)) == pytest.approx(
         2 * sum(traj.q[k] @ traj.q[k] + traj.v[k] @ traj.v[k] for k in range(7)), rel=1e-14)
     with pytest.raises(ValueError):
-        closed_loop.cost(traj, reading='qp')
+        objective.cost(traj, reading='qp')
 
 
 def test_zero_control_cost_matches_the_spec_numbers():
     # docs/model.md §8.1: J_open = 9.04e4 (r = 1/8), 6.30e6 (r = 1), 2.77e8 (r = 4) for x = (q, qdot)
     for r, expected in [(0.125, 9.04e4), (1.0, 6.30e6), (4.0, 2.77e8)]:
         traj = closed_loop.open_loop_trajectory(ARRAYS, r * Q0, V0, jnp.zeros((5000, 3)))
-        assert float(closed_loop.cost(traj)) == pytest.approx(expected, rel=5e-3)
+        assert float(objective.cost(traj)) == pytest.approx(expected, rel=5e-3)
 
 
 def test_open_loop_trajectory_is_plant_step_applied_to_the_forces():
@@ -134,11 +135,11 @@ def test_lqr_stabilises_and_its_cost_is_the_riccati_value_on_the_linear_chain(re
     t = np.eye(6) if reading == 'qv' else np.diag(np.concatenate([np.ones(3), masses]))
     x0 = t @ np.concatenate([np.asarray(Q0), np.zeros(3)])
     traj = lqr.lqr_rollout_jit(solution, linear, Q0, V0, n_steps=5000)
-    j = float(closed_loop.cost(traj, masses, reading=reading))
+    j = float(objective.cost(traj, masses, reading=reading))
     assert j == pytest.approx(float(x0 @ solution.riccati @ x0), rel=1e-6)
     # and a perturbed gain does worse (the LQR gain is the optimum among linear state feedbacks)
     worse = solution._replace(gain=solution.gain * 1.1)
-    assert float(closed_loop.cost(lqr.lqr_rollout_jit(worse, linear, Q0, V0, n_steps=5000), masses,
+    assert float(objective.cost(lqr.lqr_rollout_jit(worse, linear, Q0, V0, n_steps=5000), masses,
                                   reading=reading)) > j
 
 
@@ -168,7 +169,7 @@ def test_open_loop_optimum_improves_on_lqr_on_the_nonlinear_chain():
     result = open_loop.optimise_forces(ARRAYS, 2.0 * Q0, V0, 5000, max_iterations=300)
     assert result.J < result.J_initial * (1 - 1e-3)
     traj = closed_loop.open_loop_trajectory(ARRAYS, 2.0 * Q0, V0, result.forces)
-    assert float(closed_loop.cost(traj)) == pytest.approx(result.J, rel=1e-12)
+    assert float(objective.cost(traj)) == pytest.approx(result.J, rel=1e-12)
 
 
 def test_controller_substeps_integrate_the_controller_with_q_held():

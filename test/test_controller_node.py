@@ -20,11 +20,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from ninode_ros import controllers, param_file
-from ninode_ros.ros_env import Participant, node_executable, stop_process
+from ninode_ros.files import controller_file
+from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.model import controllers
+from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain, save_chain
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from plant_sim.plant_report import PlantReport
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -46,12 +48,12 @@ def files(tmp_path_factory):
     out = {'plant': plant, 'chain': chain}
     for kind in ('ninode', 'linear_ni', 'lstm'):
         params = controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain))
-        param_file.save_controller(folder / f'{kind}.yaml', params, plant=chain)
+        controller_file.save_controller(folder / f'{kind}.yaml', params, plant=chain)
         out[kind] = folder / f'{kind}.yaml'
         out[kind + '_params'] = params
     scaled = controllers.init_controller('ninode', {'n': 3, 'design_stiffness': 'plant'}, 0, plant_eta(chain),
                                          plant_stiffness(chain))
-    param_file.save_controller(folder / 'ninode_scaled.yaml', scaled, plant=chain)
+    controller_file.save_controller(folder / 'ninode_scaled.yaml', scaled, plant=chain)
     out['ninode_scaled'] = folder / 'ninode_scaled.yaml'
     return out
 
@@ -264,7 +266,7 @@ def test_configuration_is_visible_as_ros_parameters(ros_env, files):
             stop_process(proc)
     values = dict(zip(names, response.values))
     assert values['controller.type'].string_value == 'ninode'
-    assert values['controller.content_hash'].string_value == param_file.content_hash(params)
+    assert values['controller.content_hash'].string_value == controller_file.content_hash(params)
     assert values['controller.config.n'].integer_value == 3
     assert values['controller.config.m'].integer_value == params.config.m
     assert list(values['controller.config.widths'].integer_array_value) == list(params.config.widths)

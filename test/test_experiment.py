@@ -4,8 +4,11 @@ import json
 import numpy as np
 import pytest
 
-from ninode_ros import cli, closed_loop, experiment, param_file
-from ninode_ros.certificate import check_certificate
+from ninode_ros import cli
+from ninode_ros.files import controller_file
+from ninode_ros.model import objective
+from ninode_ros.model.certificate import check_certificate
+from ninode_ros.training import closed_loop, experiment
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -48,11 +51,11 @@ def test_every_trained_ninode_is_certified_and_its_file_reproduces_its_J(quick_r
     for r in experiment.QUICK_PLAN.r_values:
         row = by(rows, 'ninode', r)
         assert row['certified'] is True and row['certificate_margin'] > 0
-        params, metadata = param_file.load_controller(out / row['params_file'], plant=CHAIN)
+        params, metadata = controller_file.load_controller(out / row['params_file'], plant=CHAIN)
         assert check_certificate(params, eta).holds and metadata['certificate'].holds
         q0 = r * np.array([1.0, 2.0, 3.0])
         traj = closed_loop.rollout_jit(params, chain_arrays(CHAIN), q0, np.zeros(3), n_steps=5000)
-        assert float(closed_loop.cost(traj)) == pytest.approx(row['J'], rel=1e-12)
+        assert float(objective.cost(traj)) == pytest.approx(row['J'], rel=1e-12)
     for name in ('linear_ni', 'ppf'):
         assert all(by(rows, name, r)['certified'] for r in experiment.QUICK_PLAN.r_values)
     assert all(by(rows, 'lstm', r)['certified'] is None for r in experiment.QUICK_PLAN.r_values)

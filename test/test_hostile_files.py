@@ -145,13 +145,14 @@ def absurd_scale_controller(path):
     import jax
     import jax.numpy as jnp
 
-    from ninode_ros import controllers, param_file
+    from ninode_ros.files import controller_file
+    from ninode_ros.model import controllers
     from plant_sim.chain import paper_chain
     from plant_sim.dynamics import plant_eta
     params = controllers.init_controller('ninode', {'n': 3, 'm': 6, 'widths': [4]}, jax.random.PRNGKey(0),
                                          plant_eta(paper_chain()))
     weights = dict(params.weights, log_scale=jnp.asarray(800.0))
-    param_file.save_controller(path, controllers.ControllerParams(params.kind, params.config, weights))
+    controller_file.save_controller(path, controllers.ControllerParams(params.kind, params.config, weights))
 
 
 def run_cases(cases, tmp_path):

@@ -52,7 +52,7 @@ REPORT_TOPIC = '/plant/description'
 
 # ------------------------------------------------------------------------------------------------ the base recording
 def _types() -> dict:
-    from ninode_ros import mcap_schema as ms
+    from ninode_ros.sessions import schema as ms
     types = dict(ms.parse_topic_entry(e) for e in ms.DEFAULT_SESSION_TOPICS)
     types[REPORT_TOPIC] = 'std_msgs/msg/String'
     types['/chatter'] = 'std_msgs/msg/String'
@@ -95,8 +95,8 @@ def simulate(controller_path: Path, steps: int, session_id: str | None, chain=No
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
-    from ninode_ros import controllers
-    from ninode_ros.param_file import load_controller
+    from ninode_ros.files.controller_file import load_controller
+    from ninode_ros.model import controllers
     from plant_sim.chain import load_chain
     from plant_sim.dynamics import chain_arrays, plant_step
     from plant_sim.plant_report import PlantReport
@@ -143,7 +143,7 @@ def simulate(controller_path: Path, steps: int, session_id: str | None, chain=No
 
 
 def custom_data(controller_path: Path, session_id: str | None) -> dict:
-    from ninode_ros import mcap_schema as ms
+    from ninode_ros.sessions import schema as ms
     custom = ms.session_custom_data(start_ns=1_700_000_000_000_000_000,
                                     topics=[f'{t}:{ty}' for t, ty in _types().items() if t != '/chatter'],
                                     plant_params_file=PLANT, controller_params_file=controller_path)
@@ -155,7 +155,7 @@ def custom_data(controller_path: Path, session_id: str | None) -> dict:
 def write_recording(path: Path, entries: list[Entry], custom: dict, closing_custom: dict | None = None,
                     chunk_size: int = 16 * 1024) -> Path:
     """The file the recorder writes for these messages (closing_custom: other custom_data in the rosbag2 record)."""
-    from ninode_ros.recorder_node import SessionWriter
+    from ninode_ros.ros.recorder_node import SessionWriter
     types = _types()
     writer = SessionWriter(path, custom, chunk_size=chunk_size)
     channels = {}
@@ -174,7 +174,7 @@ def session_digest(path) -> str:
     """sha256 over everything read_session returns of a file (messages of every topic, custom_data)."""
     import warnings
 
-    from ninode_ros.session_reader import read_session
+    from ninode_ros.sessions.reader import read_session
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         session = read_session(path)
@@ -730,7 +730,7 @@ def _alarm(signum, frame):
 def run_batch(cases_file: Path, results_file: Path, jax_cache: Path) -> None:
     """Child process: run every (case, command) of cases_file with cli.main, one JSON line of results each.
     Compiled ticks are kept in a persistent JAX cache (every case runs the same controller: one compilation)."""
-    from ninode_ros.jax_config import configure_jax
+    from ninode_ros.model.jax_config import configure_jax
     configure_jax()
     import jax
     jax.config.update('jax_compilation_cache_dir', str(jax_cache))
@@ -939,9 +939,9 @@ def test_replay_cuts_a_huge_gap_to_max_gap(base, tmp_path, ros_env):
 def test_verify_names_the_tick_of_a_nan_and_ignores_nothing(base, tmp_path):
     """The case of the report: one NaN position, commands forged after it (and the plant's applied forces with them,
     so the lockstep pairing holds). Verification names the tick; the deviation is inf, not 0."""
-    from ninode_ros.analysis import load_session_controller, session_record
-    from ninode_ros.replay import verify_commands
-    from ninode_ros.session_reader import read_session
+    from ninode_ros.sessions.reader import read_session
+    from ninode_ros.sessions.record import load_session_controller, session_record
+    from ninode_ros.sessions.verify import verify_commands
 
     commands = _rows(base.entries, '/ninode_controller/commands')
     entries = _edit(base.entries, base.measurements[120], lambda m: setattr(m, 'position',
@@ -965,7 +965,7 @@ def test_verify_names_the_tick_of_a_nan_and_ignores_nothing(base, tmp_path):
 
 def test_reader_keeps_the_session_and_counts_the_rest(base, tmp_path):
     """A foreign JointState and a command of another length are skipped and counted; everything else is read."""
-    from ninode_ros.session_reader import read_session
+    from ninode_ros.sessions.reader import read_session
 
     i = base.measurements[50]
     commands = _rows(base.entries, '/ninode_controller/commands')

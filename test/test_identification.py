@@ -4,7 +4,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ninode_ros.identification import IdentificationError, format_identification, identify_chain, regression_matrix
+from ninode_ros.training.identification import (
+    IdentificationError,
+    format_identification,
+    identify_chain,
+    regression_matrix,
+)
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
@@ -124,9 +129,9 @@ def perturbed_session(tmp_path_factory):
 
 
 def test_identifies_the_recorded_plant_within_2_percent(perturbed_session):
-    from ninode_ros.analysis import session_record
-    from ninode_ros.identification import identify_sessions
-    from ninode_ros.session_reader import read_session
+    from ninode_ros.sessions.reader import read_session
+    from ninode_ros.sessions.record import session_record
+    from ninode_ros.training.identification import identify_sessions
 
     record = session_record(read_session(perturbed_session['session']))
     assert record.chain == perturbed_session['plant']          # the session recorded the plant it ran
@@ -139,9 +144,9 @@ def test_identifies_the_recorded_plant_within_2_percent(perturbed_session):
 
 
 def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, capsys):
-    from ninode_ros import training
-    from ninode_ros.offline_training import run_from_mcap
-    from ninode_ros.param_file import load_controller
+    from ninode_ros.files.controller_file import load_controller
+    from ninode_ros.training import engine
+    from ninode_ros.training.offline import run_from_mcap
 
     # the training settings as `ninode train --steps 5 --horizon 1000 ...` passes them: over the kind's defaults
     overrides = {'steps': 5, 'horizon': 1000, 'warmup_steps': 0, 'learning_rate': 2e-2}
@@ -161,14 +166,14 @@ def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, 
     assert meta['extra']['cost_after'] < meta['extra']['cost_before']
     assert meta['extra']['train_steps'] == 5
 
-    config = training.TrainConfig(horizon=1000)
+    config = engine.TrainConfig(horizon=1000)
 
     # on the true plant (the one the session ran on), from the recorded initial state, over the session's length
     original, _ = load_controller(perturbed_session['controller'])
     true_plant = chain_arrays(perturbed_session['plant'])
     q0 = np.array(perturbed_session['plant'].initial_positions)
-    j_before, _, _ = training.evaluate(original, true_plant, q0, config=config)
-    j_after, _, _ = training.evaluate(tuned, true_plant, q0, config=config)
+    j_before, _, _ = engine.evaluate(original, true_plant, q0, config=config)
+    j_after, _, _ = engine.evaluate(tuned, true_plant, q0, config=config)
     assert j_after < j_before
 
 
@@ -176,7 +181,7 @@ def test_from_mcap_options_and_unusable_recordings(tmp_path, capsys):
     import argparse
     from pathlib import Path
 
-    from ninode_ros.offline_training import add_from_mcap_arguments, run_from_mcap
+    from ninode_ros.training.offline import add_from_mcap_arguments, run_from_mcap
 
     parser = argparse.ArgumentParser()
     add_from_mcap_arguments(parser)

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix
 
-from ninode_ros import controllers, param_file
-from ninode_ros.ros_env import NODE_EXECUTABLES, Participant, node_executable, stop_process
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers
+from ninode_ros.ros.env import NODE_EXECUTABLES, Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta
 
@@ -42,7 +43,7 @@ def test_package_prefix_is_found_through_the_ament_index(ros_env, monkeypatch):
 def test_each_executable_starts_its_node(ros_env, tmp_path, plant_params):
     chain = load_chain(plant_params)
     controller = tmp_path / 'ppf.yaml'
-    param_file.save_controller(controller, controllers.init_controller('ppf', {'n': 3}, 0, plant_eta(chain)),
+    controller_file.save_controller(controller, controllers.init_controller('ppf', {'n': 3}, 0, plant_eta(chain)),
                                plant=chain)
     argv = {
         'plant': ['--ros-args', '--params-file', str(plant_params), '-p', 'start_paused:=true'],
@@ -68,8 +69,8 @@ def test_each_executable_starts_its_node(ros_env, tmp_path, plant_params):
 
 def test_nodes_run_the_installed_copy(ros_env, tmp_path):
     """Outside the source tree the node modules come from this prefix's site-packages (make install)."""
-    code = ('import plant_sim.plant_node, ninode_ros.controller_node, ninode_ros.recorder_node as r;'
-            'print(plant_sim.plant_node.__file__); print(ninode_ros.controller_node.__file__); print(r.__file__)')
+    code = ('import plant_sim.plant_node, ninode_ros.ros.controller_node, ninode_ros.ros.recorder_node as r;'
+            'print(plant_sim.plant_node.__file__); print(ninode_ros.ros.controller_node.__file__); print(r.__file__)')
     env = {k: v for k, v in ros_env.items() if k != 'PYTHONPATH'}
     result = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=env, capture_output=True, text=True,
                             timeout=120)

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ninode_ros import bilipnet, cayley, mlp, monlipnet, plnet
-from ninode_ros.bilipnet import BiLipConfig
-from ninode_ros.monlipnet import MonLipConfig
+from ninode_ros.model import bilipnet, cayley, mlp, monlipnet, plnet
+from ninode_ros.model.bilipnet import BiLipConfig
+from ninode_ros.model.monlipnet import MonLipConfig
 
 TOL = 1e-9
 

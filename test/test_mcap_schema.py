@@ -10,7 +10,7 @@ import yaml
 from rclpy.duration import Infinite
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from ninode_ros import mcap_schema as ms
+from ninode_ros.sessions import schema as ms
 from plant_sim.chain import load_chain
 
 VENV = Path(sys.prefix)

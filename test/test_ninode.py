@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from test_layers import randomized
 
-from ninode_ros import bilipnet, certified_loop, controllers, ninode
-from ninode_ros.integrators import discrete_gradient, rk4_step
+from ninode_ros.model import bilipnet, certified_loop, controllers, ninode
+from ninode_ros.model.integrators import discrete_gradient, rk4_step
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, potential_energy
 

@@ -25,9 +25,10 @@ from test_controller_node import (
 )
 from test_plant_node import start_plant
 
-from ninode_ros import controllers
-from ninode_ros.ros_env import Participant, stop_process
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.model import controllers
+from ninode_ros.ros.env import Participant, stop_process
+from plant_sim.plant_report import PlantReport
 
 WEAK_SPRINGS = 'chain.k_linear:=[0.75, 0.5, 1.0]'      # the paper's springs / 20: eta 20x smaller
 

@@ -19,10 +19,11 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayou
 from std_srvs.srv import SetBool
 from test_plant_node import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
-from ninode_ros.ros_env import Participant, node_executable, stop_process
+from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.plant_node import default_force_limit
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from plant_sim.plant_report import PlantReport
 
 REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 

@@ -17,11 +17,12 @@ from test_node_hostile_plant import plant_summary
 from test_plant_node import QOS, offline, stamp_ns, start_plant
 from test_recorder import PROCESS_TIMEOUT, start_recorder
 
-from ninode_ros import controllers, param_file
-from ninode_ros.ros_env import Participant, stop_process
+from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.model import controllers
+from ninode_ros.ros.env import Participant, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from plant_sim.plant_report import PlantReport
 
 N_STEPS = 600      # ~1.5 s of lockstep each: the two runs overlap although the controllers start apart
 INITIAL = {'a': None, 'b': [-1.0, 0.5, 2.0]}      # session b: another initial state (same plant hash)
@@ -49,7 +50,7 @@ def test_two_sessions_share_a_domain_without_crosstalk(ros_env, tmp_path, plant_
     chain = load_chain(plant_params)
     params = controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain))
     controller_file = tmp_path / 'ninode.yaml'
-    param_file.save_controller(controller_file, params, plant=chain)
+    controller_file.save_controller(controller_file, params, plant=chain)
     output = tmp_path / 'session_a.mcap'
     with Participant('probe', ros_env) as probe:
         states = {'a': [], 'b': [], 'other': []}
@@ -120,7 +121,7 @@ def test_session_filter_reads_only_the_bytes_it_needs(plant_params):
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
-    from ninode_ros.recorder_node import session_filter
+    from ninode_ros.ros.recorder_node import session_filter
     js = JointState()
     js.header.frame_id = 'a'
     js.name = ['mass_1']

@@ -11,8 +11,8 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 
-from ninode_ros import controller_node, recorder_node
-from ninode_ros.ros_env import Participant, node_executable, stop_process
+from ninode_ros.ros import controller_node, recorder_node
+from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim import plant_node
 
 TABLES = [(plant_node, plant_node.PLANT_PARAMETERS), (controller_node, controller_node.CONTROLLER_PARAMETERS),
@@ -72,7 +72,7 @@ def test_every_parameter_is_described_and_read_only(ros_env, tmp_path, plant_par
 
 
 def test_recorder_refuses_an_unknown_parameter_in_one_line(ros_env, tmp_path):
-    result = subprocess.run([sys.executable, '-m', 'ninode_ros.recorder_node', '--ros-args',
+    result = subprocess.run([sys.executable, '-m', 'ninode_ros.ros.recorder_node', '--ros-args',
                              '-p', f'output:={tmp_path / "x.mcap"}', '-p', 'flush_perod:=0.2'],
                             env=ros_env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stdout + result.stderr

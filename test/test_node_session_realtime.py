@@ -12,8 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ninode_ros import mcap_schema as ms
-from ninode_ros.session_reader import read_session
+from ninode_ros.sessions import schema as ms
+from ninode_ros.sessions.reader import read_session
 
 REPO = Path(__file__).resolve().parents[1]
 NINODE = Path(sys.prefix) / 'bin' / 'ninode'

@@ -13,7 +13,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ninode_ros.ros_env import Participant, node_executable
+from ninode_ros.ros.env import Participant, node_executable
 
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 FORBIDDEN = ('FATAL', 'Traceback', 'KeyboardInterrupt')

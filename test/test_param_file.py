@@ -12,8 +12,15 @@ import pytest
 import yaml
 from test_layers import randomized
 
-from ninode_ros import controllers
-from ninode_ros.param_file import CHUNK, NODE_NAME, ControllerFileError, content_hash, load_controller, save_controller
+from ninode_ros.files.controller_file import (
+    CHUNK,
+    NODE_NAME,
+    ControllerFileError,
+    content_hash,
+    load_controller,
+    save_controller,
+)
+from ninode_ros.model import controllers
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import plant_eta
 

@@ -1,7 +1,7 @@
 """The `plant` node as a process: parameter validation, the lockstep handshake, command rejection, services.
 
 Every test starts the installed executable (<prefix>/lib/ninode_ros/plant, as `ros2 run` resolves it) on its own
-ROS_DOMAIN_ID and talks to it from an in-process participant (ninode_ros.ros_env.Participant).
+ROS_DOMAIN_ID and talks to it from an in-process participant (ninode_ros.ros.env.Participant).
 """
 import math
 import subprocess
@@ -13,7 +13,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.ros_env import Participant, node_executable, stop_process
+from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.mujoco_plant import MujocoPlant
 

@@ -21,12 +21,13 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-from ninode_ros import mcap_schema as ms
-from ninode_ros.recorder_node import adapted_qos
-from ninode_ros.ros_env import Participant, stop_process
-from ninode_ros.session_reader import read_session
+from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.ros.env import Participant, stop_process
+from ninode_ros.ros.recorder_node import adapted_qos
+from ninode_ros.sessions import schema as ms
+from ninode_ros.sessions.reader import read_session
 from plant_sim.chain import load_chain
-from plant_sim.plant_report import PLANT_REPORT_TOPIC, PlantReport
+from plant_sim.plant_report import PlantReport
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / 'test'))
@@ -42,7 +43,7 @@ def ament_prefix(monkeypatch):
 
 
 def start_recorder(ros_env, tmp_path, output, *params):
-    args = [sys.executable, '-m', 'ninode_ros.recorder_node', '--ros-args', '-p', f'output:={output}']
+    args = [sys.executable, '-m', 'ninode_ros.ros.recorder_node', '--ros-args', '-p', f'output:={output}']
     for p in params:
         args += ['-p', p]
     log = open(tmp_path / 'recorder.log', 'w')

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 from ninode_ros import cli
-from ninode_ros.analysis import load_session_controller, session_record
-from ninode_ros.replay import ReplayError, load_recording, node_tick, playback_qos, playback_schedule, verify_commands
-from ninode_ros.ros_env import node_executable, ros_environment, stop_process
-from ninode_ros.session_reader import read_session
+from ninode_ros.ros.env import node_executable, ros_environment, stop_process
+from ninode_ros.ros.playback import load_recording, playback_qos, playback_schedule
+from ninode_ros.sessions.reader import read_session
+from ninode_ros.sessions.record import load_session_controller, session_record
+from ninode_ros.sessions.verify import ReplayError, node_tick, verify_commands
 
 REPO = Path(__file__).resolve().parents[1]
 PLANT = REPO / 'params' / 'plant_3mass.yaml'
@@ -206,8 +207,8 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
 def rewrite(source: Path, target: Path, change) -> Path:
     """A copy of a recorded session written as the recorder writes it, its messages -- a list of [topic, log_time,
     publish_time, CDR bytes] in file order -- changed by `change(messages)` first."""
-    from ninode_ros.recorder_node import SessionWriter
-    from ninode_ros.session_reader import read_raw_messages
+    from ninode_ros.ros.recorder_node import SessionWriter
+    from ninode_ros.sessions.reader import read_raw_messages
 
     raw = read_raw_messages(source)
     session = read_session(source)
@@ -219,7 +220,7 @@ def rewrite(source: Path, target: Path, change) -> Path:
         messages.append([topic, log, int(publish[topic][seen[topic]]), data])
         seen[topic] += 1
     messages = change(messages)
-    from ninode_ros import mcap_schema as ms
+    from ninode_ros.sessions import schema as ms
     custom = {k: v for k, v in session.metadata.custom_data.items() if k != ms.KEY_END_NS}   # written on close
     writer = SessionWriter(target, custom)
     channels = {topic: writer.add_topic(topic, type_name, []) for topic, (type_name, _) in raw.topics.items()}

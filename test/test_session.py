@@ -13,8 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros import closed_loop, controllers, param_file
-from ninode_ros.session_reader import read_session
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers, objective
+from ninode_ros.sessions.reader import read_session
+from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -25,7 +27,7 @@ TRAINED = sorted(Path(__file__).resolve().parents[1].glob('params/*ninode*.yaml'
 def generated(folder, kind):
     chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
     path = folder / f'{kind}.yaml'
-    param_file.save_controller(path, controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain)), plant=chain)
+    controller_file.save_controller(path, controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain)), plant=chain)
     return path
 
 
@@ -56,7 +58,7 @@ def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration
 
 def offline(plant_params, controller_file, n_steps):
     chain = load_chain(plant_params)
-    params, _ = param_file.load_controller(controller_file, plant=chain)
+    params, _ = controller_file.load_controller(controller_file, plant=chain)
     return closed_loop.rollout(params, chain_arrays(chain), jnp.asarray(chain.initial_positions),
                                jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 
@@ -78,7 +80,7 @@ def test_lockstep_session_reproduces_the_offline_rollout(ros_env, tmp_path, plan
         assert len(session[topic]) == n_steps + 1, topic
     np.testing.assert_allclose(session['/ninode_controller/state'].data[:n_steps], np.asarray(traj.x2), atol=1e-6)
     assert 'cost J = ' in stdout and '5000 steps' in stdout and ', 0 late' in stdout
-    j_offline = float(closed_loop.cost(traj))
+    j_offline = float(objective.cost(traj))
     j_session = float(stdout.split('cost J = ')[1].split(';')[0])
     assert j_session == pytest.approx(j_offline, rel=1e-6)
 

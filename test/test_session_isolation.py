@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from ninode_ros.ros_env import LENT_DOMAIN_VARIABLE, node_executable, stop_process
-from ninode_ros.session import session_domain_id
-from ninode_ros.session_reader import read_session
+from ninode_ros.ros.env import LENT_DOMAIN_VARIABLE, node_executable, stop_process
+from ninode_ros.ros.session import session_domain_id
+from ninode_ros.sessions.reader import read_session
 
 NINODE = Path(sys.prefix) / 'bin' / 'ninode'
 REPO = Path(__file__).resolve().parents[1]

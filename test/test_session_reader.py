@@ -16,9 +16,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from ninode_ros import mcap_schema as ms
-from ninode_ros.recorder_node import SessionWriter
-from ninode_ros.session_reader import (
+from ninode_ros.ros.recorder_node import SessionWriter
+from ninode_ros.sessions import schema as ms
+from ninode_ros.sessions.reader import (
     ClockSeries,
     Float64Arrays,
     Float64Series,
@@ -282,7 +282,7 @@ def test_malformed_messages_are_skipped_and_counted(tmp_path):
 def test_the_session_id_selects_the_session_s_messages(tmp_path):
     """With ninode.session_id recorded, a JointState must carry it as frame_id and a Float64MultiArray as its first
     layout label, even where foreign messages are the majority."""
-    from ninode_ros.mcap_schema import KEY_SESSION_ID
+    from ninode_ros.sessions.schema import KEY_SESSION_ID
     ours = [encode_joint_state(0, k, 'ours', NAMES, [1.0] * 3, [], []) for k in range(2)]
     theirs = [encode_joint_state(0, k, 'theirs', NAMES, [2.0] * 3, [], []) for k in range(5)]
     commands = [encode_multi_array([('ours', 3, 3)], 0, [1.0] * 3), encode_multi_array([], 0, [2.0] * 3),
@@ -311,7 +311,7 @@ def test_the_session_id_selects_the_session_s_messages(tmp_path):
 
 def test_many_distinct_layouts_cost_bounded_work(tmp_path):
     """Every message with its own frame_id: at most cdr.MAX_TEMPLATES templates are parsed, the rest is rejected."""
-    from ninode_ros import cdr
+    from ninode_ros.sessions import cdr
     msgs = [encode_joint_state(0, 0, f'f{k:05d}', NAMES, [1.0] * 3, [], []) for k in range(3000)]
     path = write_session(tmp_path / 's.mcap', {'/joint_states': ('sensor_msgs/msg/JointState', msgs)})
     start = time.perf_counter()
@@ -324,7 +324,7 @@ def test_many_distinct_layouts_cost_bounded_work(tmp_path):
 
 def test_corrupt_metadata_is_a_problem_not_a_crash(tmp_path, plant_params):
     """Malformed custom_data values are left out and listed in Session.problems; the messages are still read."""
-    from ninode_ros.session_reader import MAX_PLANT_MASSES
+    from ninode_ros.sessions.reader import MAX_PLANT_MASSES
     topics = session_messages(20)
     for value, expected in (('{"masses": [1,', 'ninode.plant_description is not valid JSON'),
                             ('[' * 50_000 + ']' * 50_000, 'ninode.plant_description is not valid JSON'),
@@ -363,7 +363,7 @@ def test_decompression_is_capped(tmp_path):
 
 
 def test_raw_messages_are_the_recorded_bytes(tmp_path):
-    from ninode_ros.session_reader import read_raw_messages
+    from ninode_ros.sessions.reader import read_raw_messages
     path = write_session(tmp_path / 's.mcap', session_messages(50, seed=4), chunk_size=4 * 1024)
     raw = read_raw_messages(path)
     with open(path, 'rb') as f:

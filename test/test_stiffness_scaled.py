@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 from test_layers import randomized
 
-from ninode_ros import certified_loop, controllers, ninode, param_file, training
-from ninode_ros.certificate import CertificateError, certificate, check_certificate, checked_constant
 from ninode_ros.cli import main
+from ninode_ros.files import controller_file
+from ninode_ros.model import certified_loop, controllers, ninode
+from ninode_ros.model.certificate import CertificateError, certificate, check_certificate, checked_constant
+from ninode_ros.training import engine
 from plant_sim.chain import load_chain, paper_chain, save_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness, potential_energy
 
@@ -128,45 +130,46 @@ def test_closed_loop_jacobian_at_origin_is_hurwitz_for_random_weights():
 @pytest.mark.slow
 def test_training_keeps_the_certificate():
     params = scaled_ninode(1)
-    config = training.TrainConfig.from_dict({'steps': 3, 'warmup_steps': 1, 'learning_rate': 0.1, 'horizon': 300})
-    trained, history = training.train(params, ARRAYS, np.array([training.paper_direction(3)]), config, progress=False)
+    config = engine.TrainConfig.from_dict({'steps': 3, 'warmup_steps': 1, 'learning_rate': 0.1, 'horizon': 300})
+    trained, history = engine.train(params, ARRAYS, np.array([engine.paper_direction(3)]), config, progress=False)
     assert history['best_step'] >= 0
-    training.check_certificates([trained], ARRAYS)
+    engine.check_certificates([trained], ARRAYS)
     assert certificate(trained, ETA, K).margin == pytest.approx(1 - params.config.rho, abs=1e-12)
 
 
 def test_parameter_file_records_both_stiffness_matrices(tmp_path):
     params = scaled_ninode(2, 0.3)
     path = tmp_path / 'scaled.yaml'
-    param_file.save_controller(path, params, plant=CHAIN)
-    section = param_file.controller_document(params, CHAIN)['ninode_controller']['ros__parameters']['controller']
+    controller_file.save_controller(path, params, plant=CHAIN)
+    section = controller_file.controller_document(params, CHAIN)['ninode_controller']['ros__parameters']['controller']
     assert section['config']['design_stiffness'] == [float(v) for v in K.ravel()]
     assert section['plant']['stiffness'] == [float(v) for v in K.ravel()]
     assert section['certificate']['eta'] == pytest.approx(1.0, rel=1e-12)
-    loaded, metadata = param_file.load_controller(path, plant=CHAIN)
+    loaded, metadata = controller_file.load_controller(path, plant=CHAIN)
     assert loaded.config == params.config and metadata['certificate'] == certificate(params, ETA, K)
     np.testing.assert_array_equal(metadata['plant_stiffness'], K)
-    _, without_plant = param_file.load_controller(path)
+    _, without_plant = controller_file.load_controller(path)
     assert without_plant['certificate'] == metadata['certificate']
     # a softer plant: refused on load
     soft = dataclasses.replace(CHAIN, k_linear=(5.0, 3.0, 6.0))
-    with pytest.raises(param_file.ControllerFileError, match='eta_S'):
-        param_file.load_controller(path, plant=soft)
+    with pytest.raises(controller_file.ControllerFileError, match='eta_S'):
+        controller_file.load_controller(path, plant=soft)
     # a design stiffness that is not symmetric positive definite is refused, naming the field
     text = path.read_text()
     bad = tmp_path / 'bad.yaml'
     bad.write_text(text.replace('design_stiffness: [25.0, -10.0', 'design_stiffness: [25.0, -11.0', 1))
-    with pytest.raises(param_file.ControllerFileError, match='ninode config: design_stiffness: not symmetric'):
-        param_file.load_controller(bad)
+    with pytest.raises(controller_file.ControllerFileError, match='ninode config: design_stiffness: not symmetric'):
+        controller_file.load_controller(bad)
     bad.write_text(text.replace("\n        stiffness: [25.0", "\n        stiffness: [-25.0", 1))
     assert bad.read_text() != text
-    with pytest.raises(param_file.ControllerFileError, match='controller.plant.stiffness: not positive definite'):
-        param_file.load_controller(bad)
+    with pytest.raises(controller_file.ControllerFileError, match='controller.plant.stiffness: not positive definite'):
+        controller_file.load_controller(bad)
     # a recorded plant of another size than the controller is refused before its stiffness is used
     bad.write_text(text.replace("\n        'n': 3\n        stiffness:", "\n        'n': 2\n        stiffness:", 1))
     assert bad.read_text() != text
-    with pytest.raises(param_file.ControllerFileError, match=r'controller.plant.n = 2 but controller.config.n = 3'):
-        param_file.load_controller(bad)
+    with pytest.raises(controller_file.ControllerFileError,
+                       match=r'controller.plant.n = 2 but controller.config.n = 3'):
+        controller_file.load_controller(bad)
 
 
 def test_paper_version_files_do_not_carry_the_field(tmp_path):
@@ -174,7 +177,7 @@ def test_paper_version_files_do_not_carry_the_field(tmp_path):
     variant existed keep their hash, and the committed trained file still loads."""
     paper = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
     assert 'design_stiffness' not in controllers.config_dict(paper.config)
-    loaded, metadata = param_file.load_controller(PARAMS / 'ninode_3mass_r1.yaml', plant=CHAIN)
+    loaded, metadata = controller_file.load_controller(PARAMS / 'ninode_3mass_r1.yaml', plant=CHAIN)
     assert not loaded.config.stiffness_scaled and metadata['certificate'].constant == 'eta'
 
 
@@ -188,7 +191,7 @@ def test_init_and_certify_commands(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert 'eta_S  = 1.000000' in printed and 'margin = 0.100000' in printed and 'sqrt(eta_S)' in printed
     assert main(['init', '--plant', str(plant), '--out', str(out), '--kind', 'ppf', '--stiffness-scaled']) == 2
-    assert math.isclose(param_file.load_controller(out)[1]['certificate'].eta, 1.0, rel_tol=1e-12)
+    assert math.isclose(controller_file.load_controller(out)[1]['certificate'].eta, 1.0, rel_tol=1e-12)
 
 
 @pytest.mark.slow
@@ -202,27 +205,27 @@ def test_train_command_with_stiffness_scaled(tmp_path, capsys):
     config.write_text('controller: {widths: [8], jr_hidden: [8]}\n')
     assert main(argv + ['--config', str(config)]) == 0
     assert 'eta_S = 1' in capsys.readouterr().out
-    params, metadata = param_file.load_controller(out, plant=CHAIN)
+    params, metadata = controller_file.load_controller(out, plant=CHAIN)
     assert params.config.stiffness_scaled and metadata['certificate'].holds
     assert main(['train', '--plant', str(plant), '--kind', 'ppf', '--stiffness-scaled', '--out', str(out)]) == 2
 
 
 def test_committed_scaled_controller_is_certified_and_reproduces_its_cost():
     """params/ninode_scaled_3mass_r1.yaml (the r = 1 NINODE of results/paper_stiffness_scaled): certified against the
-    plant file, and its 10 s closed loop gives the J recorded at training."""
+    plant file, and its 10 s closed loop gives the J recorded at engine."""
     chain = load_chain(PARAMS / 'plant_3mass.yaml')
-    params, metadata = param_file.load_controller(PARAMS / 'ninode_scaled_3mass_r1.yaml', plant=chain)
+    params, metadata = controller_file.load_controller(PARAMS / 'ninode_scaled_3mass_r1.yaml', plant=chain)
     assert params.config.stiffness_scaled and metadata['certificate'].holds
     assert metadata['certificate'].constant == 'eta_S' and metadata['certificate'].margin == pytest.approx(0.1)
-    j, ratio, _ = training.evaluate(params, chain_arrays(chain), training.paper_direction(3), None,
-                                    training.TrainConfig())
+    j, ratio, _ = engine.evaluate(params, chain_arrays(chain), engine.paper_direction(3), None,
+                                    engine.TrainConfig())
     assert j == pytest.approx(metadata['extra']['J'], rel=1e-9) and ratio < 1e-3
 
 
 def test_offline_retarget_keeps_the_design_stiffness_and_certifies_on_the_identified_plant():
     """`ninode train --from-mcap` re-targets the design constant: for the stiffness-scaled NINODE, eta_design becomes
     eta_S of the identified stiffness against the (unchanged) design stiffness, so the margin is 1 - rho there."""
-    from ninode_ros.offline_training import retarget
+    from ninode_ros.training.offline import retarget
     params = scaled_ninode(4, 0.3)
     identified = dataclasses.replace(CHAIN, k_linear=(12.0, 11.0, 19.0))
     eta_id, k_id = plant_eta(identified), plant_stiffness(identified)

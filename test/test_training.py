@@ -3,8 +3,11 @@ import jax
 import numpy as np
 import pytest
 
-from ninode_ros import cli, closed_loop, controllers, param_file, training
-from ninode_ros.certificate import check_certificate
+from ninode_ros import cli
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers, objective
+from ninode_ros.model.certificate import check_certificate
+from ninode_ros.training import closed_loop, engine
 from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
@@ -19,12 +22,12 @@ def leaves_equal(a, b):
 
 
 def test_training_lowers_the_cost_and_keeps_the_certificate():
-    params = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
-    config = training.TrainConfig(steps=25, **SHORT)
+    params = engine.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    config = engine.TrainConfig(steps=25, **SHORT)
     q0 = np.array([[1.0, 2.0, 3.0]])
-    j_before = float(training.rollout_costs(params, ARRAYS, q0, np.zeros_like(q0), config)[0])
-    trained, history = training.train(params, ARRAYS, q0, config, progress=False)
-    j_after = float(training.rollout_costs(trained, ARRAYS, q0, np.zeros_like(q0), config)[0])
+    j_before = float(engine.rollout_costs(params, ARRAYS, q0, np.zeros_like(q0), config)[0])
+    trained, history = engine.train(params, ARRAYS, q0, config, progress=False)
+    j_after = float(engine.rollout_costs(trained, ARRAYS, q0, np.zeros_like(q0), config)[0])
     assert j_after < 0.7 * j_before
     assert history['J'][0][0] == pytest.approx(j_before, rel=1e-12)
     assert history['best_loss'] == pytest.approx(j_after / history['normalisers'][0], rel=1e-12)
@@ -35,23 +38,23 @@ def test_training_lowers_the_cost_and_keeps_the_certificate():
 def test_normalisers():
     q0s = np.array([[1.0, 2.0, 3.0], [0.5, 1.0, 1.5]])
     v0s = np.zeros_like(q0s)
-    config = training.TrainConfig(horizon=5000)
-    np.testing.assert_allclose(training.normalisers(ARRAYS, q0s, v0s, training.TrainConfig(normaliser='r2')),
+    config = engine.TrainConfig(horizon=5000)
+    np.testing.assert_allclose(engine.normalisers(ARRAYS, q0s, v0s, engine.TrainConfig(normaliser='r2')),
                                [1.0, 0.25], rtol=1e-15)
-    open_loop = training.normalisers(ARRAYS, q0s, v0s, config)
+    open_loop = engine.normalisers(ARRAYS, q0s, v0s, config)
     assert open_loop[0] == pytest.approx(6.30e6, rel=5e-3)   # docs/model.md §8.1
     assert open_loop[1] == pytest.approx(1.47e6, rel=5e-3)
 
 
 def test_population_members_train_independently():
     """Two controllers trained side by side (vmap, per-member clipping and Adam) = each trained alone."""
-    config = training.TrainConfig(steps=6, clip_norm=1e-3, **SHORT)   # clipping active: it must be per member
-    first = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
-    second = training.initial_controller('linear_ni', {'n': 3}, 1, ETA)
+    config = engine.TrainConfig(steps=6, clip_norm=1e-3, **SHORT)   # clipping active: it must be per member
+    first = engine.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    second = engine.initial_controller('linear_ni', {'n': 3}, 1, ETA)
     states = [np.array([[1.0, 2.0, 3.0]]), np.array([[0.25, 0.5, 0.75]])]
-    together, histories = training.train_population([first, second], ARRAYS, states, config, progress=False)
+    together, histories = engine.train_population([first, second], ARRAYS, states, config, progress=False)
     for params, state, trained, history in zip([first, second], states, together, histories):
-        alone, alone_history = training.train(params, ARRAYS, state, config, progress=False)
+        alone, alone_history = engine.train(params, ARRAYS, state, config, progress=False)
         for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(alone)):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(history['loss'], alone_history['loss'], rtol=1e-9)
@@ -60,22 +63,22 @@ def test_population_members_train_independently():
 
 @pytest.mark.parametrize('kind', ['linear_ni', 'lstm'])
 def test_checkpoint_resume_reproduces_the_uninterrupted_run(tmp_path, kind):
-    params = training.initial_controller(kind, training.controller_config(kind, 3, {'hidden': 8} if kind == 'lstm'
+    params = engine.initial_controller(kind, engine.controller_config(kind, 3, {'hidden': 8} if kind == 'lstm'
                                                                            else {}), 3, ETA)
-    config = training.TrainConfig(steps=8, checkpoint_every=2, **SHORT)
+    config = engine.TrainConfig(steps=8, checkpoint_every=2, **SHORT)
     q0 = np.array([[1.0, 2.0, 3.0]])
-    straight, straight_history = training.train(params, ARRAYS, q0, config, progress=False)
-    interrupted, _ = training.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, progress=False, stop_at=5)
+    straight, straight_history = engine.train(params, ARRAYS, q0, config, progress=False)
+    interrupted, _ = engine.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, progress=False, stop_at=5)
     assert not leaves_equal(interrupted, straight)      # it really stopped early
-    resumed, resumed_history = training.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True,
+    resumed, resumed_history = engine.train(params, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True,
                                               progress=False)
     assert leaves_equal(resumed, straight)
     assert resumed_history['loss'] == straight_history['loss']
     assert resumed_history['step'] == list(range(8))
     # a checkpoint of another controller is refused, not silently mixed in
-    other = training.initial_controller('ppf', {'n': 3}, 0, ETA)
+    other = engine.initial_controller('ppf', {'n': 3}, 0, ETA)
     with pytest.raises(ValueError, match='checkpoint'):
-        training.train(other, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True, progress=False)
+        engine.train(other, ARRAYS, q0, config, checkpoint_dir=tmp_path, resume=True, progress=False)
 
 
 def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_params):
@@ -85,7 +88,7 @@ def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_
     argv = ['train', '--plant', str(plant_params), '--kind', 'ppf', '--r', '0.5', '--steps', '4', '--horizon', '300',
             '--seed', '1', '--config', str(config), '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
     assert cli.main(argv + ['--out', str(out)]) == 0
-    params, metadata = param_file.load_controller(out, plant=CHAIN)
+    params, metadata = controller_file.load_controller(out, plant=CHAIN)
     assert params.kind == 'ppf' and metadata['certificate'].holds
     assert metadata['plant_hash'] == CHAIN.content_hash()
     extra = metadata['extra']
@@ -93,20 +96,20 @@ def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_
     assert params.config.omega_init == 20.0
     q0 = 0.5 * np.array([1.0, 2.0, 3.0])
     traj = closed_loop.rollout_jit(params, ARRAYS, q0, np.zeros(3), n_steps=300)
-    assert float(closed_loop.cost(traj)) == pytest.approx(extra['J'][0], rel=1e-12)
+    assert float(objective.cost(traj)) == pytest.approx(extra['J'][0], rel=1e-12)
     # --resume from the finished checkpoint writes the same controller
     again = tmp_path / 'again.yaml'
     assert cli.main(argv + ['--out', str(again), '--resume']) == 0
-    assert param_file.content_hash(param_file.load_controller(again)[0]) == metadata['content_hash']
+    assert controller_file.content_hash(controller_file.load_controller(again)[0]) == metadata['content_hash']
     assert controllers.certificate(params, ETA).holds
 
 
 def test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length():
     # a learning rate far too large: some steps throw the linear NI controller into a region where the RK4-sampled
     # loop diverges (loss NaN); each must be undone (the next loss is the one before) with the step scale halved
-    params = training.initial_controller('linear_ni', {'n': 3}, 0, ETA)
-    config = training.TrainConfig(steps=12, learning_rate=3.0, warmup_steps=0, horizon=400)
-    trained, history = training.train(params, ARRAYS, np.array([[1.0, 2.0, 3.0]]), config, progress=False)
+    params = engine.initial_controller('linear_ni', {'n': 3}, 0, ETA)
+    config = engine.TrainConfig(steps=12, learning_rate=3.0, warmup_steps=0, horizon=400)
+    trained, history = engine.train(params, ARRAYS, np.array([[1.0, 2.0, 3.0]]), config, progress=False)
     bad = [k for k, finite in enumerate(history['finite']) if not finite]
     assert bad and history['rollbacks'] == len(bad)
     for k in (k for k in bad if k + 1 < config.steps):

@@ -1,0 +1,48 @@
+"""`ninode experiment paper --out DIR`: the paper's comparison (training.experiment) with its settings from flags."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import sys
+from pathlib import Path
+
+from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
+from plant_sim.chain import load_chain
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('name', choices=['paper'], help='which experiment (the paper\'s 3-mass comparison)')
+    parser.add_argument('--out', required=True, help='output folder')
+    parser.add_argument('--quick', action='store_true', help='a few training steps at two r (minutes)')
+    parser.add_argument('--plant', default=None, help='plant parameter file (default: the paper\'s chain)')
+    parser.add_argument('--r', type=float, nargs='+', default=None, help='override the r values')
+    parser.add_argument('--kinds', nargs='+', choices=TRAINED_KINDS, default=None, help='trained kinds to run')
+    parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='train the stiffness-scaled NINODE (docs/model.md §5) in place of the paper\'s')
+    parser.add_argument('--quiet', action='store_true', help='no progress bars')
+
+
+def run(args) -> int:
+    configure_jax()
+
+    plan = QUICK_PLAN if args.quick else FULL_PLAN
+    if args.r is not None:
+        plan = dataclasses.replace(plan, r_values=tuple(args.r),
+                                   trajectory_r=1.0 if 1.0 in args.r else float(args.r[0]))
+    if args.kinds is not None:
+        plan = dataclasses.replace(plan, kinds=tuple(args.kinds))
+    if args.stiffness_scaled:
+        plan = dataclasses.replace(plan, stiffness_scaled=True)
+    if args.steps is not None:
+        overrides = {kind: dict(dict(plan.train_overrides).get(kind, ())) for kind in TRAINED_KINDS}
+        for kind in overrides:
+            overrides[kind]['steps'] = args.steps
+        plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
+    chain = load_chain(args.plant) if args.plant else None
+    command = 'ninode ' + ' '.join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ['experiment'] else None
+    rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command)
+    print((Path(args.out) / 'results.md').read_text())
+    return 0 if rows else 1

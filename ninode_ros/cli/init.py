@@ -1,0 +1,66 @@
+"""`ninode init --plant PLANT.yaml --out CONTROLLER.yaml [--kind K] [--seed N] [--m M] [--stiffness-scaled]`: write a
+randomly initialised controller, certified for the plant (margin 1 - rho for the certified kinds)."""
+from __future__ import annotations
+
+import sys
+
+from ninode_ros.files.controller_file import ControllerFileError, save_controller
+from ninode_ros.model.certificate import certificate
+from ninode_ros.model.controllers import init_controller
+from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.model.ninode import STIFFNESS_SCALED
+from plant_sim.chain import ChainDescriptionError, load_chain
+from plant_sim.dynamics import plant_eta, plant_stiffness
+
+KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
+KINDS_WITH_M = ('ninode', 'linear_ni')
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument('--plant', required=True, help='plant parameter file (node plant, namespace chain)')
+    parser.add_argument('--out', required=True, help='controller parameter file to write')
+    parser.add_argument('--kind', default='ninode', choices=KINDS, help='controller family (default ninode)')
+    parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
+    parser.add_argument('--m', type=int, default=None,
+                        help='controller state size m >= n (ninode, linear_ni; default 6)')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='ninode: the stiffness-scaled variant (docs/model.md §5; design_stiffness = the '
+                        'plant\'s K)')
+
+
+def run(args) -> int:
+    configure_jax()
+
+    try:
+        chain = load_chain(args.plant)
+    except ChainDescriptionError as e:
+        print(f'ninode init: {e}', file=sys.stderr)
+        return 2
+    config = {'n': chain.n}
+    if args.m is not None:
+        if args.kind not in KINDS_WITH_M:
+            print(f'ninode init: --m does not apply to {args.kind} (ppf: m = 2n; lstm: state = 2 * hidden)',
+                  file=sys.stderr)
+            return 2
+        config['m'] = args.m
+    if args.stiffness_scaled:
+        if args.kind != 'ninode':
+            print(f'ninode init: --stiffness-scaled is for --kind ninode, not {args.kind}', file=sys.stderr)
+            return 2
+        config.update(STIFFNESS_SCALED)
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
+    try:
+        params = init_controller(args.kind, config, args.seed, eta, stiffness)
+        save_controller(args.out, params, plant=chain, metadata={'created_by': 'ninode init', 'seed': args.seed})
+    except (ValueError, ControllerFileError) as e:
+        print(f'ninode init: {e}', file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f'ninode init: cannot write {args.out} ({e.strerror})', file=sys.stderr)
+        return 2
+    cert = certificate(params, eta, stiffness)
+    summary = 'no certificate (no stability guarantee)' if cert is None else \
+        (f'{cert.constant} = {cert.eta:.6f}, gamma = {cert.gamma:.6f}, mu_hi = {cert.mu_hi:.6f}, '
+         f'margin = {cert.margin:.6f}')
+    print(f'wrote {args.out}: {args.kind} controller (seed {args.seed}); {summary}')
+    return 0

@@ -1,0 +1,141 @@
+"""`ninode train`: train one controller on the closed-loop cost and write it as a ROS 2 parameter file.
+
+    ninode train --plant params/plant_3mass.yaml --kind ninode --r 1.0 --steps 400 --seed 0 \
+        --out params/ninode_3mass_r1.yaml --checkpoint-dir /tmp/ckpt [--resume] [--config CONFIG.yaml]
+
+Initial states: q0 = r (1, 2, ..., n), v0 = 0 for each --r (several --r train one controller on all of them), or the
+plant file's initial state when --r is not given. CONFIG.yaml may hold `controller:` (the family's config fields,
+merged over the defaults of engine.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
+engine.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
+weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
+--stiffness-scaled (ninode only) trains the stiffness-scaled variant (docs/model.md §5): controller config
+`design_stiffness: plant`, the plant's stiffness matrix as the design stiffness.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers, ninode
+from ninode_ros.model.certificate import describe
+from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.training import engine, offline
+from plant_sim.chain import load_chain
+from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
+from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--plant', help='plant parameter file (node plant, namespace chain); required unless '
+                        '--from-mcap')
+    parser.add_argument('--kind', choices=['ninode', 'linear_ni', 'ppf', 'lstm'], help='required unless --from-mcap')
+    parser.add_argument('--init', type=Path, default=None,
+                        help='with --from-mcap: the controller to start from (default: the one the first session ran)')
+    parser.add_argument('--r', type=float, nargs='+', default=None,
+                        help='initial-state scale(s): q0 = r (1, 2, ..., n); default: the plant file\'s initial state')
+    parser.add_argument('--config', default=None, help='YAML with optional `controller:` and `training:` mappings')
+    parser.add_argument('--steps', type=int, default=None, help='gradient steps (overrides the config)')
+    parser.add_argument('--lr', type=float, default=None, help='peak learning rate (overrides the config)')
+    parser.add_argument('--horizon', type=int, default=None, help='rollout length in steps (default 5000 = 10 s)')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the initial weights')
+    parser.add_argument('--stiffness-scaled', action='store_true',
+                        help='ninode: the stiffness-scaled variant (docs/model.md §5), certified against the plant\'s '
+                        'stiffness matrix (design_stiffness: plant)')
+    parser.add_argument('--out', required=True, help='output controller parameter file')
+    parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')
+    parser.add_argument('--resume', action='store_true', help='continue from the checkpoint in --checkpoint-dir')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    offline.add_from_mcap_arguments(parser)
+
+
+class TrainConfigError(ValueError):
+    """A --config file that cannot be used; the message names the file and the problem."""
+
+
+def load_train_config_file(path) -> tuple[dict, dict]:
+    """(controller config overrides, training config overrides) from a YAML file (both optional mappings)."""
+    if path is None:
+        return {}, {}
+    try:        # bounded like a parameter file: size, nesting, list lengths, no aliases
+        data = read_file_bytes(path)
+        check_structure(data, path)
+        doc = yaml.safe_load(data.decode('utf-8')) or {}
+    except (ParameterFileError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise TrainConfigError(str(e).splitlines()[0][:300]) from None
+    if not isinstance(doc, dict) or set(doc) - {'controller', 'training'}:
+        raise TrainConfigError(f'{path}: expected a mapping with optional keys controller and training')
+    controller, training = doc.get('controller') or {}, doc.get('training') or {}
+    if not isinstance(controller, dict) or not isinstance(training, dict):
+        raise TrainConfigError(f'{path}: controller and training must be mappings')
+    return controller, training
+
+
+def run(args) -> int:
+    configure_jax()
+    if args.from_mcap:
+        return run_from_recordings(args)
+    if args.plant is None or args.kind is None:
+        print('ninode train: --plant and --kind are required (or train from recordings with --from-mcap)',
+              file=sys.stderr)
+        return 2
+
+    chain = load_chain(args.plant)
+    controller_overrides, training_overrides = load_train_config_file(args.config)
+    if args.stiffness_scaled:
+        if args.kind != 'ninode':
+            print('ninode train: --stiffness-scaled is for --kind ninode', file=sys.stderr)
+            return 2
+        controller_overrides = {**controller_overrides, **ninode.STIFFNESS_SCALED}
+    controller_config = engine.controller_config(args.kind, chain.n, controller_overrides)
+    train_values = {**engine.train_config_values(args.kind), **training_overrides}
+    for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):
+        if value is not None:
+            train_values[name] = value
+    config = engine.TrainConfig.from_dict(train_values)
+
+    if args.r is None:
+        q0s = np.array([chain.initial_positions])
+        v0s = np.array([chain.initial_velocities])
+    else:
+        q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
+        v0s = np.zeros_like(q0s)
+    arrays = chain_arrays(chain)
+    params = engine.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain),
+                                         stiffness=plant_stiffness(chain))
+    start = time.perf_counter()
+    params, history = engine.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
+                                     resume=args.resume, progress=not args.quiet,
+                                     description=f'train {args.kind}')
+    seconds = time.perf_counter() - start
+    results = [engine.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(q0s, v0s)]
+    metadata = {'trained_by': 'ninode train', 'seed': args.seed, 'steps': config.steps,
+                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'reading': config.reading,
+                'normaliser': config.normaliser, 'train_seconds': round(seconds, 3),
+                'initial_positions': [float(x) for x in q0s.ravel()],
+                'initial_velocities': [float(x) for x in v0s.ravel()],
+                'J': [j for j, _, _ in results], 'q_final_ratio': [ratio for _, ratio, _ in results]}
+    if args.r is not None:
+        metadata['r'] = [float(r) for r in args.r]
+    controller_file.save_controller(args.out, params, plant=chain, metadata=metadata)
+    cert = controllers.certificate(params, plant_eta(chain), plant_stiffness(chain))
+    for q0, (j, ratio, _) in zip(q0s, results):
+        print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
+    print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')
+    print(f'wrote {args.out} ({seconds:.1f} s of training, best step {history["best_step"]})')
+    return 0
+
+
+def run_from_recordings(args) -> int:
+    """`ninode train --from-mcap ...`: identify the plant from the sessions, fine-tune, write --out."""
+    _, training_overrides = load_train_config_file(args.config)
+    overrides = {**training_overrides, **{name: value for name, value in (('steps', args.steps),
+                 ('learning_rate', args.lr), ('horizon', args.horizon)) if value is not None}}
+    return offline.run_from_mcap(args.from_mcap, args.out, start_controller=args.init,
+                                          with_damping=not args.fixed_damping, plant_out=args.identified_plant,
+                                          progress=not args.quiet, train_overrides=overrides)

@@ -1,0 +1,122 @@
+"""The sampled-data closed loop (controller + chain) and its quadratic cost: THE rollout used everywhere.
+
+Per step k (zero-order hold, controller period = plant timestep h):
+    read q_k;  (x2_{k+1}, u_k) = step(params, x2_k, q_k, z, h);  (q, v)_{k+1} = plant_step(q_k, v_k, u_k)
+Cost (paper eq. (loss)):  J = sum_{k=0}^{N-1} x_{k+1}^T Q x_{k+1} + u_k^T R u_k  with x = (q, qdot) by default
+(Q = q_weight I, R = r_weight I), or x = (q, p), p = M qdot, with reading='qp'.
+
+Training, the experiment, the LQR reference, the ROS lockstep test and replay all go through `simulate` (the one
+scan over plant_step) and `cost`; the open-loop reference drives the same plant_step with a force sequence
+(`open_loop_trajectory`). Everything here is a pure JAX function: jit it with
+`n_steps` static (see `rollout_jit`), vmap it over initial states (`rollout_batch`), differentiate it w.r.t. params.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from ninode_ros.model import controllers
+from ninode_ros.model.objective import Trajectory
+from plant_sim.dynamics import ChainArrays, plant_step
+
+
+def simulate(policy: Callable, policy_state0, chain: ChainArrays, q0, v0, n_steps: int,
+             checkpoint_every: int = 0) -> Trajectory:
+    """Run `policy(state, q, v) -> (state_next, force)` against the chain for n_steps (lax.scan over plant_step).
+
+    The policy is called with the measured state before the plant moves and its force is held for one timestep.
+    `checkpoint_every` > 0 (a divisor of n_steps) rematerialises the forward pass in blocks of that many steps during
+    reverse-mode differentiation (memory ~ n_steps/block + block instead of n_steps); values are identical.
+    """
+    q0 = jnp.asarray(q0, float)
+    v0 = jnp.asarray(v0, float)
+
+    def body(carry, _):
+        state, q, v = carry
+        state_next, force = policy(state, q, v)
+        q_next, v_next = plant_step(chain, q, v, force)
+        return (state_next, q_next, v_next), Trajectory(q_next, v_next, force, state_next)
+
+    carry0 = (policy_state0, q0, v0)
+    if checkpoint_every and checkpoint_every < n_steps:
+        if n_steps % checkpoint_every:
+            raise ValueError(f'checkpoint_every={checkpoint_every} must divide n_steps={n_steps}')
+
+        @jax.checkpoint
+        def block(carry, _):
+            return jax.lax.scan(body, carry, None, length=checkpoint_every)
+
+        _, traj = jax.lax.scan(block, carry0, None, length=n_steps // checkpoint_every)
+        return jax.tree.map(lambda a: a.reshape((n_steps,) + a.shape[2:]), traj)
+    _, traj = jax.lax.scan(body, carry0, None, length=n_steps)
+    return traj
+
+
+def controller_policy(params, z=None, h: float | None = None, chain: ChainArrays | None = None,
+                      substeps: int = 1):
+    """The position-feedback policy of a controller: (x2, q, v) -> controllers.step(prepared, x2, q, z, h).
+
+    The controller only sees q (v is ignored). `controllers.prepare` (the weight-only work: the NINODE's Cayley maps,
+    the linear controllers' matrices) runs once here, outside the scan, instead of once per step: identical numbers,
+    ~6x less time for a NINODE gradient through 5000 steps. Gradients flow through it to params.
+    substeps > 1 (a diagnostic) advances the controller by `substeps` steps of h/substeps per sample, q still held
+    for the whole sample and the force taken after the last one: J barely changing with it shows that a trained
+    controller's performance is that of its continuous-time dynamics, not an artefact of the step size.
+    """
+
+    if h is None:
+        h = chain.timestep
+    prepared = controllers.prepare(params)
+
+    def policy(x2, q, v):
+        del v  # NI controllers (and the LSTM baseline) only see the measured positions
+        if substeps == 1:
+            return controllers.step(prepared, x2, q, z, h)
+        x2, force = controllers.step(prepared, x2, q, z, h / substeps)
+        return jax.lax.fori_loop(1, substeps, lambda _, c: controllers.step(prepared, c[0], q, z, h / substeps),
+                                 (x2, force))
+
+    return policy
+
+
+def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = None, z=None,
+            checkpoint_every: int = 0, substeps: int = 1) -> Trajectory:
+    """The closed loop of a controller (ControllerParams) and the chain from (q0, v0, x2_0 = 0) over n_steps.
+
+    h is the controller's step (defaults to the plant timestep; the loop is designed for h = timestep, ZOH). z is the
+    optional extra controller input, held constant (None when unused). checkpoint_every: see `simulate`;
+    substeps: see `controller_policy` (1 = the experiment's loop).
+    """
+
+    q0 = jnp.asarray(q0, float)
+    if q0.shape != (params.config.n,):
+        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    policy = controller_policy(params, z, h, chain, substeps)
+    return simulate(policy, controllers.initial_state(params), chain, q0, v0, n_steps, checkpoint_every)
+
+
+rollout_jit = jax.jit(rollout, static_argnames=('n_steps', 'h', 'checkpoint_every', 'substeps'))
+
+
+@partial(jax.jit, static_argnames=('n_steps', 'h', 'checkpoint_every'))
+def rollout_batch(params, chain: ChainArrays, q0s, v0s, n_steps: int, h: float | None = None, z=None,
+                  checkpoint_every: int = 0) -> Trajectory:
+    """`rollout` vmapped over initial states q0s, v0s of shape (B, n); every field gets a leading axis B."""
+    return jax.vmap(lambda q0, v0: rollout(params, chain, q0, v0, n_steps, h, z, checkpoint_every))(q0s, v0s)
+
+
+def open_loop_trajectory(chain: ChainArrays, q0, v0, forces) -> Trajectory:
+    """The chain driven by a fixed force sequence (N, n), as a Trajectory (x2 empty): the same plant_step per step,
+    with the forces scanned as inputs (so the gradient w.r.t. the forces costs O(N), not O(N^2))."""
+    forces = jnp.asarray(forces, float)
+
+    def body(carry, force):
+        q, v = carry
+        q_next, v_next = plant_step(chain, q, v, force)
+        return (q_next, v_next), (q_next, v_next)
+
+    _, (qs, vs) = jax.lax.scan(body, (jnp.asarray(q0, float), jnp.asarray(v0, float)), forces)
+    return Trajectory(qs, vs, forces, jnp.zeros(forces.shape[:-1] + (0,)))

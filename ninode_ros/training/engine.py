@@ -1,0 +1,409 @@
+"""Training controllers on the closed-loop cost by backpropagation through the whole 5000-step rollout.
+
+    loss(params) = mean_i J_i(params) / J_norm,i,   J_i = objective.cost(closed_loop.rollout(params, chain, q0_i,
+    v0_i))
+
+over a set of initial states (the experiment uses one state per controller), normalised by the zero-control cost
+J_open (default), by r^2 = |q0|^2/|(1,2,3)|^2, or not at all; the history records the raw J. Optimiser: Adam with a
+linear-warmup + cosine-decay learning rate and global-norm gradient clipping (optax); a step whose loss or gradient
+is not finite is undone and retried at half the length (member_step). The returned params are the best seen (lowest
+loss at an evaluated step).
+
+Every certified family (ninode, linear_ni, ppf) is certified for every weight value, so training is unconstrained
+in the weights and every iterate is certified; `train` re-checks the certificate of what it returns.
+
+`train_population` trains P independent controllers (same kind and config, each with its own initial states,
+optimiser state and clipping) in one vmapped computation: on a CPU the per-step work of one small controller is
+overhead-bound, so P of them cost far less than P times one. `train` is the population of one.
+
+Reproducibility: the computation is deterministic (no sampling), so a run is fixed by the initial params (seeded),
+the initial states and the TrainConfig. Checkpoints (npz: params, optimiser state, best params, step, history) are
+written every `checkpoint_every` steps and at the end; resuming from one gives the same result as an uninterrupted
+run (test_training checks it bit for bit).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from ninode_ros.model import certificate, controllers, ninode, objective
+from ninode_ros.training import closed_loop
+from plant_sim.dynamics import ChainArrays, plant_eta, plant_stiffness
+
+NORMALISERS = ('open_loop', 'r2', 'none')
+CHECKPOINT_NAME = 'checkpoint.npz'
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """steps: gradient steps; learning_rate: peak Adam rate, reached after warmup_steps, then cosine decay to
+    learning_rate * end_lr_fraction at `steps`; clip_norm: global gradient-norm clip; horizon: rollout length (5000
+    = 10 s at h = 2 ms); normaliser: 'open_loop' | 'r2' | 'none'; q_weight, r_weight, reading: the cost
+    (objective.cost);
+    remat_block: rematerialise the rollout in blocks of this many steps (0: store everything); checkpoint_every:
+    gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given)."""
+
+    steps: int = 500
+    learning_rate: float = 1e-2
+    warmup_steps: int = 20
+    end_lr_fraction: float = 0.02
+    clip_norm: float = 1.0
+    horizon: int = 5000
+    normaliser: str = 'open_loop'
+    q_weight: float = 1.0
+    r_weight: float = 0.1
+    reading: str = 'qv'
+    remat_block: int = 0
+    checkpoint_every: int = 0
+
+    def __post_init__(self):
+        if self.steps < 0 or self.horizon < 1 or self.warmup_steps < 0:
+            raise ValueError(f'train config: need steps >= 0, horizon >= 1, warmup_steps >= 0, got {self}')
+        if not (self.learning_rate > 0 and self.clip_norm > 0 and 0 < self.end_lr_fraction <= 1):
+            raise ValueError('train config: learning_rate, clip_norm > 0 and 0 < end_lr_fraction <= 1 required')
+        if self.normaliser not in NORMALISERS:
+            raise ValueError(f'train config: normaliser = {self.normaliser!r}; allowed {list(NORMALISERS)}')
+        if self.reading not in objective.READINGS:
+            raise ValueError(f'train config: reading = {self.reading!r}; allowed {list(objective.READINGS)}')
+
+    @classmethod
+    def from_dict(cls, values: dict) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f'train config: unknown field(s) {unknown}; known: {sorted(known)}')
+        return cls(**values)
+
+
+# The experiment's controller configurations (merged over the family defaults; `ninode train` uses them too).
+# NINODE: one MonLip sub-layer of width 8 in both BiLipNets and a 16-unit J/R network: ~2.5x faster gradients than
+# the family default ((16, 16), (32, 32)) at the same J after training (measured while tuning, see the report).
+DEFAULT_CONTROLLER_CONFIGS = {
+    'ninode': {'widths': (8,), 'jr_hidden': (16,)},
+    'linear_ni': {},
+    'ppf': {},
+    'lstm': {'hidden': 32},
+}
+# Initial NINODE scale s = exp(log_scale) (a weight: every value is certified). It sets the controller's bandwidth
+# (x2' scales with s^2); from s = 1 training spends most of its steps speeding the controller up (at r = 1 after 100
+# steps: J = 1.8e5 from log_scale 0, 4.4e4 from 1, 2.8e4 from 2, 1.8e4 from 3; log_scale 4 diverged).
+# Named controllers (benchmarks, demo): name -> (family, config overrides merged over DEFAULT_CONTROLLER_CONFIGS).
+NAMED_CONTROLLERS = {'ninode': ('ninode', {}), 'ninode_scaled': ('ninode', dict(ninode.STIFFNESS_SCALED)),
+                     'linear_ni': ('linear_ni', {}), 'ppf': ('ppf', {}), 'lstm': ('lstm', {})}
+INITIAL_LOG_SCALE = {'ninode': 2.5}
+DEFAULT_TRAIN_CONFIGS = {
+    'ninode': {'steps': 500, 'learning_rate': 0.04, 'warmup_steps': 20},
+    'linear_ni': {'steps': 500, 'learning_rate': 0.1, 'warmup_steps': 20},
+    'ppf': {'steps': 500, 'learning_rate': 0.1, 'warmup_steps': 20},
+    'lstm': {'steps': 500, 'learning_rate': 0.01, 'warmup_steps': 20},
+}
+
+
+def paper_direction(n: int) -> np.ndarray:
+    """(1, 2, ..., n): q0 = r (1, 2, 3) stretches every spring of the chain by r."""
+    return np.arange(1.0, n + 1.0)
+
+
+def controller_config(kind: str, n: int, overrides: dict | None = None) -> dict:
+    """The config dict for controllers.init_controller: n, the experiment's defaults, then `overrides`."""
+    return {'n': n, **DEFAULT_CONTROLLER_CONFIGS[kind], **(overrides or {})}
+
+
+def train_config_values(kind: str) -> dict:
+    return dict(DEFAULT_TRAIN_CONFIGS[kind])
+
+
+def initial_controller(kind: str, config: dict, seed: int, eta: float, log_scale: float | None = None,
+                       stiffness=None):
+    """controllers.init_controller with seed `seed`, and for the NINODE the initial scale log_scale (default
+    INITIAL_LOG_SCALE; the certificate does not depend on it: gamma and mu_hi scale together). stiffness: the plant's
+    stiffness matrix, for a config with design_stiffness."""
+
+    params = controllers.init_controller(kind, config, seed, eta, stiffness)
+    if log_scale is None:
+        log_scale = INITIAL_LOG_SCALE.get(kind)
+    if log_scale is not None:
+        if 'log_scale' not in params.weights:
+            raise ValueError(f'{kind}: has no log_scale weight')
+        weights = dict(params.weights)
+        weights['log_scale'] = jnp.asarray(float(log_scale))
+        params = controllers.ControllerParams(params.kind, params.config, weights)
+    return params
+
+
+def learning_rate_schedule(config: TrainConfig):
+    """Linear warmup from 0 to learning_rate over warmup_steps, cosine decay to end_lr_fraction * learning_rate."""
+    total = max(config.steps, config.warmup_steps + 1)
+    return optax.warmup_cosine_decay_schedule(0.0, config.learning_rate, config.warmup_steps, total,
+                                              config.learning_rate * config.end_lr_fraction)
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """clip_by_global_norm -> Adam(schedule). (Non-finite steps are handled by the training loop: see member_step.)"""
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(learning_rate_schedule(config)))
+
+
+def initial_state_arrays(initial_states, n: int):
+    """(q0s, v0s) of shape (B, n) from q0s (B, n) / (n,) or a pair (q0s, v0s); v0 defaults to 0."""
+    if isinstance(initial_states, tuple):
+        q0s, v0s = initial_states
+    else:
+        q0s, v0s = initial_states, None
+    q0s = np.atleast_2d(np.asarray(q0s, float))
+    v0s = np.zeros_like(q0s) if v0s is None else np.atleast_2d(np.asarray(v0s, float))
+    if q0s.shape[1] != n or v0s.shape != q0s.shape:
+        raise ValueError(f'initial states must have shape (B, {n}), got q0 {q0s.shape}, v0 {v0s.shape}')
+    return q0s, v0s
+
+
+def zero_control_cost(chain: ChainArrays, q0, v0, horizon: int, q_weight=1.0, r_weight=0.1, reading='qv') -> float:
+    """J of the uncontrolled chain (all forces 0): the 'zero' row and the default normaliser."""
+    traj = closed_loop.open_loop_trajectory(chain, q0, v0, jnp.zeros((horizon, np.shape(q0)[-1])))
+    return float(objective.cost(traj, jnp.asarray(chain.masses), q_weight, r_weight, reading))
+
+
+def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray:
+    """The per-initial-state loss normaliser J_norm,i (see TrainConfig.normaliser)."""
+    if config.normaliser == 'none':
+        return np.ones(len(q0s))
+    if config.normaliser == 'r2':
+        direction = paper_direction(q0s.shape[1])
+        return np.array([(q0 @ q0 + v0 @ v0) / (direction @ direction) for q0, v0 in zip(q0s, v0s)])
+    return np.array([zero_control_cost(chain, q0, v0, config.horizon, config.q_weight, config.r_weight,
+                                       config.reading) for q0, v0 in zip(q0s, v0s)])
+
+
+def rollout_costs(params, chain: ChainArrays, q0s, v0s, config: TrainConfig):
+    """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost."""
+    traj = jax.vmap(lambda q0, v0: closed_loop.rollout(params, chain, q0, v0, config.horizon,
+                                                       checkpoint_every=config.remat_block))(q0s, v0s)
+    return objective.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+
+
+def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
+    costs = rollout_costs(params, chain, q0s, v0s, config)
+    return jnp.mean(costs / norms), costs
+
+
+class MemberState(NamedTuple):
+    """One population member's training state (a pytree; the checkpoint holds every leaf).
+
+    params/opt_state: current iterate; previous_*: the iterate before the last step (the rollback point);
+    best_params/best_loss: the lowest-loss params evaluated so far (what training returns); step_scale: multiplies
+    every Adam update, halved at each rollback."""
+
+    params: object
+    opt_state: object
+    previous_params: object
+    previous_opt_state: object
+    best_params: object
+    best_loss: jnp.ndarray
+    step_scale: jnp.ndarray
+
+
+def _tree_where(condition, on_true, on_false):
+    return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
+
+
+def member_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """One member's training step: MemberState -> (MemberState', loss, costs, grad_norm, finite).
+
+    loss/costs are those of the params before the step. When the loss or gradient is not finite (the rollout or its
+    gradient blew up: BPTT through 5000 steps can explode where the controller's sampled dynamics get stiff), the
+    step is undone: params and optimiser state go back to the previous iterate and step_scale is halved, so the
+    retried step is half as long (deterministic, so resuming from a checkpoint still reproduces the run)."""
+    optimizer = make_optimizer(config)
+    (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(state.params, chain, q0s, v0s, norms,
+                                                                           config)
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
+    updates, opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
+    stepped = optax.apply_updates(state.params, jax.tree.map(lambda u: state.step_scale * u, updates))
+    better = jnp.isfinite(loss) & (loss < state.best_loss)
+    new_state = MemberState(
+        params=_tree_where(finite, stepped, state.previous_params),
+        opt_state=_tree_where(finite, opt_state, state.previous_opt_state),
+        previous_params=_tree_where(finite, state.params, state.previous_params),
+        previous_opt_state=_tree_where(finite, state.opt_state, state.previous_opt_state),
+        best_params=_tree_where(better, state.params, state.best_params),
+        best_loss=jnp.where(better, loss, state.best_loss),
+        step_scale=jnp.where(finite, state.step_scale, 0.5 * state.step_scale))
+    return new_state, loss, costs, grad_norm, finite
+
+
+@partial(jax.jit, static_argnames=('config',))
+def population_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """member_step for every member (leading axis of state, q0s, v0s, norms), jitted once per config and shapes."""
+    return jax.vmap(member_step, in_axes=(0, None, 0, 0, 0, None))(state, chain, q0s, v0s, norms, config)
+
+
+@partial(jax.jit, static_argnames=('config',))
+def population_loss(params, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+    """(loss, costs) of every member's params (no gradient)."""
+    return jax.vmap(loss_and_costs, in_axes=(0, None, 0, 0, 0, None))(params, chain, q0s, v0s, norms, config)
+
+
+def initial_member_state(params, config: TrainConfig) -> MemberState:
+    """The state before the first step. Every leaf is made strongly typed (initialisers may return weakly typed
+    arrays), so that the state a step returns has the same signature as the one it took: population_step compiles
+    once, not once per changed leaf."""
+    opt_state = make_optimizer(config).init(params)
+    state = MemberState(params, opt_state, params, opt_state, params, jnp.asarray(jnp.inf), jnp.asarray(1.0))
+    return jax.tree.map(lambda leaf: jnp.asarray(leaf, dtype=jnp.asarray(leaf).dtype), state)
+
+
+def stack(trees):
+    """A list of pytrees with equal structure -> one pytree with a leading population axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def unstack(tree, size: int):
+    return [jax.tree.map(lambda leaf, i=i: leaf[i], tree) for i in range(size)]
+
+
+def _save_checkpoint(path: Path, step: int, state, histories) -> None:
+    """npz of every leaf of `state` (params, opt_state, best params, best loss), the step and the histories (json)."""
+    leaves = jax.tree.leaves(state)
+    arrays = {f'leaf_{i}': np.asarray(leaf) for i, leaf in enumerate(leaves)}
+    tmp = path.with_suffix('.tmp.npz')
+    np.savez(tmp, step=np.asarray(step), n_leaves=np.asarray(len(leaves)),
+             histories=np.asarray(json.dumps(histories)), **arrays)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, template):
+    """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure and shapes."""
+    with np.load(path) as data:
+        leaves_t, treedef = jax.tree.flatten(template)
+        if int(data['n_leaves']) != len(leaves_t):
+            raise ValueError(f'{path}: checkpoint has {int(data["n_leaves"])} arrays, this run needs {len(leaves_t)} '
+                             '(different controller kind, config or population?)')
+        leaves = []
+        for i, leaf_t in enumerate(leaves_t):
+            leaf = data[f'leaf_{i}']
+            if leaf.shape != np.shape(leaf_t):
+                raise ValueError(f'{path}: array {i} has shape {leaf.shape}, this run needs {np.shape(leaf_t)}')
+            leaves.append(jnp.asarray(leaf, dtype=jnp.asarray(leaf_t).dtype))
+        return int(data['step']), jax.tree.unflatten(treedef, leaves), json.loads(str(data['histories']))
+
+
+def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
+                     checkpoint_dir=None, resume: bool = False, progress: bool = True, description: str = 'train',
+                     stop_at: int | None = None):
+    """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
+
+    stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
+    interruption would; a later call with resume=True and the same arguments continues to config.steps.
+
+    Returns (params_list, histories): each member's best params and its history, a dict of lists 'step', 'loss'
+    (normalised), 'J' (raw J per initial state), 'grad_norm', 'finite' (False: the step was undone), 'learning_rate'
+    (nominal, at the loop step), 'step_scale' (see member_step),
+    'seconds' (wall time since the start, across resumes), plus 'best_loss', 'best_step', 'final_J',
+    'normalisers', 'rollbacks'.
+    """
+
+    size = len(params_list)
+    if size == 0 or len(initial_states_list) != size:
+        raise ValueError('train_population: need one set of initial states per controller')
+    n = params_list[0].config.n
+    states = [initial_state_arrays(s, n) for s in initial_states_list]
+    if len({s[0].shape for s in states}) != 1:
+        raise ValueError('train_population: every member needs the same number of initial states')
+    q0s = jnp.asarray(np.stack([s[0] for s in states]))
+    v0s = jnp.asarray(np.stack([s[1] for s in states]))
+    norms = jnp.asarray(np.stack([normalisers(chain, s[0], s[1], config) for s in states]))
+
+    state = jax.vmap(lambda p: initial_member_state(p, config))(stack(params_list))
+    histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'finite': [], 'learning_rate': [],
+                  'step_scale': [], 'seconds': []} for _ in range(size)]
+    start_step, seconds_before = 0, 0.0
+    checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    if checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+        if resume and checkpoint.exists():
+            start_step, state, histories = _load_checkpoint(checkpoint, state)
+            seconds_before = histories[0]['seconds'][-1] if histories[0]['seconds'] else 0.0
+
+    schedule = learning_rate_schedule(config)
+    started = time.perf_counter()
+    end_step = config.steps if stop_at is None else min(stop_at, config.steps)
+    bar = tqdm(range(start_step, end_step), desc=description, disable=not progress, dynamic_ncols=True,
+               initial=start_step, total=config.steps)
+    for step in bar:
+        scales = np.asarray(state.step_scale)
+        state, loss, costs, grad_norm, finite = population_step(state, chain, q0s, v0s, norms, config)
+        loss, costs, grad_norm, finite = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm), np.asarray(finite)
+        elapsed = seconds_before + time.perf_counter() - started
+        for i, history in enumerate(histories):
+            history['step'].append(step)
+            history['loss'].append(float(loss[i]))
+            history['J'].append([float(c) for c in costs[i]])
+            history['grad_norm'].append(float(grad_norm[i]))
+            history['finite'].append(bool(finite[i]))
+            history['learning_rate'].append(float(schedule(step)))
+            history['step_scale'].append(float(scales[i]))
+            history['seconds'].append(elapsed)
+        bar.set_postfix_str('J=' + ','.join(f'{np.mean(c):.4g}' for c in costs))
+        if checkpoint is not None and config.checkpoint_every and (step + 1) % config.checkpoint_every == 0:
+            _save_checkpoint(checkpoint, step + 1, state, histories)
+    bar.close()
+    if checkpoint is not None:
+        _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
+
+    # The last iterate has not been evaluated yet: one more evaluation decides between it and the best so far.
+    final_loss, final_costs = population_loss(state.params, chain, q0s, v0s, norms, config)
+    better = jnp.isfinite(final_loss) & (final_loss < state.best_loss)
+    best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+                               state.best_params, state.params)
+    best_loss = jnp.where(better, final_loss, state.best_loss)
+
+    members = unstack(best_params, size)
+    check_certificates(members, chain)
+    for i, history in enumerate(histories):
+        losses = np.asarray(history['loss'] + [float(final_loss[i])])
+        finite = np.where(np.isfinite(losses), losses, np.inf)
+        history['best_loss'] = float(best_loss[i])
+        history['best_step'] = int(np.argmin(finite)) if np.isfinite(finite).any() else -1
+        history['final_J'] = [float(c) for c in np.asarray(final_costs[i])]
+        history['normalisers'] = [float(x) for x in np.asarray(norms[i])]
+        history['rollbacks'] = int(sum(1 for finite in history['finite'] if not finite))
+    return members, histories
+
+
+def check_certificates(members, chain: ChainArrays) -> None:
+    """Raise certificate.CertificateError if a trained controller of a certified kind is not certified."""
+
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
+    for params in members:
+        if params.kind not in certificate.UNCERTIFIED_KINDS:
+            certificate.check_certificate(params, eta, stiffness)
+
+
+def train(params, chain: ChainArrays, initial_states, config: TrainConfig = TrainConfig(), checkpoint_dir=None,
+          resume: bool = False, progress: bool = True, description: str = 'train', stop_at: int | None = None):
+    """Train one controller on the mean normalised cost over `initial_states`; returns (best params, history).
+    initial_states: q0s (B, n) (v0 = 0) or a pair (q0s, v0s). See train_population for the rest."""
+    members, histories = train_population([params], chain, [initial_states], config, checkpoint_dir, resume,
+                                          progress, description, stop_at)
+    return members[0], histories[0]
+
+
+def evaluate(params, chain: ChainArrays, q0, v0=None, config: TrainConfig = TrainConfig()):
+    """(J, q_final_ratio, trajectory) of one controller from one initial state (no gradient)."""
+    q0 = jnp.asarray(q0, float)
+    v0 = jnp.zeros_like(q0) if v0 is None else jnp.asarray(v0, float)
+    traj = closed_loop.rollout_jit(params, chain, q0, v0, n_steps=config.horizon)
+    j = objective.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+    return float(j), float(objective.q_final_ratio(traj, q0)), traj

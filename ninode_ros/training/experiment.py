@@ -1,0 +1,257 @@
+"""`ninode experiment paper --out DIR [--quick]`: the paper's comparison (docs/model.md §8), every controller at
+every r.
+
+For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
+J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
+
+* ninode, linear_ni, ppf, lstm: trained on J at that r (one controller per r; `inits` initialisations per r
+  trained side by side in one vmapped population, the best kept), certified kinds checked after training;
+* lqr_full_state: discrete LQR on the linearised plant (sees q and qdot), run on the nonlinear chain;
+* open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
+* zero: no control.
+
+Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
+trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
+`--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
+`--stiffness-scaled` trains the stiffness-scaled NINODE (docs/model.md §5, certified against the plant's stiffness
+matrix) in place of the paper's; results/paper_stiffness_scaled/ holds that full run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from ninode_ros.files import controller_file
+from ninode_ros.model import controllers, objective
+from ninode_ros.model.ninode import STIFFNESS_SCALED
+from ninode_ros.sessions import plots
+from ninode_ros.training import closed_loop, engine, lqr, open_loop
+from plant_sim.chain import paper_chain
+from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
+
+PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
+TRAINED_KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
+REFERENCE_ROWS = ('lqr_full_state', 'open_loop_optimum', 'zero')
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
+    engine.DEFAULT_TRAIN_CONFIGS), the initialisations per r (seed, NINODE initial log_scale: None = the default
+    engine.INITIAL_LOG_SCALE; ignored by the other kinds), the open-loop optimiser's iteration cap, and whether the
+    NINODE is the stiffness-scaled variant (docs/model.md §5; controller config design_stiffness = the plant's K)."""
+
+    r_values: tuple[float, ...] = PAPER_R
+    kinds: tuple[str, ...] = TRAINED_KINDS
+    train_overrides: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+    inits: tuple[tuple[int, float | None], ...] = ((0, 2.5), (1, 2.5), (2, 3.0))
+    open_loop_iterations: int = 3000
+    trajectory_r: float = 1.0
+    substep_check: int = 16
+    stiffness_scaled: bool = False
+
+    def train_values(self, kind: str) -> dict:
+
+        values = engine.train_config_values(kind)
+        values.update(dict(dict(self.train_overrides).get(kind, ())))
+        return values
+
+    def controller_overrides(self, kind: str) -> dict:
+
+        return dict(STIFFNESS_SCALED) if kind == 'ninode' and self.stiffness_scaled else {}
+
+
+FULL_PLAN = Plan()
+QUICK_PLAN = Plan(
+    r_values=(0.25, 1.0),
+    train_overrides=tuple((kind, (('steps', 40), ('warmup_steps', 5)) + ((('learning_rate', 0.06),) if kind == 'ninode'
+                                                                    else ())) for kind in TRAINED_KINDS),
+    inits=((0, 2.5),),
+    open_loop_iterations=300,
+    substep_check=0,
+)
+
+
+def _r_name(r: float) -> str:
+    return f'{r:g}'.replace('.', 'p')
+
+
+def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,
+                   command: str | None = None) -> list[dict]:
+    """Run the plan, write every output into out_dir, return the rows (also in results.json)."""
+
+
+    started = time.perf_counter()
+    out_dir = Path(out_dir)
+    (out_dir / 'params').mkdir(parents=True, exist_ok=True)
+    chain = paper_chain() if chain is None else chain
+    arrays = chain_arrays(chain)
+    eta, stiffness = plant_eta(chain), plant_stiffness(chain)
+    n = chain.n
+    direction = engine.paper_direction(n)
+    rows: list[dict] = []
+    trajectories: dict = {}
+    timings: dict = {'command': command}
+
+    def add_row(r, name, j, ratio, seconds=None, params_file=None, **extra):
+        rows.append({'r': float(r), 'controller': name, 'J': float(j), 'q_final_ratio': float(ratio),
+                     'train_seconds': None if seconds is None else float(seconds), 'params_file': params_file,
+                     **extra})
+
+    # references: zero control, LQR, open-loop optimum
+    solution = lqr.solve_lqr(arrays)
+    timings['open_loop_seconds'] = 0.0
+    horizon = engine.TrainConfig().horizon
+    for r in plan.r_values:
+        q0, v0 = jnp.asarray(r * direction), jnp.zeros(n)
+        zero = closed_loop.open_loop_trajectory(arrays, q0, v0, jnp.zeros((horizon, n)))
+        add_row(r, 'zero', objective.cost(zero), objective.q_final_ratio(zero, q0))
+        lqr_traj = lqr.lqr_rollout_jit(solution, arrays, q0, v0, n_steps=horizon)
+        add_row(r, 'lqr_full_state', objective.cost(lqr_traj), objective.q_final_ratio(lqr_traj, q0),
+                spectral_radius=float(np.max(np.abs(np.linalg.eigvals(lqr.closed_loop_matrix(solution))))))
+        result = open_loop.optimise_forces(arrays, q0, v0, horizon, max_iterations=plan.open_loop_iterations)
+        timings['open_loop_seconds'] += result.seconds
+        ol_traj = closed_loop.open_loop_trajectory(arrays, q0, v0, result.forces)
+        add_row(r, 'open_loop_optimum', result.J, objective.q_final_ratio(ol_traj, q0), seconds=result.seconds,
+                iterations=result.iterations, grad_norm=result.grad_norm, warm_start_J=result.J_initial)
+        log(f'r = {r:g}: J_zero = {rows[-3]["J"]:.6g}, J_lqr = {rows[-2]["J"]:.6g}, J_open_loop_opt = {result.J:.6g} '
+            f'({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
+
+    # trained controllers: one population per kind (every r x every initialisation, trained side by side)
+    for kind in plan.kinds:
+        config = engine.TrainConfig.from_dict(plan.train_values(kind))
+        controller_config = engine.controller_config(kind, n, plan.controller_overrides(kind))
+        uses_log_scale = kind in engine.INITIAL_LOG_SCALE
+        members = [(r, seed, log_scale if uses_log_scale else None) for r in plan.r_values
+                   for seed, log_scale in plan.inits]
+        initial = [engine.initial_controller(kind, controller_config, seed, eta, log_scale, stiffness)
+                   for _, seed, log_scale in members]
+        # families with a deterministic initialisation (ppf) give identical members: train each distinct one once
+        distinct = {}
+        for index, ((r, _, _), params) in enumerate(zip(members, initial)):
+            distinct.setdefault((r, controller_file.content_hash(params)), index)
+        kept = sorted(distinct.values())
+        members, initial = [members[i] for i in kept], [initial[i] for i in kept]
+        states = [np.array([r * direction]) for r, _, _ in members]
+        start = time.perf_counter()
+        trained, histories = engine.train_population(initial, arrays, states, config, progress=progress,
+                                                       description=f'{kind} x{len(members)}')
+        seconds = time.perf_counter() - start
+        timings[f'{kind}_train_seconds'] = seconds
+        timings[f'{kind}_steps'] = config.steps
+        timings[f'{kind}_population'] = len(members)
+        for r in plan.r_values:
+            candidates = []
+            for index, ((r_m, seed, log_scale), params, history) in enumerate(zip(members, trained, histories)):
+                if r_m == r:
+                    j, ratio, traj = engine.evaluate(params, arrays, r * direction, None, config)
+                    candidates.append((j if np.isfinite(j) else np.inf, index, seed, log_scale, params, ratio, traj,
+                                       history))
+            j, _, seed, log_scale, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
+            cert = controllers.certificate(params, eta, stiffness)
+            extra = {}
+            if plan.substep_check > 1 and cert is not None:
+                # the same controller integrated with plan.substep_check steps per sample (q still held): J should
+                # not move if the trained performance is that of the continuous-time controller
+                fine = closed_loop.rollout_jit(params, arrays, r * direction, np.zeros(n), n_steps=config.horizon,
+                                               substeps=plan.substep_check)
+                extra[f'J_controller_substeps_{plan.substep_check}'] = float(objective.cost(fine))
+            path = out_dir / 'params' / f'{kind}_r{_r_name(r)}.yaml'
+            controller_file.save_controller(path, params, plant=chain.with_initial_state(r * direction), metadata={
+                'trained_by': 'ninode experiment paper', 'r': float(r), 'seed': int(seed), 'steps': config.steps,
+                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'J': float(j),
+                'q_final_ratio': float(ratio), 'best_step': int(history['best_step']),
+                **({} if not uses_log_scale else {'initial_log_scale': float(
+                    engine.INITIAL_LOG_SCALE[kind] if log_scale is None else log_scale)})})
+            add_row(r, kind, j, ratio, seconds=seconds / len(plan.r_values),
+                    params_file=str(path.relative_to(out_dir)), seed=int(seed),
+                    certified=None if cert is None else bool(cert.holds),
+                    certificate_margin=None if cert is None else float(cert.margin),
+                    all_inits_J=[float(c[0]) for c in sorted(candidates, key=lambda c: c[1])], **extra)
+            if r == plan.trajectory_r:
+                trajectories[kind] = np.asarray(traj.q)
+        log(f'{kind}: ' + ', '.join(f'r = {row["r"]:g}: J = {row["J"]:.6g}' for row in rows
+                                    if row['controller'] == kind) + f' ({seconds:.0f} s for {len(members)} '
+                                                                    f'controllers x {config.steps} steps)')
+
+    timings['total_seconds'] = time.perf_counter() - started
+    write_outputs(out_dir, rows, timings, plan, chain, trajectories)
+    return rows
+
+
+def lower_bound(rows, r):
+    return next(row['J'] for row in rows if row['controller'] == 'open_loop_optimum' and row['r'] == r)
+
+
+def results_markdown(rows, timings, plan: Plan) -> str:
+    r_values = sorted({row['r'] for row in rows})
+    names = [k for k in TRAINED_KINDS if any(row['controller'] == k for row in rows)] + list(REFERENCE_ROWS)
+    by = {(row['r'], row['controller']): row for row in rows}
+    lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
+    if plan.stiffness_scaled:
+        lines += ['NINODE: the stiffness-scaled variant (docs/model.md §5): C2 = K_c^{1/2} C_bar2 with K_c = K, '
+                  'the plant\'s stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, '
+                  'eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (= 1 on this plant).', '']
+    lines += ['## Final cost J', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"]:.5g}' if (r, k) in by else '-' for k in names)
+                     + ' |')
+    lines += ['', '## J / J(open-loop optimum)', '', '| r | ' + ' | '.join(names) + ' |',
+              '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        bound = lower_bound(rows, r)
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"] / bound:.4g}' if (r, k) in by else '-'
+                                                 for k in names) + ' |')
+    lines += ['', '## |q(10 s)| / |q0|', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    for r in r_values:
+        lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["q_final_ratio"]:.3g}' if (r, k) in by else '-'
+                                                 for k in names) + ' |')
+    certified = [row for row in rows if row.get('certified') is not None]
+    substep_key = f'J_controller_substeps_{plan.substep_check}'
+    lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0'
+              + (', with eta_S for the NINODE)' if plan.stiffness_scaled else ')'), '']
+    if plan.substep_check > 1:
+        lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample '
+                  '(q held): a check that the trained performance is that of the continuous-time controller, not a '
+                  'step-size artefact.', '']
+    lines += ['| r | controller | certified | margin | J | J(substeps) | params file |',
+              '|---|---|---|---|---|---|---|']
+    for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
+        fine = f'{row[substep_key]:.6g}' if substep_key in row else '-'
+        lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '
+                     f'| {row["J"]:.6g} | {fine} | {row["params_file"]} |')
+    lines += ['', '## Run', '']
+    for kind in plan.kinds:
+        if f'{kind}_train_seconds' in timings:
+            per_r = timings[f'{kind}_population'] // len(plan.r_values)
+            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers trained side by side ({per_r} '
+                         f'initialisation(s) per r, the best per r kept) x {timings[f"{kind}_steps"]} gradient steps '
+                         f'in {timings[f"{kind}_train_seconds"]:.0f} s (train_seconds of a row = this / number of r)')
+    lines.append(f'- open-loop optimum (L-BFGS, <= {plan.open_loop_iterations} iterations per r): '
+                 f'{timings["open_loop_seconds"]:.0f} s')
+    lines.append(f'- total wall time: {timings["total_seconds"]:.0f} s on {platform.machine()} '
+                 f'({os.cpu_count()} CPUs)')
+    if timings.get('command'):
+        lines.append(f'- command: `{timings["command"]}`')
+    return '\n'.join(lines) + '\n'
+
+
+def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories) -> None:
+
+    (out_dir / 'results.json').write_text(json.dumps(rows, indent=1) + '\n')
+    (out_dir / 'timings.json').write_text(json.dumps(timings, indent=1) + '\n')
+    (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan))
+    q0 = plan.trajectory_r * np.arange(1.0, chain.n + 1.0)
+    shown = {k: trajectories[k] for k in ('lstm', 'ninode') if k in trajectories}
+    if shown:
+        plots.plot_trajectories(out_dir / 'trajectories.png', chain.timestep, q0, shown, plan.trajectory_r)
+    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows)
+
+

@@ -26,7 +26,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ninode_ros.ros.env import node_executable, ros_environment  # noqa: E402
+from ninode_ros.ros.env import claim_free_domain, default_domain_id, node_executable, ros_environment  # noqa: E402
 from ninode_ros.ros.session import SessionProcesses, node_commands, plant_controller_topics  # noqa: E402
 
 
@@ -59,11 +59,11 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def run(label, folder, plant_file, controller_file, mode, steps, timestep, record=False, prefix=None):
-    """One session; returns (steps per wall second, the controller's summary dict, CPU us per step per node)."""
+def run(label, folder, plant_file, controller_file, mode, steps, timestep, domain_id, record=False, prefix=None):
+    """One session on ROS_DOMAIN_ID `domain_id` (held by this process); returns (steps per wall second, the
+    controller's summary dict, CPU us per step per node)."""
     log_dir = folder / label
-    run.count = getattr(run, 'count', 0) + 1
-    env = ros_environment(domain_id=1 + (os.getpid() + run.count) % 100, log_dir=log_dir)
+    env = ros_environment(domain_id=domain_id, log_dir=log_dir)
     exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
     mcap = log_dir / 'session.mcap' if record else None
     commands = node_commands(exes, plant_file, controller_file, mcap, mode, steps * timestep, rate_hz=1.0 / timestep,
@@ -103,20 +103,24 @@ def main() -> int:
     args = parser.parse_args()
     os.environ.pop('ROS_DOMAIN_ID', None)
     chrt_ok = not args.no_chrt and subprocess.run(['chrt', '-f', '50', 'true'], capture_output=True).returncode == 0
-    with tempfile.TemporaryDirectory(prefix='bench_nodes_') as tmp:
+    # one domain for every run, held for the benchmark's lifetime (a lock file: no session, test or other benchmark
+    # on this machine takes it meanwhile), as `ninode session` holds its own
+    domain_id, domain_lock = claim_free_domain(default_domain_id())
+    with domain_lock, tempfile.TemporaryDirectory(prefix='bench_nodes_') as tmp:
         folder = Path(tmp)
         controller = args.controller or generated_controller(folder, args.plant)
         from plant_sim.chain import load_chain
         h = load_chain(args.plant).timestep
         print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} '
               '(figures scale with the load other processes put on the machine)')
-        rate, summary, cpu = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h)
+        rate, summary, cpu = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id)
         print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]; '
               f'{cpu_text(cpu)}')
         print(f'controller tick compute (lockstep):  p50 {1e6 * summary["compute_p50_s"]:5.0f} us, '
               f'p99 {1e6 * summary["compute_p99_s"]:5.0f} us, max {1e6 * summary["compute_max_s"]:5.0f} us '
               f'[target p99 <= 200 us]')
-        rate, _, cpu = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, record=True)
+        rate, _, cpu = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id,
+                           record=True)
         print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s; {cpu_text(cpu)}')
         for hz, target in ((500, '>= 99 %'), (1000, '>= 99.9 % with chrt')):
             timestep = 1.0 / hz
@@ -126,7 +130,7 @@ def main() -> int:
                 prefix = {'plant': ['chrt', '-f', '50'], 'controller': ['chrt', '-f', '50']} \
                     if priority != 'normal' else None
                 _, s, _ = run(f'rt{hz}_{priority[:4]}', folder, plant_file, controller, 'realtime', steps, timestep,
-                           prefix=prefix)
+                              domain_id, prefix=prefix)
                 print(f'realtime {hz:4d} Hz, {priority:10s}:   on time {100 * s["on_time_fraction"]:7.3f} % '
                       f'({s["late_ticks"]} late of {s["releases"]} releases), compute p99 '
                       f'{1e6 * s["compute_p99_s"]:.0f} us   [target {target}]')

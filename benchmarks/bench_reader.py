@@ -1,4 +1,4 @@
-"""Throughput of session_reader.read_session on a synthetic session written the way the recorder writes it.
+"""Throughput of sessions.reader.read_session on a synthetic session written the way the recorder writes it.
 
     .venv/bin/python benchmarks/bench_reader.py [--ticks 100000]
 

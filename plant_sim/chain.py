@@ -16,6 +16,7 @@ import numpy as np
 import yaml
 
 from ninode_ros.interface import PLANT_NODE
+from ninode_ros.text import clip
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 
 MIN_TIMESTEP = 1e-6
@@ -86,14 +87,14 @@ def _floats(name: str, value, n: int | None) -> tuple[float, ...]:
     """The entries of a list of doubles (floats or numpy floats; never a string, a bool or an integer, which a
     parameter file would have to spell as 1.0)."""
     if isinstance(value, (str, bytes, dict)) or not hasattr(value, '__len__'):
-        raise ChainDescriptionError(f'chain.{name}: expected a list of numbers, got {_short(value)}')
+        raise ChainDescriptionError(f'chain.{name}: expected a list of numbers, got {clip(repr(value), 80)}')
     if len(value) > MAX_MASSES:
         raise ChainDescriptionError(f'chain.{name}: {len(value)} entries, more than the {MAX_MASSES} masses a chain '
                                     'may have')
     for i, x in enumerate(value):
         if isinstance(x, (bool, int, str, bytes)) or not isinstance(x, (float, np.floating)):
             hint = ' (write doubles with a decimal point, e.g. 1.0)' if isinstance(x, int) else ''
-            raise ChainDescriptionError(f'chain.{name}[{i}] = {_short(x)}: expected a double{hint}')
+            raise ChainDescriptionError(f'chain.{name}[{i}] = {clip(repr(x), 80)}: expected a double{hint}')
     out = tuple(float(x) for x in value)
     if n is not None and len(out) != n:
         raise ChainDescriptionError(f'chain.{name}: has {len(out)} entries, expected {n} (one per mass)')
@@ -101,11 +102,6 @@ def _floats(name: str, value, n: int | None) -> tuple[float, ...]:
         if not math.isfinite(x):
             raise ChainDescriptionError(f'chain.{name}[{i}] = {x} is not finite')
     return out
-
-
-def _short(value, limit: int = 80) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + f'... ({len(text)} characters)'
 
 
 def validate(chain: ChainDescription) -> None:
@@ -147,14 +143,14 @@ def chain_from_dict(d: dict) -> ChainDescription:
     known = {f.name for f in dataclasses.fields(ChainDescription)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise ChainDescriptionError(f'chain: unknown field(s) {_short(unknown)}; known: {sorted(known)}')
+        raise ChainDescriptionError(f'chain: unknown field(s) {clip(repr(unknown), 80)}; known: {sorted(known)}')
     masses = _floats('masses', d['masses'], None)
     n = len(masses)
     if n < 1:
         raise ChainDescriptionError('chain.masses: needs at least one mass')
     ts = d['timestep']
     if isinstance(ts, bool) or not isinstance(ts, float):
-        raise ChainDescriptionError(f'chain.timestep: expected a double (e.g. 0.002), got {_short(ts)}')
+        raise ChainDescriptionError(f'chain.timestep: expected a double (e.g. 0.002), got {clip(repr(ts), 80)}')
     return ChainDescription(
         masses=masses,
         k_linear=_floats('k_linear', d['k_linear'], n),

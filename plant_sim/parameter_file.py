@@ -28,6 +28,8 @@ import tempfile
 
 import yaml
 
+from ninode_ros.text import clip
+
 MAX_FILE_BYTES = 8 << 20          # the largest committed controller file is ~0.1 MiB
 MAX_DEPTH = 64                    # nested mappings/sequences (a controller file needs ~10)
 MAX_SEQUENCE_LENGTH = 16384       # rcl's parser is quadratic in a list's length (700k entries: 235 s); controller
@@ -142,7 +144,7 @@ def _rcl_parse(path: str) -> list[tuple[str, dict]]:
         if not parser.rcl_parse_yaml_file(os.fsencode(path), params):
             message = rcutils.rcutils_get_error_string().str.decode('utf-8', errors='replace')
             rcutils.rcutils_reset_error()
-            raise ParameterFileError(f'rcl cannot parse it: {_clip(message)}')
+            raise ParameterFileError(f'rcl cannot parse it: {clip(message, MAX_MESSAGE_CHARS, one_line=True)}')
         nodes = []
         for i in range(params[0].num_nodes):
             node = params[0].params[i]
@@ -161,7 +163,8 @@ def node_entry_applies(entry_name: str, node_fqn: str) -> bool:
     added, then `/*` = one name segment and `/**` = any number of segments, matched against the whole name)."""
     name = entry_name if entry_name.startswith('/') else '/' + entry_name
     if not _NODE_KEY.fullmatch(name):
-        raise ParameterFileError(f'node name {_clip(name)!r}: not a ROS node name or wildcard pattern')
+        raise ParameterFileError(f'node name {clip(name, MAX_MESSAGE_CHARS, one_line=True)!r}: not a ROS node name or '
+                                 'wildcard pattern')
     return re.fullmatch(name.replace('/*', r'(/\w+)'), node_fqn, flags=re.ASCII) is not None
 
 
@@ -195,8 +198,8 @@ def check_structure(data: bytes, path) -> None:
             if number > MAX_EVENTS:
                 raise ParameterFileError(f'{path}: more than {MAX_EVENTS} YAML nodes')
             if isinstance(event, yaml.AliasEvent):
-                raise ParameterFileError(f'{path}: YAML aliases (*{_clip(event.anchor)}) are not allowed in a '
-                                         'parameter file')
+                anchor = clip(event.anchor, MAX_MESSAGE_CHARS, one_line=True)
+                raise ParameterFileError(f'{path}: YAML aliases (*{anchor}) are not allowed in a parameter file')
             if isinstance(event, (yaml.ScalarEvent, yaml.SequenceStartEvent, yaml.MappingStartEvent)) and counts \
                     and counts[-1] is not None:
                 counts[-1] += 1
@@ -211,7 +214,7 @@ def check_structure(data: bytes, path) -> None:
             elif isinstance(event, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
                 counts.pop()
     except yaml.YAMLError as e:
-        raise ParameterFileError(f'{path}: malformed YAML ({_clip(e)})') from None
+        raise ParameterFileError(f'{path}: malformed YAML ({clip(str(e), MAX_MESSAGE_CHARS, one_line=True)})') from None
 
 
 def read_parameters(path, node_fqn: str, limit: int = MAX_FILE_BYTES) -> dict:
@@ -247,7 +250,8 @@ def read_parameters(path, node_fqn: str, limit: int = MAX_FILE_BYTES) -> dict:
             found = True
     if not found:
         names = [name for name, _ in nodes]
-        raise ParameterFileError(f'{path}: no parameters for node {node_fqn} (entries: {_clip(str(names))})')
+        raise ParameterFileError(f'{path}: no parameters for node {node_fqn} '
+                                 f'(entries: {clip(str(names), MAX_MESSAGE_CHARS, one_line=True)})')
     return merged
 
 
@@ -260,17 +264,14 @@ def nested(flat: dict) -> dict:
         for part in parts[:-1]:
             child = node.setdefault(part, {})
             if not isinstance(child, dict):
-                raise ParameterFileError(f'parameter {_clip(name)}: {part} is both a value and a group')
+                raise ParameterFileError(f'parameter {clip(name, MAX_MESSAGE_CHARS, one_line=True)}: {part} is both a '
+                                         'value and a group')
             node = child
         if isinstance(node.get(parts[-1]), dict):
-            raise ParameterFileError(f'parameter {_clip(name)} is both a value and a group')
+            raise ParameterFileError(f'parameter {clip(name, MAX_MESSAGE_CHARS, one_line=True)} is both a value and '
+                                     'a group')
         node[parts[-1]] = value
     return out
-
-
-def _clip(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
-    text = ' '.join(str(text).split())
-    return text if len(text) <= limit else text[:limit] + f'... ({len(text)} characters)'
 
 
 def fully_qualified(node_name: str, namespace: str = '/') -> str:

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from ninode_ros.text import clip, refuse_constant
 from plant_sim.chain import ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.dynamics import plant_eta, plant_stiffness
 
@@ -75,9 +76,9 @@ class PlantReport:
         if len(text) > MAX_REPORT_BYTES:
             raise PlantReportError(f'plant report: {len(text)} characters, more than {MAX_REPORT_BYTES}')
         try:
-            doc = json.loads(text, parse_constant=_refuse_constant)
+            doc = json.loads(text, parse_constant=refuse_constant)
         except (ValueError, RecursionError) as e:
-            raise PlantReportError(f'plant report: not valid JSON ({str(e)[:120]})') from None
+            raise PlantReportError(f'plant report: not valid JSON ({clip(str(e), 120)})') from None
         return cls.from_dict(doc)
 
     @classmethod
@@ -85,28 +86,30 @@ class PlantReport:
         if not isinstance(doc, dict):
             raise PlantReportError('plant report: expected a JSON object')
         if doc.get('format') != REPORT_FORMAT:
-            raise PlantReportError(f'plant report: format {_short(doc.get("format"))}, this reader knows '
+            raise PlantReportError(f'plant report: format {clip(repr(doc.get("format")), 60)}, this reader knows '
                                    f'{REPORT_FORMAT}')
         session_id = doc.get('session_id', '')
         if not isinstance(session_id, str) or len(session_id) > 256:
-            raise PlantReportError(f'plant report: session_id {_short(session_id)} must be a short string')
+            raise PlantReportError(f'plant report: session_id {clip(repr(session_id), 60)} must be a short string')
         limit = doc.get('force_limit')
         if limit is None:
             limit = math.inf
         elif isinstance(limit, bool) or not isinstance(limit, (int, float)) or not limit > 0:
-            raise PlantReportError(f'plant report: force_limit {_short(limit)} must be a positive number or null')
+            raise PlantReportError(f'plant report: force_limit {clip(repr(limit), 60)} must be a positive number or '
+                                   'null')
         try:
             chain = chain_from_dict(doc.get('description'))
         except ChainDescriptionError as e:
             raise PlantReportError(f'plant report: description: {e}') from None
         report = cls(chain=chain, session_id=session_id, force_limit=float(limit))
         if doc.get('content_hash') != report.content_hash:
-            raise PlantReportError(f'plant report: content_hash {_short(doc.get("content_hash"))} does not match its '
-                                   f'description ({report.content_hash[:12]})')
+            raise PlantReportError(f'plant report: content_hash {clip(repr(doc.get("content_hash")), 60)} does not '
+                                   f'match its description ({report.content_hash[:12]})')
         if doc.get('n') != chain.n:
-            raise PlantReportError(f'plant report: n = {_short(doc.get("n"))} but the description has {chain.n} masses')
+            raise PlantReportError(f'plant report: n = {clip(repr(doc.get("n")), 60)} but the description has '
+                                   f'{chain.n} masses')
         if not _close(doc.get('eta'), report.eta):
-            raise PlantReportError(f'plant report: eta = {_short(doc.get("eta"))} but its description gives '
+            raise PlantReportError(f'plant report: eta = {clip(repr(doc.get("eta")), 60)} but its description gives '
                                    f'{report.eta!r}')
         stiffness = doc.get('stiffness')
         expected = report.stiffness.ravel()
@@ -130,12 +133,3 @@ def _close(value, expected: float) -> bool:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         return False
     return abs(value - expected) <= RELATIVE_TOLERANCE * max(1.0, abs(expected))
-
-
-def _refuse_constant(name):
-    raise ValueError(f'{name} is not a number')
-
-
-def _short(value, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + '...'

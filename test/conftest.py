@@ -1,49 +1,22 @@
-"""Shared test set-up: float64 JAX, and an isolated ROS 2 environment for every process a test starts."""
-import itertools
-import os
-import sys
-from pathlib import Path
-
+"""Shared test set-up: the fixtures several test modules use (their helpers are in support.py, which also configures
+JAX for float64), an isolated ROS 2 environment for every process a test starts, and the ros/slow markers."""
 import pytest
 
-from ninode_ros.files import controller_file
+from ninode_ros import cli
+from ninode_ros.files.controller_file import save_controller
 from ninode_ros.model import controllers
-from ninode_ros.model.jax_config import configure_jax
-from ninode_ros.ros.env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, claim_free_domain
 from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_eta
+from plant_sim.dynamics import plant_eta, plant_stiffness
 
-REPO = Path(__file__).resolve().parents[1]
-VENV = Path(sys.prefix)
-configure_jax()      # before any controller is built: float64
-
-# Each test that starts ROS processes holds a domain id of its own for its duration (ninode_ros.ros.env.hold_domain:
-# a lock file per id on this machine), so a second copy of the suite, a `ninode session` or anything else that takes
-# its id the same way never shares it; the children the test starts get it lent (LENT_DOMAIN_VARIABLE).
-_next_domain = itertools.count(os.getpid() % MAX_DOMAIN_ID)
-
-
-def _claim_test_domain():
-    return claim_free_domain(1 + next(_next_domain) % MAX_DOMAIN_ID)
+from support import PLANT, VENV, generated_controller, held_ros_env, record_session
 
 
 @pytest.fixture
 def ros_env(tmp_path):
-    """Environment for processes that start rclpy: loopback discovery, a ROS_DOMAIN_ID this test holds, logs in
-    tmp_path."""
-    domain, lock = _claim_test_domain()
-    env = dict(os.environ)
-    env.update({
-        'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-        'ROS_DOMAIN_ID': str(domain),
-        LENT_DOMAIN_VARIABLE: f'{domain}:{os.getpid()}',
-        'ROS_LOG_DIR': str(tmp_path / 'ros_log'),
-        'ROS_HOME': str(tmp_path / 'ros_home'),
-        'AMENT_PREFIX_PATH': str(VENV),
-        'PYTHONUNBUFFERED': '1',
-    })
-    yield env
-    lock.close()
+    """Environment for processes that start rclpy: loopback discovery, a ROS_DOMAIN_ID this test holds (lent to the
+    processes it starts), logs in tmp_path (support.held_ros_env)."""
+    with held_ros_env(tmp_path) as env:
+        yield env
 
 
 # Markers (registered in setup.cfg): `ros` -- the test starts ROS 2 processes (it uses one of these fixtures, which
@@ -127,13 +100,50 @@ def pytest_collection_modifyitems(config, items):
 def controller_file(tmp_path_factory):
     """A certified, randomly initialised NINODE (seed 0) for the paper's chain, saved with that plant (a module that
     needs another controller defines its own controller_file)."""
-    chain = load_chain(REPO / 'params' / 'plant_3mass.yaml')
-    path = tmp_path_factory.mktemp('controller') / 'ninode.yaml'
-    controller_file.save_controller(path, controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain)),
-                               plant=chain)
-    return path
+    return generated_controller(tmp_path_factory.mktemp('controller'), 'ninode')
 
 
 @pytest.fixture
 def plant_params():
-    return REPO / 'params' / 'plant_3mass.yaml'
+    return PLANT
+
+
+@pytest.fixture
+def ament_prefix(monkeypatch):
+    """The venv as this process's AMENT_PREFIX_PATH, where the message schemas are installed (for mcap_schema and the
+    session writer in this process); a module uses it with `pytestmark = pytest.mark.usefixtures('ament_prefix')`."""
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(VENV))
+
+
+@pytest.fixture(scope='session')
+def controller_files(tmp_path_factory):
+    """Controller files for the paper's plant: ninode, linear_ni, lstm and the stiffness-scaled ninode (random
+    initialisation, seed 0, certified, saved with the plant), each also as <kind>_params; made once per run for
+    test_controller_node and test_node_hostile_controller."""
+    folder = tmp_path_factory.mktemp('controllers')
+    chain = load_chain(PLANT)
+    out = {'plant': PLANT, 'chain': chain}
+    for kind in ('ninode', 'linear_ni', 'lstm'):
+        params = controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain))
+        save_controller(folder / f'{kind}.yaml', params, plant=chain)
+        out[kind] = folder / f'{kind}.yaml'
+        out[kind + '_params'] = params
+    scaled = controllers.init_controller('ninode', {'n': 3, 'design_stiffness': 'plant'}, 0, plant_eta(chain),
+                                         plant_stiffness(chain))
+    save_controller(folder / 'ninode_scaled.yaml', scaled, plant=chain)
+    out['ninode_scaled'] = folder / 'ninode_scaled.yaml'
+    return out
+
+
+@pytest.fixture(scope='session')
+def recorded(tmp_path_factory):
+    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0, recorded
+    once per pytest run for test_replay and test_analysis (each session on a domain held while it runs)."""
+    folder = tmp_path_factory.mktemp('recorded')
+    paths = {'controllers': {seed: folder / f'ninode_seed{seed}.yaml' for seed in (0, 1)},
+             'lockstep': folder / 'lockstep.mcap', 'realtime': folder / 'realtime.mcap', 'folder': folder}
+    for seed, controller in paths['controllers'].items():
+        assert cli.main(['init', '--plant', str(PLANT), '--out', str(controller), '--seed', str(seed)]) == 0
+    record_session(folder, 'lockstep', paths['controllers'][0], 'lockstep', 2.0)
+    record_session(folder, 'realtime', paths['controllers'][0], 'realtime', 2.0)
+    return paths

@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-from test_replay import PLANT, rewrite, shared_recordings
 
 from ninode_ros import cli
 from ninode_ros.files.controller_file import load_controller
@@ -26,15 +25,16 @@ from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
+from support import PLANT, rewrite
+
 REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
                  'messages', 'duration_s')
 
 
 @pytest.fixture(scope='module')
-def report(tmp_path_factory):
-    """The 2 s lockstep and 2 s realtime sessions of one ninode controller (shared with test_replay), analysed
-    together."""
-    recorded = shared_recordings(tmp_path_factory)
+def report(tmp_path_factory, recorded):
+    """The 2 s lockstep and 2 s realtime sessions of one ninode controller (conftest's recorded, shared with
+    test_replay), analysed together."""
     out = tmp_path_factory.mktemp('analysis') / 'report'
     assert cli.main(['analyze', str(recorded['lockstep']), str(recorded['realtime']), '--out', str(out)]) == 0
     return {'out': out, 'document': json.loads((out / 'report.json').read_text()),
@@ -144,11 +144,9 @@ def test_metrics_on_known_data():
     assert session_cost(q_next, 2 * q_next, forces) == pytest.approx(4 * (3 + 12) + 0.1 * 4 * 12)
 
 
-def test_a_stamp_set_back_is_flagged_and_the_rest_analysed(report, tmp_path, monkeypatch):
+def test_a_stamp_set_back_is_flagged_and_the_rest_analysed(report, tmp_path, ament_prefix):
     """A state stamped 0 in the middle of a lockstep session (a reset, a second plant) and a foreign command: the
     analysis still runs on the consistent messages and its summary flags both."""
-    import sys
-    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)      # the copy is written with the schemas installed
 
     def change(messages):
         from rclpy.serialization import deserialize_message, serialize_message

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-LAYERS = ['ninode_ros.interface', 'ninode_ros._lazy', 'plant_sim', 'ninode_ros.model', 'ninode_ros.files',
-          'ninode_ros.sessions', 'ninode_ros.training', 'ninode_ros.ros', 'ninode_ros.cli']
+LAYERS = ['ninode_ros.interface', 'ninode_ros._lazy', 'ninode_ros.text', 'plant_sim', 'ninode_ros.model',
+          'ninode_ros.files', 'ninode_ros.sessions', 'ninode_ros.training', 'ninode_ros.ros', 'ninode_ros.cli']
 ROS_ROOM = ('ninode_ros.ros', 'plant_sim.plant_node')
 ROS_PACKAGES = {'rclpy', 'rosidl_runtime_py', 'rcl_interfaces', 'rosgraph_msgs', 'builtin_interfaces', 'std_srvs',
                 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'lifecycle_msgs', 'rmw'}

@@ -7,19 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from test_layers import randomized
 
 from ninode_ros.model import certified_loop, controllers, linear_ni, ppf
 from ninode_ros.model.integrators import discrete_gradient_step, implicit_midpoint_linear_step
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, stiffness_matrix
+from plant_sim.dynamics import stiffness_matrix
 
-CHAIN = paper_chain(1.0)
-ETA = plant_eta(CHAIN)
-ARRAYS = chain_arrays(CHAIN)
+from support import ARRAYS, CHAIN, DG, ETA, ROLLOUT, randomized
+
 K = stiffness_matrix(CHAIN.k_linear)
-DG = {'integrator': 'discrete_gradient'}
-ROLLOUT = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
 JACOBIAN = jax.jit(certified_loop.origin_jacobian)
 
 

@@ -6,16 +6,12 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_layers import randomized
 
 from ninode_ros.model import controllers, linear_ni
 from ninode_ros.model.certificate import Certificate, CertificateError, certificate, check_certificate
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import plant_eta, stiffness_matrix
+from plant_sim.dynamics import stiffness_matrix
 
-CHAIN = paper_chain(1.0)
-ETA = plant_eta(CHAIN)
-SMALL = {'widths': (8,), 'jr_hidden': (8,)}
+from support import CHAIN, ETA, SMALL, randomized
 
 
 def test_eta_of_the_paper_plant():

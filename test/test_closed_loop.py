@@ -8,12 +8,10 @@ import pytest
 
 from ninode_ros.model import controllers, objective
 from ninode_ros.training import closed_loop, lqr, open_loop
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_step, stiffness_matrix
+from plant_sim.dynamics import chain_arrays, plant_step, stiffness_matrix
 
-CHAIN = paper_chain()
-ARRAYS = chain_arrays(CHAIN)
-ETA = plant_eta(CHAIN)
+from support import ARRAYS, CHAIN, ETA
+
 Q0 = jnp.array([1.0, 2.0, 3.0])
 V0 = jnp.zeros(3)
 

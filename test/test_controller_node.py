@@ -2,80 +2,29 @@
 lockstep measurement exactly once with controllers.step, zero force for bad or stale measurements, and exposes its
 configuration as ROS parameters.
 
-Controllers are generated here (random initialisation, certified for the paper's plant) with the package's own
-init_controller/save_controller; each node process runs the installed executable on its own ROS_DOMAIN_ID.
+Controllers come from conftest's controller_files (random initialisation, certified for the paper's plant, made with
+the package's own init_controller/save_controller); each node process runs the installed executable on its own
+ROS_DOMAIN_ID.
 """
 import dataclasses
-import json
 import math
 import re
 import subprocess
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from rcl_interfaces.srv import GetParameters
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray
 
 from ninode_ros.files import controller_file
-from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.model import controllers
-from ninode_ros.ros.env import Participant, node_executable, stop_process
-from plant_sim.chain import load_chain, save_chain
+from ninode_ros.ros.env import Participant, stop_process
+from plant_sim.chain import save_chain
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.plant_report import PlantReport
 
-QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def publish_report(probe, chain, session_id=''):
-    """Publish a plant report for `chain` as the plant node does (transient local); keep the returned publisher."""
-    pub = probe.node.create_publisher(String, PLANT_REPORT_TOPIC, REPORT_QOS)
-    pub.publish(String(data=PlantReport(chain, session_id).to_json()))
-    return pub
-
-
-@pytest.fixture(scope='module')
-def files(tmp_path_factory):
-    """Controller files for the paper's plant: ninode, linear_ni, lstm and the stiffness-scaled ninode."""
-    folder = tmp_path_factory.mktemp('controllers')
-    plant = Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml'
-    chain = load_chain(plant)
-    out = {'plant': plant, 'chain': chain}
-    for kind in ('ninode', 'linear_ni', 'lstm'):
-        params = controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain))
-        controller_file.save_controller(folder / f'{kind}.yaml', params, plant=chain)
-        out[kind] = folder / f'{kind}.yaml'
-        out[kind + '_params'] = params
-    scaled = controllers.init_controller('ninode', {'n': 3, 'design_stiffness': 'plant'}, 0, plant_eta(chain),
-                                         plant_stiffness(chain))
-    controller_file.save_controller(folder / 'ninode_scaled.yaml', scaled, plant=chain)
-    out['ninode_scaled'] = folder / 'ninode_scaled.yaml'
-    return out
-
-
-def controller_cmd(ros_env, controller_file, *overrides, plant=None):
-    cmd = [str(node_executable('controller', env=ros_env)), '--ros-args']
-    if controller_file is not None:
-        cmd += ['--params-file', str(controller_file)]
-    if plant is not None:
-        cmd += ['-p', f'plant_params_file:={plant}']
-    for o in overrides:
-        cmd += ['-p', o]
-    return cmd
-
-
-def start_controller(ros_env, controller_file, *overrides, plant=None):
-    return subprocess.Popen(controller_cmd(ros_env, controller_file, *overrides, plant=plant), env=ros_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def summary_of(output: str) -> dict:
-    return json.loads(re.search(r'controller: summary (\{.*\})', output).group(1))
+from support import QOS, controller_cmd, publish_report, start_controller, summary_of
 
 
 def edited(path, tmp_path, name, old, new, count=1):
@@ -86,41 +35,41 @@ def edited(path, tmp_path, name, old, new, count=1):
     return target
 
 
-def test_bad_controller_files_are_refused_with_a_clear_message(ros_env, files, tmp_path):
+def test_bad_controller_files_are_refused_with_a_clear_message(ros_env, controller_files, tmp_path):
     """Every case starts a controller process (in parallel); each must exit 2 naming the problem."""
-    chain = files['chain']
-    ninode = files['ninode']
+    chain = controller_files['chain']
+    ninode, plant = controller_files['ninode'], controller_files['plant']
     weak_plant = tmp_path / 'weak_plant.yaml'          # eta 10x smaller: the certificate cannot hold
     save_chain(dataclasses.replace(chain, k_linear=tuple(k / 10 for k in chain.k_linear)), weak_plant)
     heavier_plant = tmp_path / 'heavier_plant.yaml'    # same eta (same springs), other masses: another plant hash
     save_chain(dataclasses.replace(chain, masses=tuple(2 * m for m in chain.masses)), heavier_plant)
     first_value = re.search(r'values: \[(-?[0-9.e-]+)', ninode.read_text()).group(1)
     cases = {
-        'missing type': (edited(ninode, tmp_path, 'no_type.yaml', '      type: ninode\n', ''), [], files['plant'],
+        'missing type': (edited(ninode, tmp_path, 'no_type.yaml', '      type: ninode\n', ''), [], plant,
                          'controller.type is missing'),
-        'wrong shape': (edited(ninode, tmp_path, 'shape.yaml', 'shape: [6]', 'shape: [7]'), [], files['plant'],
+        'wrong shape': (edited(ninode, tmp_path, 'shape.yaml', 'shape: [6]', 'shape: [7]'), [], plant,
                         'shape = [7] but the config needs [6]'),
         'NaN weight': (edited(ninode, tmp_path, 'nan.yaml', f'values: [{first_value}', 'values: [.nan'), [],
-                       files['plant'], 'is not finite'),
+                       plant, 'is not finite'),
         'edited weight': (edited(ninode, tmp_path, 'hash.yaml', f'values: [{first_value}',
-                                 f'values: [{float(first_value) + 1e-3!r}'), [], files['plant'],
+                                 f'values: [{float(first_value) + 1e-3!r}'), [], plant,
                           'content_hash'),
         'certificate vs plant_eta': (ninode, ['plant_eta:=0.5'], None,
                                      'certificate against eta = 0.5 (parameter plant_eta) fails: certificate violated'),
         'certificate vs weak plant': (ninode, [], weak_plant, 'certificate violated'),
         'strict plant hash': (ninode, ['strict:=true'], heavier_plant,
                               'is not the plant the controller was made for'),
-        'uncertified lstm': (files['lstm'], [], files['plant'], 'has no stability certificate'),
-        'no controller file': (None, [], files['plant'], 'no controller file'),
-        'bad mode': (ninode, ['mode:=fast'], files['plant'], "mode = 'fast'"),
-        'stiffness-scaled vs plant_eta': (files['ninode_scaled'], ['plant_eta:=2.5'], None,
+        'uncertified lstm': (controller_files['lstm'], [], plant, 'has no stability certificate'),
+        'no controller file': (None, [], plant, 'no controller file'),
+        'bad mode': (ninode, ['mode:=fast'], plant, "mode = 'fast'"),
+        'stiffness-scaled vs plant_eta': (controller_files['ninode_scaled'], ['plant_eta:=2.5'], None,
                                           "stiffness matrix, not plant_eta: set plant_params_file"),
-        'stiffness-scaled vs weak plant': (files['ninode_scaled'], [], weak_plant,
+        'stiffness-scaled vs weak plant': (controller_files['ninode_scaled'], [], weak_plant,
                                            'certificate violated: mu_hi >= sqrt(eta_S) gamma'),
         'stiffness-scaled vs recorded weak stiffness': (
-            edited(files['ninode_scaled'], tmp_path, 'weak_stiffness.yaml', '\n        stiffness: [25.0, -10.0, 0.0, '
-                   '-10.0, 30.0, -20.0, 0.0, -20.0, 20.0]', '\n        stiffness: [2.5, -1.0, 0.0, -1.0, 3.0, -2.0, '
-                   '0.0, -2.0, 2.0]'), [], None,
+            edited(controller_files['ninode_scaled'], tmp_path, 'weak_stiffness.yaml', '\n        stiffness: [25.0, '
+                   '-10.0, 0.0, -10.0, 30.0, -20.0, 0.0, -20.0, 20.0]', '\n        stiffness: [2.5, -1.0, 0.0, -1.0, '
+                   '3.0, -2.0, 0.0, -2.0, 2.0]'), [], None,
             'certificate against the plant stiffness matrix (controller.plant.stiffness recorded in'),
     }
     procs = {name: subprocess.Popen(controller_cmd(ros_env, f, *o, plant=p), env=ros_env, stdout=subprocess.PIPE,
@@ -146,11 +95,11 @@ def publish_state(pub, q, stamp_ns, names=('mass_1', 'mass_2', 'mass_3')):
     pub.publish(msg)
 
 
-def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, files):
+def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, controller_files):
     """Valid measurements get controllers.step's force (same numbers as computed here), a repeated stamp gets no
     answer, NaN and wrong-size measurements get exactly one zero-force answer and do not advance x2."""
-    params = files['ninode_params']
-    h = files['chain'].timestep
+    params = controller_files['ninode_params']
+    h = controller_files['chain'].timestep
     rng = np.random.default_rng(1)
     script = []      # (stamp, q or bad positions, names)
     for k in range(40):
@@ -165,8 +114,8 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/state', states.append, QOS)
         probe.node.create_subscription(Float64, '/ninode_controller/storage', storages.append, QOS)
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
-        report = publish_report(probe, files['chain'])  # noqa: F841 (kept alive: transient local)
-        proc = start_controller(ros_env, files['ninode'], 'mode:=lockstep', plant=files['plant'])
+        report = publish_report(probe, controller_files['chain'])  # noqa: F841 (kept alive: transient local)
+        proc = start_controller(ros_env, controller_files['ninode'], 'mode:=lockstep', plant=controller_files['plant'])
         try:
             probe.wait_for(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 240, 'controller')
             assert proc.poll() is None, proc.stdout.read()
@@ -210,15 +159,16 @@ def test_lockstep_answers_each_new_stamp_once_with_controllers_step(ros_env, fil
     assert summary['zero_force_ticks'] == 2 and summary['mode'] == 'lockstep'
 
 
-def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, files):
+def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, controller_files):
     """At 500 Hz: nothing is published before the first measurement; a stale or a NaN one gives zero force; valid
     measurements give the step's (non-zero) force again. Every published force is finite."""
     with Participant('probe', ros_env) as probe:
         commands = []
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands', commands.append, QOS)
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
-        report = publish_report(probe, files['chain'])  # noqa: F841 (kept alive: transient local)
-        proc = start_controller(ros_env, files['linear_ni'], 'measurement_timeout:=0.2', plant=files['plant'])
+        report = publish_report(probe, controller_files['chain'])  # noqa: F841 (kept alive: transient local)
+        proc = start_controller(ros_env, controller_files['linear_ni'], 'measurement_timeout:=0.2',
+                                plant=controller_files['plant'])
 
         def feed_until(q, condition, what, timeout=30):
             start = len(commands)
@@ -252,11 +202,11 @@ def test_realtime_zero_force_on_stale_or_bad_measurements_and_recovery(ros_env, 
     assert 'zero force: stale measurement' in out and 'zero force: invalid measurement: non-finite' in out
 
 
-def test_configuration_is_visible_as_ros_parameters(ros_env, files):
+def test_configuration_is_visible_as_ros_parameters(ros_env, controller_files):
     """What `ros2 param get /ninode_controller controller.type` etc. show: the file's family, hash and config."""
-    params = files['ninode_params']
+    params = controller_files['ninode_params']
     with Participant('probe', ros_env) as probe:
-        proc = start_controller(ros_env, files['ninode'], plant=files['plant'])
+        proc = start_controller(ros_env, controller_files['ninode'], plant=controller_files['plant'])
         names = ['controller.type', 'controller.content_hash', 'controller.config.n', 'controller.config.m',
                  'controller.config.widths', 'controller.certificate.margin', 'mode', 'rate_hz']
         try:
@@ -270,18 +220,18 @@ def test_configuration_is_visible_as_ros_parameters(ros_env, files):
     assert values['controller.config.n'].integer_value == 3
     assert values['controller.config.m'].integer_value == params.config.m
     assert list(values['controller.config.widths'].integer_array_value) == list(params.config.widths)
-    cert = controllers.certificate(params, plant_eta(files['chain']))
+    cert = controllers.certificate(params, plant_eta(controller_files['chain']))
     assert values['controller.certificate.margin'].double_value == pytest.approx(cert.margin, rel=1e-12)
     assert values['mode'].string_value == 'realtime' and values['rate_hz'].double_value == 500.0
 
 
-def test_stiffness_scaled_controller_runs_on_the_recorded_plant_stiffness(ros_env, files):
+def test_stiffness_scaled_controller_runs_on_the_recorded_plant_stiffness(ros_env, controller_files):
     """Without a plant file, a stiffness-scaled NINODE is certified against controller.plant.stiffness and runs;
     both stiffness matrices are visible as parameters."""
     names = ['controller.config.design_stiffness', 'controller.plant.stiffness', 'controller.certificate.eta',
              'controller.certificate.margin']
     with Participant('probe', ros_env) as probe:
-        proc = start_controller(ros_env, files['ninode_scaled'])
+        proc = start_controller(ros_env, controller_files['ninode_scaled'])
         try:
             response = probe.call(GetParameters, '/ninode_controller/get_parameters',
                                   GetParameters.Request(names=names), timeout=240)
@@ -290,7 +240,7 @@ def test_stiffness_scaled_controller_runs_on_the_recorded_plant_stiffness(ros_en
     out = proc.stdout.read()
     assert code == 0, out[-2000:]
     values = dict(zip(names, response.values))
-    stiffness = [float(v) for v in plant_stiffness(files['chain']).ravel()]
+    stiffness = [float(v) for v in plant_stiffness(controller_files['chain']).ravel()]
     assert list(values['controller.config.design_stiffness'].double_array_value) == stiffness
     assert list(values['controller.plant.stiffness'].double_array_value) == stiffness
     assert values['controller.certificate.eta'].double_value == pytest.approx(1.0, rel=1e-12)

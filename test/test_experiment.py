@@ -9,12 +9,11 @@ from ninode_ros.files import controller_file
 from ninode_ros.model import objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import closed_loop, experiment
-from plant_sim.chain import paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta
 
-pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
+from support import CHAIN
 
-CHAIN = paper_chain()
+pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
 NAMES = ('ninode', 'linear_ni', 'ppf', 'lstm', 'lqr_full_state', 'open_loop_optimum', 'zero')
 
 

@@ -14,11 +14,11 @@ import sys
 
 from plant_sim.chain import MAX_MASSES
 
-from conftest import REPO
+from support import PLANT as PLANT_FILE
+from support import REPO, TRAINED_NINODE, TRAINED_PPF
 
-PLANT = (REPO / 'params' / 'plant_3mass.yaml').read_text()
-CONTROLLER = REPO / 'params' / 'ninode_3mass_r1.yaml'
-PPF = (REPO / 'params' / 'ppf_3mass_r1.yaml').read_text()
+PLANT = PLANT_FILE.read_text()
+PPF = TRAINED_PPF.read_text()
 FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping', 'initial_positions', 'initial_velocities')
 SOFT = '      k_linear: [0.75, 0.5, 1.0]\n'
 MEMORY_LIMIT = 6 << 30            # address space of the child (JAX maps ~2 GiB of virtual memory at start)
@@ -175,7 +175,7 @@ def test_hostile_plant_and_controller_files(tmp_path):
     for i, (name, data, expect) in enumerate(plant_cases(rng)):
         path = tmp_path / f'plant_{i}.yaml'
         path.write_bytes(data)
-        for command in (['certify', str(CONTROLLER), '--plant', str(path)],
+        for command in (['certify', str(TRAINED_NINODE), '--plant', str(path)],
                         ['init', '--plant', str(path), '--out', str(tmp_path / f'init_{i}.yaml'), '--kind', 'ppf']):
             if command[0] == 'init' and expect not in ('refuse',):
                 continue        # init of a valid plant only costs time
@@ -191,13 +191,13 @@ def test_hostile_plant_and_controller_files(tmp_path):
         path = tmp_path / f'controller_{i}.yaml'
         path.write_bytes(data)
         key = f'certify: {name}'
-        cases.append({'name': key, 'argv': ['certify', str(path), '--plant', str(REPO / 'params' / 'plant_3mass.yaml')],
+        cases.append({'name': key, 'argv': ['certify', str(path), '--plant', str(PLANT_FILE)],
                       'limit_s': CASE_LIMIT_S})
         expectations[key] = expect
     absurd = tmp_path / 'log_scale_800.yaml'
     absurd_scale_controller(absurd)
     cases.append({'name': 'certify: log_scale = 800', 'argv': ['certify', str(absurd), '--plant',
-                                                                str(REPO / 'params' / 'plant_3mass.yaml')]})
+                                                                str(PLANT_FILE)]})
     expectations['certify: log_scale = 800'] = 'unsafe'
 
     results = run_cases(cases, tmp_path)

@@ -14,6 +14,8 @@ from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
 
+from support import record_session
+
 
 def perturbed_chain(seed, spread=0.3, damping=(0.0, 0.0, 0.0)):
     """The paper chain with every mass and spring constant scaled by a factor in [1 - spread, 1 + spread]."""
@@ -111,8 +113,6 @@ PERTURBATION = {'masses': (1.25, 0.8, 1.1), 'k_linear': (0.75, 1.3, 0.9), 'k_cub
 def perturbed_session(tmp_path_factory):
     """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant whose masses and springs differ
     from the paper's by up to 30 %."""
-    from test_replay import record_session
-
     from ninode_ros import cli
     from plant_sim.chain import save_chain
 
@@ -124,7 +124,7 @@ def perturbed_session(tmp_path_factory):
     save_chain(plant, plant_file)
     controller = folder / 'linear_ni.yaml'
     assert cli.main(['init', '--plant', str(plant_file), '--out', str(controller), '--kind', 'linear_ni']) == 0
-    session = record_session(folder, 'perturbed', controller, 'lockstep', 2.0, offset=31, plant=plant_file)
+    session = record_session(folder, 'perturbed', controller, 'lockstep', 2.0, plant=plant_file)
     return {'folder': folder, 'plant': plant, 'plant_file': plant_file, 'controller': controller, 'session': session}
 
 

@@ -11,11 +11,9 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix
 
-from ninode_ros.files import controller_file
-from ninode_ros.model import controllers
 from ninode_ros.ros.env import NODE_EXECUTABLES, Participant, node_executable, stop_process
-from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_eta
+
+from support import VENV, generated_controller
 
 
 def ros2_run_executables(prefix: Path, package: str) -> dict:
@@ -33,7 +31,7 @@ def ros2_run_executables(prefix: Path, package: str) -> dict:
 def test_package_prefix_is_found_through_the_ament_index(ros_env, monkeypatch):
     monkeypatch.setenv('AMENT_PREFIX_PATH', ros_env['AMENT_PREFIX_PATH'])
     prefix = Path(get_package_prefix('ninode_ros'))
-    assert prefix == Path(sys.prefix)
+    assert prefix == VENV
     executables = ros2_run_executables(prefix, 'ninode_ros')
     assert set(NODE_EXECUTABLES) <= set(executables), executables
     for name in NODE_EXECUTABLES:
@@ -41,10 +39,7 @@ def test_package_prefix_is_found_through_the_ament_index(ros_env, monkeypatch):
 
 
 def test_each_executable_starts_its_node(ros_env, tmp_path, plant_params):
-    chain = load_chain(plant_params)
-    controller = tmp_path / 'ppf.yaml'
-    controller_file.save_controller(controller, controllers.init_controller('ppf', {'n': 3}, 0, plant_eta(chain)),
-                               plant=chain)
+    controller = generated_controller(tmp_path, 'ppf')
     argv = {
         'plant': ['--ros-args', '--params-file', str(plant_params), '-p', 'start_paused:=true'],
         'controller': ['--ros-args', '--params-file', str(controller), '-p', f'plant_params_file:={plant_params}'],
@@ -75,7 +70,7 @@ def test_nodes_run_the_installed_copy(ros_env, tmp_path):
     result = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=env, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
-    site = Path(sys.prefix) / 'lib'
+    site = VENV / 'lib'
     for line in result.stdout.split():
         assert Path(line).is_relative_to(site) and 'site-packages' in line, line
 
@@ -83,7 +78,7 @@ def test_nodes_run_the_installed_copy(ros_env, tmp_path):
 def test_launch_file_is_installed_and_imports_without_launch():
     """share/ninode_ros/launch/closed_loop.launch.py is valid Python; without `launch` it says what to use."""
     import importlib.util
-    path = Path(sys.prefix) / 'share' / 'ninode_ros' / 'launch' / 'closed_loop.launch.py'
+    path = VENV / 'share' / 'ninode_ros' / 'launch' / 'closed_loop.launch.py'
     assert path.is_file()
     spec = importlib.util.spec_from_file_location('closed_loop_launch', path)
     module = importlib.util.module_from_spec(spec)

@@ -13,14 +13,9 @@ from ninode_ros.model import bilipnet, cayley, mlp, monlipnet, plnet
 from ninode_ros.model.bilipnet import BiLipConfig
 from ninode_ros.model.monlipnet import MonLipConfig
 
+from support import random_points, randomized
+
 TOL = 1e-9
-
-
-def randomized(params, seed, scale=0.5):
-    """params with every leaf perturbed by N(0, scale^2) (numpy noise: no PRNG compilation), so that biases and Cayley
-    scales are away from their init values."""
-    rng = np.random.default_rng(seed)
-    return jax.tree_util.tree_map(lambda leaf: jnp.asarray(leaf + scale * rng.standard_normal(np.shape(leaf))), params)
 
 
 def random_params(init, config, seed, scale=1.0):
@@ -31,10 +26,6 @@ def random_params(init, config, seed, scale=1.0):
 def batched(function):
     """jit(vmap(function(params, x))) over a batch of x: one compilation, no eager per-op dispatch."""
     return jax.jit(jax.vmap(function, in_axes=(None, 0)))
-
-
-def random_points(seed, count, dim, scale=2.0):
-    return jnp.asarray(scale * np.random.default_rng(seed).standard_normal((count, dim)))
 
 
 def test_cayley_has_orthonormal_columns_or_rows():
@@ -60,7 +51,7 @@ def test_cayley_orthonormal_for_any_matrix(p, q, seed, size):
 
 def test_orthogonal_layer_is_an_isometry():
     params = random_params(cayley.init_orthogonal, 6, 0)
-    a, b = random_points(2, 2, 6)
+    a, b = random_points(2, 2, 6, 2.0)
     difference = cayley.orthogonal_apply(params, a) - cayley.orthogonal_apply(params, b)
     assert float(jnp.linalg.norm(difference)) == pytest.approx(float(jnp.linalg.norm(a - b)), rel=1e-13)
 
@@ -80,7 +71,7 @@ def test_monlipnet_lmi_monotonicity_and_lipschitz_bounds(dim, widths, activation
     lmi = 2 * np.eye(sum(widths)) - v - v.T - 2 * s @ s.T
     assert np.linalg.eigvalsh(np.asarray(lmi))[0] >= -1e-6
 
-    a = random_points(9, 500, dim)
+    a = random_points(9, 500, dim, 2.0)
     b = a + random_points(10, 500, dim, 1.0) * jnp.logspace(-3, 1, 500)[:, None]
     f = batched(lambda p, x: monlipnet.apply(config, p, x))
     df, dx = np.asarray(f(params, a) - f(params, b)), np.asarray(a - b)
@@ -89,7 +80,7 @@ def test_monlipnet_lmi_monotonicity_and_lipschitz_bounds(dim, widths, activation
     assert np.all(np.linalg.norm(df, axis=1) <= nu * np.sqrt(squared) * (1 + TOL))
 
     jacobians = np.asarray(batched(jax.jacfwd(lambda p, x: monlipnet.apply(config, p, x), argnums=1))(
-        params, random_points(12, 300, dim)))
+        params, random_points(12, 300, dim, 2.0)))
     symmetric_min = np.linalg.eigvalsh(0.5 * (jacobians + jacobians.transpose(0, 2, 1)))[:, 0]
     assert symmetric_min.min() >= mu - TOL
     assert np.linalg.svd(jacobians, compute_uv=False)[:, 0].max() <= nu + TOL
@@ -105,7 +96,7 @@ def test_bilipnet_jacobian_singular_values_inside_certified_bounds(dim, widths, 
     assert lower == pytest.approx(0.5, rel=1e-12) and upper == pytest.approx(5.0, rel=1e-12)
     params = random_params(bilipnet.init_bilipnet, config, depth)
     jacobians = batched(jax.jacfwd(lambda p, x: bilipnet.apply(config, p, x), argnums=1))(
-        params, random_points(14, 300, dim))
+        params, random_points(14, 300, dim, 2.0))
     singular = np.linalg.svd(np.asarray(jacobians), compute_uv=False)
     assert singular.min() >= lower * (1 - TOL)
     assert singular.max() <= upper * (1 + TOL)
@@ -125,7 +116,7 @@ def test_plnet_zero_growth_and_pl_inequality():
     params = random_params(plnet.init_plnet, config, 3)
     assert float(jax.jit(lambda p: plnet.apply(config, p, jnp.zeros(6)))(params)) == 0.0
     a, b = plnet.plnet_bounds(config)
-    x = random_points(5, 300, 6)
+    x = random_points(5, 300, 6, 2.0)
     h = np.asarray(batched(lambda p, x: plnet.apply(config, p, x))(params, x))
     grad = np.asarray(batched(jax.grad(lambda p, x: plnet.apply(config, p, x), argnums=1))(params, x))
     squared = np.sum(np.asarray(x) ** 2, axis=1)

@@ -2,7 +2,6 @@
 import hashlib
 import importlib.metadata
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,14 +12,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from ninode_ros.sessions import schema as ms
 from plant_sim.chain import load_chain
 
-VENV = Path(sys.prefix)
+from support import VENV
+
+pytestmark = pytest.mark.usefixtures('ament_prefix')
 SHARE = VENV / 'share'
 DELIM = '\n' + '=' * 80 + '\n'
-
-
-@pytest.fixture(autouse=True)
-def ament_prefix(monkeypatch):
-    monkeypatch.setenv('AMENT_PREFIX_PATH', str(VENV))
 
 
 def _msg(pkg, name):

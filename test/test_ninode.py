@@ -8,20 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_layers import randomized
 
 from ninode_ros.model import bilipnet, certified_loop, controllers, ninode
 from ninode_ros.model.integrators import discrete_gradient, rk4_step
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, potential_energy
+from plant_sim.dynamics import potential_energy
 
-CHAIN = paper_chain(1.0)
-ETA = plant_eta(CHAIN)
-ARRAYS = chain_arrays(CHAIN)
-# A small configuration (one MonLip sub-layer, one hidden J/R layer) for the checks that compile many functions: the
-# guarantees do not depend on the sizes; the default configuration is checked by the closed-loop tests.
-SMALL = {'widths': (8,), 'jr_hidden': (8,)}
-DG = {'integrator': 'discrete_gradient'}
+from support import ARRAYS, DG, ETA, ROLLOUT, SMALL, random_points, randomized
 
 PREPARE = jax.jit(controllers.prepare)
 STEP = jax.jit(controllers.step)
@@ -41,10 +33,6 @@ def random_prepared(seed, scale=0.3, **config):
     return PREPARE(random_ninode(seed, scale, **config))
 
 
-def points(seed, count, dim, scale=1.0):
-    return jnp.asarray(scale * np.random.default_rng(seed).standard_normal((count, dim)))
-
-
 @jax.jit
 def structure_at(params, x2, z):
     return jax.vmap(lambda x, z: ninode.structure_matrices(params.config, params.explicit, x, z))(x2, z)
@@ -52,7 +40,7 @@ def structure_at(params, x2, z):
 
 def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs():
     params = random_prepared(0, 1.0, z_dim=2)
-    j2, r2 = (np.asarray(a) for a in structure_at(params, points(1, 200, 6, 3.0), points(2, 200, 2, 3.0)))
+    j2, r2 = (np.asarray(a) for a in structure_at(params, random_points(1, 200, 6, 3.0), random_points(2, 200, 2, 3.0)))
     assert np.all(j2 + j2.transpose(0, 2, 1) == 0.0)
     assert np.all(r2 == r2.transpose(0, 2, 1))
     assert np.linalg.eigvalsh(r2)[:, 0].min() >= params.config.eps * (1 - 1e-12)
@@ -87,7 +75,7 @@ def g_and_c_bar_jacobians(params, x2):
 def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
     raw = random_ninode(4, 0.5, **config)
     cert = controllers.certificate(raw, ETA)
-    jac_g, jac_c = g_and_c_bar_jacobians(PREPARE(raw), points(5, 300, raw.config.m, 2.0))
+    jac_g, jac_c = g_and_c_bar_jacobians(PREPARE(raw), random_points(5, 300, raw.config.m, 2.0))
     assert np.linalg.svd(np.asarray(jac_g), compute_uv=False).min() >= cert.gamma * (1 - 1e-9)
     singular_c = np.linalg.svd(np.asarray(jac_c), compute_uv=False)
     assert singular_c.max() <= cert.mu_hi * (1 + 1e-9)
@@ -97,7 +85,7 @@ def test_jacobians_of_g_and_c_bar_inside_certified_bounds(config):
 def test_vector_field_is_the_paper_form():
     """x2' = (J2 - R2)(grad H2 - J_C2^T q), computed here from separate Jacobians."""
     params = random_prepared(6, 0.5)
-    x2, q = points(7, 1, 6)[0], points(8, 1, 3)[0]
+    x2, q = random_points(7, 1, 6)[0], random_points(8, 1, 3)[0]
 
     @jax.jit
     def paper_form(params):
@@ -126,7 +114,7 @@ def test_hessian_of_w_at_origin_is_positive_definite_and_w_is_bounded_below():
     for seed in range(4):
         raw = random_ninode(10 + seed, 0.5)
         cert = controllers.certificate(raw, ETA)
-        q, x2 = points(seed, 300, 3, 3.0), points(seed + 100, 300, 6, 3.0)
+        q, x2 = random_points(seed, 300, 3, 3.0), random_points(seed + 100, 300, 6, 3.0)
         hessian, w = (np.asarray(a) for a in hessian_at_origin_and_samples(PREPARE(raw), q, x2))
         assert np.linalg.eigvalsh(hessian)[0] > 0
         nq, nx = np.linalg.norm(np.asarray(q), axis=1), np.linalg.norm(np.asarray(x2), axis=1)
@@ -147,8 +135,8 @@ def phi_change_and_dissipation(params, x2, q, h):
 def test_discrete_gradient_step_decreases_phi_exactly():
     params = random_prepared(20, 0.3, **DG)
     for seed, h in ((0, 0.002), (1, 0.002), (2, 0.005)):
-        change, dissipation = phi_change_and_dissipation(params, points(30 + seed, 1, 6)[0],
-                                                         points(40 + seed, 1, 3)[0], h)
+        change, dissipation = phi_change_and_dissipation(params, random_points(30 + seed, 1, 6)[0],
+                                                         random_points(40 + seed, 1, 3)[0], h)
         assert float(change) < 0
         assert float(change) == pytest.approx(-float(dissipation), rel=1e-9, abs=1e-13)
 
@@ -163,7 +151,7 @@ def fine_flow(params, x2, q, h):
 def test_integrators_converge_at_their_order():
     """One step's error against a fine reference shrinks like h^5 (RK4) and h^3 (discrete gradient with J, R at the
     midpoint: a second-order method); the force is the output at the new state."""
-    x2, q = points(50, 1, 6)[0], points(51, 1, 3)[0]
+    x2, q = random_points(50, 1, 6)[0], random_points(51, 1, 3)[0]
     for config, expected_ratio in (({}, 32.0), (DG, 8.0)):
         params = random_prepared(21, 0.3, **config)
         errors = []
@@ -172,9 +160,6 @@ def test_integrators_converge_at_their_order():
             errors.append(float(jnp.linalg.norm(x2_next - fine_flow(params, x2, q, h))))
         assert errors[0] / errors[1] == pytest.approx(expected_ratio, rel=0.3)
         np.testing.assert_array_equal(np.asarray(force), np.asarray(OUTPUT(params, x2_next)))
-
-
-ROLLOUT = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
 
 
 @pytest.mark.parametrize('r', [1.0, 4.0])
@@ -206,7 +191,7 @@ def test_closed_loop_jacobian_at_origin_is_hurwitz_for_many_random_weights():
 def test_jitted_step_and_its_gradient():
     """jit(step) with numpy in; grad through step w.r.t. params is a ControllerParams and matches finite differences."""
     params = random_ninode(70, 0.3)
-    x2, q = points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
+    x2, q = random_points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
 
     @jax.jit
     def loss(params):
@@ -229,7 +214,7 @@ def test_jitted_step_and_its_gradient():
 def test_gradient_through_the_discrete_gradient_step():
     """The fixed-point loop differentiates (w.r.t. the prepared weights; prepare's gradient is checked above)."""
     params = random_prepared(70, 0.3, **DG)
-    x2, q = points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
+    x2, q = random_points(71, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
 
     def loss(params):
         x2_next, force = controllers.step(params, x2, q, None, 0.002)
@@ -248,7 +233,7 @@ def test_gradient_through_the_discrete_gradient_step():
 def test_prepared_controller_gives_the_same_results():
     params = random_ninode(72, 0.3)
     prepared = jax.jit(controllers.prepare)(params)
-    x2, q = points(73, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
+    x2, q = random_points(73, 1, 6)[0], jnp.array([1.0, 2.0, 3.0])
     for a, b in zip(STEP(params, x2, q, None, 0.002), STEP(prepared, x2, q, None, 0.002)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(STORAGE(params, x2)) == float(STORAGE(prepared, x2))
@@ -256,7 +241,7 @@ def test_prepared_controller_gives_the_same_results():
 
 def test_extra_input_z():
     params = random_prepared(0, 1.0, z_dim=2)   # the configuration of the structure test: no new compilation
-    x2, q = points(75, 1, 6)[0], jnp.ones(3)
+    x2, q = random_points(75, 1, 6)[0], jnp.ones(3)
     a, _ = STEP(params, x2, q, jnp.array([0.0, 0.0]), 0.002)
     b, _ = STEP(params, x2, q, jnp.array([3.0, -3.0]), 0.002)
     assert not np.allclose(np.asarray(a), np.asarray(b))

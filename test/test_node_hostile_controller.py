@@ -2,8 +2,8 @@
 plant report, foreign and forged reports and measurements, implausible positions, duplicate joint names, old and
 future stamps, a non-finite storage value, unknown parameters.
 
-Controllers come from the module fixture of test_controller_node.py (random initialisation, certified for the
-paper's plant); every process runs the installed executable on its own ROS_DOMAIN_ID.
+Controllers come from conftest's controller_files (random initialisation, certified for the paper's plant); every
+process runs the installed executable on its own ROS_DOMAIN_ID.
 """
 import dataclasses
 import math
@@ -14,21 +14,13 @@ import numpy as np
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, String
-from test_controller_node import (
-    QOS,
-    REPORT_QOS,
-    controller_cmd,
-    files,  # noqa: F401 (the controller files fixture)
-    publish_report,
-    start_controller,
-    summary_of,
-)
-from test_plant_node import start_plant
 
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.model import controllers
 from ninode_ros.ros.env import Participant, stop_process
 from plant_sim.plant_report import PlantReport
+
+from support import QOS, REPORT_QOS, controller_cmd, publish_report, start_controller, start_plant, summary_of
 
 WEAK_SPRINGS = 'chain.k_linear:=[0.75, 0.5, 1.0]'      # the paper's springs / 20: eta 20x smaller
 
@@ -41,7 +33,7 @@ def label_of(msg: Float64MultiArray):
     return tuple((d.label, d.size, d.stride) for d in msg.layout.dim)
 
 
-def test_a_running_plant_other_than_the_certified_one_stops_the_controller(ros_env, files):
+def test_a_running_plant_other_than_the_certified_one_stops_the_controller(ros_env, controller_files):
     """Two sessions on one domain, each a lockstep plant that runs weaker springs than the controller was certified
     for (a -p override the plant file does not show): with plant_params_file the report's hash differs ('hash'); without
     one, the certificate re-checked on the reported eta fails ('cert'). Each controller exits 2 naming both plants,
@@ -50,10 +42,10 @@ def test_a_running_plant_other_than_the_certified_one_stops_the_controller(ros_e
         commands, states = [], []
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands', commands.append, QOS)
         probe.node.create_subscription(JointState, '/joint_states', states.append, QOS)
-        ctrls = {'hash': start_controller(ros_env, files['ninode'], 'mode:=lockstep', 'session_id:=hash',
-                                          plant=files['plant']),
-                 'cert': start_controller(ros_env, files['ninode'], 'mode:=lockstep', 'session_id:=cert')}
-        plants = [start_plant(ros_env, files['plant'], 'mode:=lockstep', 'max_steps:=50', WEAK_SPRINGS,
+        ctrls = {'hash': start_controller(ros_env, controller_files['ninode'], 'mode:=lockstep', 'session_id:=hash',
+                                          plant=controller_files['plant']),
+                 'cert': start_controller(ros_env, controller_files['ninode'], 'mode:=lockstep', 'session_id:=cert')}
+        plants = [start_plant(ros_env, controller_files['plant'], 'mode:=lockstep', 'max_steps:=50', WEAK_SPRINGS,
                               f'session_id:={sid}') for sid in ctrls]
         try:
             probe.wait_for(lambda: all(c.poll() is not None for c in ctrls.values()), 240, 'both controllers to stop')
@@ -63,8 +55,8 @@ def test_a_running_plant_other_than_the_certified_one_stops_the_controller(ros_e
                 stop_process(proc)
     out = {sid: c.stdout.read() for sid, c in ctrls.items()}
     assert {sid: c.returncode for sid, c in ctrls.items()} == {'hash': 2, 'cert': 2}, out
-    weak_hash = weak(files['chain']).content_hash()
-    paper_hash = files['chain'].content_hash()
+    weak_hash = weak(controller_files['chain']).content_hash()
+    paper_hash = controller_files['chain'].content_hash()
     assert (f'controller: error: plant report: the plant simulates the chain {weak_hash[:12]} (eta = '
             in out['hash']) and f'not {paper_hash[:12]}' in out['hash'], out['hash'][-2000:]
     assert 'controller: error: plant report: the running plant ' in out['cert']
@@ -79,13 +71,13 @@ def test_a_running_plant_other_than_the_certified_one_stops_the_controller(ros_e
     assert all(list(s.effort) == [0.0, 0.0, 0.0] for s in states)
 
 
-def test_lockstep_measurements_that_must_not_be_used(ros_env, files):
+def test_lockstep_measurements_that_must_not_be_used(ros_env, controller_files):
     """One lockstep controller (session 's', use_sim_time, max_abs_position 1e250) driven step by step: nothing is
     answered before its plant report; foreign and invalid reports are ignored; a foreign state, an old stamp and a
     stamp ahead of the sim clock get no answer; duplicate names and |q| beyond the bound get a zero answer without
     advancing x2; a finite step whose storage overflows publishes force and x2 but no storage."""
-    params = files['linear_ni_params']
-    h = files['chain'].timestep
+    params = controller_files['linear_ni_params']
+    h = controller_files['chain'].timestep
     with Participant('probe', ros_env) as probe:
         commands, states, storages = [], [], []
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands', commands.append, QOS)
@@ -94,8 +86,8 @@ def test_lockstep_measurements_that_must_not_be_used(ros_env, files):
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
         clock = probe.node.create_publisher(ClockMsg, '/clock', QOS)
         reports = probe.node.create_publisher(String, PLANT_REPORT_TOPIC, REPORT_QOS)
-        proc = start_controller(ros_env, files['linear_ni'], 'mode:=lockstep', 'session_id:=s', 'use_sim_time:=true',
-                                'max_abs_position:=1e250', plant=files['plant'])
+        proc = start_controller(ros_env, controller_files['linear_ni'], 'mode:=lockstep', 'session_id:=s',
+                                'use_sim_time:=true', 'max_abs_position:=1e250', plant=controller_files['plant'])
 
         def state(q, stamp_ms, frame='s', names=('mass_1', 'mass_2', 'mass_3'), clock_ms=None):
             if clock_ms is not None:
@@ -123,10 +115,11 @@ def test_lockstep_measurements_that_must_not_be_used(ros_env, files):
             probe.spin_for(0.5)
             state(q0, 0, clock_ms=0)
             answered(0, 'no answer before the plant report')
-            reports.publish(String(data=PlantReport(weak(files['chain']), 'other').to_json()))   # another session
+            other_session = PlantReport(weak(controller_files['chain']), 'other')
+            reports.publish(String(data=other_session.to_json()))     # another session
             reports.publish(String(data='{"format": 1, "session_id": "s"}'))     # not a valid report
             answered(0, 'foreign and invalid reports change nothing')
-            reports.publish(String(data=PlantReport(files['chain'], 's').to_json()))
+            reports.publish(String(data=PlantReport(controller_files['chain'], 's').to_json()))
             probe.spin_for(0.5)
             state(q0, 0)                                              # the plant's resend of state 0
             answered(1, 'state 0 answered once the report matched')
@@ -174,7 +167,7 @@ def test_lockstep_measurements_that_must_not_be_used(ros_env, files):
     assert 'storage H2(x2) = inf not published' in out
 
 
-def test_realtime_applies_no_force_before_the_plant_report(ros_env, files):
+def test_realtime_applies_no_force_before_the_plant_report(ros_env, controller_files):
     """Two realtime controllers, sessions 'r' (default) and 'f' (require_plant_report:=false), fed the same valid
     measurements: 'f' controls at once (and warns once); 'r' publishes only zero force until the report of its
     session arrives, then controls."""
@@ -183,9 +176,10 @@ def test_realtime_applies_no_force_before_the_plant_report(ros_env, files):
         probe.node.create_subscription(Float64MultiArray, '/ninode_controller/commands',
                                        lambda m: commands[m.layout.dim[0].label].append(m), QOS)
         pub = probe.node.create_publisher(JointState, '/joint_states', QOS)
-        procs = {'r': start_controller(ros_env, files['linear_ni'], 'session_id:=r', plant=files['plant']),
-                 'f': start_controller(ros_env, files['linear_ni'], 'session_id:=f', 'require_plant_report:=false',
-                                       plant=files['plant'])}
+        procs = {'r': start_controller(ros_env, controller_files['linear_ni'], 'session_id:=r',
+                                       plant=controller_files['plant']),
+                 'f': start_controller(ros_env, controller_files['linear_ni'], 'session_id:=f',
+                                       'require_plant_report:=false', plant=controller_files['plant'])}
         stamp = [0]
 
         def feed(seconds):
@@ -206,7 +200,7 @@ def test_realtime_applies_no_force_before_the_plant_report(ros_env, files):
             feed(1.5)
             assert nonzero(commands['f']), 'require_plant_report:=false controls without a report'
             assert commands['r'] and not nonzero(commands['r']), 'no force before the report'
-            report = publish_report(probe, files['chain'], 'r')   # noqa: F841 (kept alive)
+            report = publish_report(probe, controller_files['chain'], 'r')   # noqa: F841 (kept alive)
             before = len(commands['r'])
             feed(1.0)
             assert nonzero(commands['r'][before:]), 'control once the report matched'
@@ -219,12 +213,13 @@ def test_realtime_applies_no_force_before_the_plant_report(ros_env, files):
     assert summary_of(out['r'])['plant_reports'] == 1 and summary_of(out['f'])['plant_reports'] == 0
 
 
-def test_unknown_or_bad_parameters_are_refused_in_one_line(ros_env, files):
+def test_unknown_or_bad_parameters_are_refused_in_one_line(ros_env, controller_files):
     cases = {'mdoe:=lockstep': "unknown parameter 'mdoe'",
              'plant_params_fil:=x.yaml': "unknown parameter 'plant_params_fil'",
              'max_abs_position:=-1.0': 'max_abs_position = -1.0: must be > 0 m',
              'session_id:=' + 's' * 300: 'session_id: 300 characters, at most 256'}
-    procs = {o: subprocess.Popen(controller_cmd(ros_env, files['ninode'], o, plant=files['plant']), env=ros_env,
+    ninode, plant = controller_files['ninode'], controller_files['plant']
+    procs = {o: subprocess.Popen(controller_cmd(ros_env, ninode, o, plant=plant), env=ros_env,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for o in cases}
     failures = []
     for override, proc in procs.items():

@@ -5,7 +5,6 @@ Every test runs the installed executable on its own ROS_DOMAIN_ID (loopback disc
 participant, as test_plant_node.py does.
 """
 import dataclasses
-import json
 import math
 import re
 import subprocess
@@ -13,11 +12,9 @@ import time
 
 import numpy as np
 import pytest
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 from std_srvs.srv import SetBool
-from test_plant_node import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.ros.env import Participant, node_executable, stop_process
@@ -25,26 +22,13 @@ from plant_sim.chain import load_chain
 from plant_sim.plant_node import default_force_limit
 from plant_sim.plant_report import PlantReport
 
-REPORT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def plant_summary(out: str) -> dict:
-    """The counts of the plant's summary line."""
-    match = re.search(r'plant: (\d+) steps, (\d+) rejected commands, (\d+) unexpected, (\d+) foreign, (\d+) resends, '
-                      r'(\d+) slipped; rejected (\{.*?\}), lost (\d+), mujoco_warnings (\{.*?\})'
-                      r'(?:, controller reports ignored: \d+ foreign, \d+ invalid)?$', out, re.M)
-    assert match, out[-3000:]
-    steps, rejected, unexpected, foreign, resends, slipped, by_fault, lost, warnings = match.groups()
-    return {'steps': int(steps), 'rejected': int(rejected), 'unexpected': int(unexpected), 'foreign': int(foreign),
-            'resends': int(resends), 'slipped': int(slipped), 'by_fault': json.loads(by_fault), 'lost': int(lost),
-            'mujoco_warnings': json.loads(warnings)}
+from support import COMMANDS, QOS, REPORT_QOS, LockstepAnswerer, offline, plant_summary, stamp_ns, start_plant
 
 
 def labelled(data, label=None) -> Float64MultiArray:
     layout = MultiArrayLayout() if label is None else MultiArrayLayout(
         dim=[MultiArrayDimension(label=label, size=len(data), stride=len(data))])
     return Float64MultiArray(layout=layout, data=[float(x) for x in data])
-
 
 
 def lockstep_run(ros_env, plant_params, make_answerer, n_steps: int, *params):
@@ -61,6 +45,7 @@ def lockstep_run(ros_env, plant_params, make_answerer, n_steps: int, *params):
         out = plant.stdout.read()
     assert len(ctrl.states) == n_steps + 1, out
     return ctrl.states, out
+
 
 def test_plant_report_describes_the_running_chain_and_reaches_a_late_subscriber(ros_env, plant_params):
     """The report is what runs after a -p override (not the file), with the session id and the derived force

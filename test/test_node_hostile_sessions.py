@@ -12,17 +12,26 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from sensor_msgs.msg import JointState
-from test_controller_node import start_controller, summary_of
-from test_node_hostile_plant import plant_summary
-from test_plant_node import QOS, offline, stamp_ns, start_plant
-from test_recorder import PROCESS_TIMEOUT, start_recorder
 
+from ninode_ros.files.controller_file import save_controller
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.model import controllers
 from ninode_ros.ros.env import Participant, stop_process
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta
 from plant_sim.plant_report import PlantReport
+
+from support import (
+    PROCESS_TIMEOUT,
+    QOS,
+    offline,
+    plant_summary,
+    stamp_ns,
+    start_controller,
+    start_plant,
+    start_recorder,
+    summary_of,
+)
 
 N_STEPS = 600      # ~1.5 s of lockstep each: the two runs overlap although the controllers start apart
 INITIAL = {'a': None, 'b': [-1.0, 0.5, 2.0]}      # session b: another initial state (same plant hash)
@@ -50,7 +59,7 @@ def test_two_sessions_share_a_domain_without_crosstalk(ros_env, tmp_path, plant_
     chain = load_chain(plant_params)
     params = controllers.init_controller('ninode', {'n': 3}, 0, plant_eta(chain))
     controller_file = tmp_path / 'ninode.yaml'
-    controller_file.save_controller(controller_file, params, plant=chain)
+    save_controller(controller_file, params, plant=chain)
     output = tmp_path / 'session_a.mcap'
     with Participant('probe', ros_env) as probe:
         states = {'a': [], 'b': [], 'other': []}

@@ -9,20 +9,16 @@
 import json
 import re
 import subprocess
-import sys
-from pathlib import Path
 
 from ninode_ros.sessions import schema as ms
 from ninode_ros.sessions.reader import read_session
 
-REPO = Path(__file__).resolve().parents[1]
-NINODE = Path(sys.prefix) / 'bin' / 'ninode'
-CONTROLLER = REPO / 'params' / 'ninode_3mass_r1.yaml'
+from support import NINODE, TRAINED_NINODE
 
 
 def run_session(ros_env, tmp_path, plant_params, name, *extra, duration=4.0):
     result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--plant', str(plant_params),
-                             '--controller', str(CONTROLLER), '--out', str(tmp_path), '--name', name, *extra],
+                             '--controller', str(TRAINED_NINODE), '--out', str(tmp_path), '--name', name, *extra],
                             env=ros_env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     return tmp_path / f'{name}.mcap', result.stdout

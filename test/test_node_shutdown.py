@@ -9,13 +9,13 @@ import subprocess
 import time
 
 import pytest
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ninode_ros.ros.env import Participant, node_executable
 
-QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+from support import QOS
+
 FORBIDDEN = ('FATAL', 'Traceback', 'KeyboardInterrupt')
 STOP_TIMEOUT = 60
 

@@ -10,7 +10,6 @@ import jax
 import numpy as np
 import pytest
 import yaml
-from test_layers import randomized
 
 from ninode_ros.files.controller_file import (
     CHUNK,
@@ -21,23 +20,16 @@ from ninode_ros.files.controller_file import (
     save_controller,
 )
 from ninode_ros.model import controllers
-from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import plant_eta
+from plant_sim.chain import load_chain
 
-CHAIN = paper_chain(1.0)
-ETA = plant_eta(CHAIN)
-SMALL = {'widths': (8,), 'jr_hidden': (8,)}
+from support import CHAIN, ETA, SMALL, leaves_equal, randomized
+
 CONFIGS = {'ninode': SMALL, 'linear_ni': {}, 'ppf': {}, 'lstm': {'hidden': 8}}
 
 
 def random_controller(kind, seed=0, **config):
     params = controllers.init_controller(kind, {'n': 3, **CONFIGS[kind], **config}, seed, ETA)
     return controllers.ControllerParams(kind, params.config, randomized(params.weights, seed, 0.3))
-
-
-def leaves_equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
-               zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
 def section(doc):

@@ -16,7 +16,7 @@ import pytest
 from plant_sim.chain import ChainDescriptionError, load_chain
 from plant_sim.parameter_file import MAX_SEQUENCE_LENGTH, ParameterFileError, node_entry_applies, read_parameters
 
-from conftest import REPO
+from support import PARAMS, PLANT
 
 RCLPY_READER = textwrap.dedent('''
     import json, sys
@@ -87,7 +87,7 @@ def adversarial_file(rng: random.Random, index: int) -> str:
 
 def test_reading_equals_rclpy_on_committed_and_adversarial_files(tmp_path, ros_env):
     cases = []
-    for path in sorted((REPO / 'params').glob('*.yaml')):
+    for path in sorted(PARAMS.glob('*.yaml')):
         cases += [(str(path), 'plant', '/'), (str(path), 'ninode_controller', '/')]
     rng = random.Random(20261215)
     for i in range(60):
@@ -114,7 +114,7 @@ def test_reading_equals_rclpy_on_committed_and_adversarial_files(tmp_path, ros_e
 def test_the_bypass_file_is_read_as_the_plant_node_reads_it(tmp_path):
     """The appended `/**` entry comes after `plant`: rcl applies it last, so the chain is the soft one."""
     path = tmp_path / 'bypass.yaml'
-    path.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text()
+    path.write_text(PLANT.read_text()
                     + '/**:\n  ros__parameters:\n    chain:\n      k_linear: [0.75, 0.5, 1.0]\n')
     assert load_chain(path).k_linear == (0.75, 0.5, 1.0)
 
@@ -153,7 +153,7 @@ def test_binary_huge_and_special_files_are_refused(tmp_path):
     nul = tmp_path / 'nul.yaml'
     nul.write_bytes(b'plant:\n  ros__parameters:\n    a: 1.0\n\0')
     huge = tmp_path / 'huge.yaml'
-    huge.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text() + '#' + 'x' * (2 << 20) + '\n')
+    huge.write_text(PLANT.read_text() + '#' + 'x' * (2 << 20) + '\n')
     for path, message in ((binary, 'not UTF-8'), (nul, 'NUL byte'), ('/dev/zero', 'not a regular file'),
                           (tmp_path, 'not a regular file'), (tmp_path / 'missing.yaml', 'cannot read')):
         with pytest.raises(ParameterFileError, match=message):
@@ -169,8 +169,7 @@ def test_binary_huge_and_special_files_are_refused(tmp_path):
     ('[.inf, 0.01, 0.03]', 'not finite'), ('[.nan, 0.01, 0.03]', 'not finite'),
 ])
 def test_coerced_or_absurd_chain_values_are_refused(tmp_path, value, message):
-    text = (REPO / 'params' / 'plant_3mass.yaml').read_text().replace('masses: [0.02, 0.01, 0.03]',
-                                                                     f'masses: {value}')
+    text = PLANT.read_text().replace('masses: [0.02, 0.01, 0.03]', f'masses: {value}')
     path = tmp_path / 'plant.yaml'
     path.write_text(text)
     with pytest.raises(ChainDescriptionError, match=message):

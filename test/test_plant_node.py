@@ -8,57 +8,14 @@ import subprocess
 
 import numpy as np
 import pytest
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
-from plant_sim.mujoco_plant import MujocoPlant
 
-COMMANDS = '/ninode_controller/commands'
-QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-
-
-def start_plant(ros_env, params_file, *overrides):
-    cmd = [str(node_executable('plant', env=ros_env)), '--ros-args', '--params-file', str(params_file)]
-    for o in overrides:
-        cmd += ['-p', o]
-    return subprocess.Popen(cmd, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def stamp_ns(msg: JointState) -> int:
-    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
-class LockstepAnswerer:
-    """A test controller: answers every new /joint_states stamp with answers[k] (k = index of the new state)."""
-
-    def __init__(self, probe: Participant, answers):
-        self.states: list[JointState] = []
-        self.answers = answers
-        self.pub = probe.node.create_publisher(Float64MultiArray, COMMANDS, QOS)
-        probe.node.create_subscription(JointState, '/joint_states', self.on_state, QOS)
-        self.enabled = True
-
-    def on_state(self, msg):
-        if self.states and stamp_ns(msg) == stamp_ns(self.states[-1]):
-            return   # a resend: answered already
-        self.states.append(msg)
-        k = len(self.states) - 1
-        if self.enabled and k < len(self.answers):
-            self.pub.publish(Float64MultiArray(data=list(self.answers[k])))
-
-
-def offline(chain, forces):
-    plant = MujocoPlant(chain)
-    q, v = [plant.q], [plant.v]
-    for f in forces:
-        plant.step(f)
-        q.append(plant.q)
-        v.append(plant.v)
-    return np.array(q), np.array(v)
+from support import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
 
 @pytest.mark.parametrize('policy', ['hold', 'zero'])

@@ -12,7 +12,6 @@ import subprocess
 import sys
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,25 +28,11 @@ from ninode_ros.sessions.reader import read_session
 from plant_sim.chain import load_chain
 from plant_sim.plant_report import PlantReport
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / 'test'))
-import session_publisher  # noqa: E402
+import session_publisher
+from support import PROCESS_TIMEOUT, REPO, assert_matches_mcap_ros2, start_plant, start_recorder
 
-PROCESS_TIMEOUT = 120   # generous limits for a loaded machine; nothing is asserted about time
+pytestmark = pytest.mark.usefixtures('ament_prefix')     # for mcap_schema in this process
 RELIABLE_TOPICS = ('/ninode_controller/commands', '/ninode_controller/state', '/ninode_controller/storage')
-
-
-@pytest.fixture(autouse=True)
-def ament_prefix(monkeypatch):
-    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)   # for mcap_schema in this process
-
-
-def start_recorder(ros_env, tmp_path, output, *params):
-    args = [sys.executable, '-m', 'ninode_ros.ros.recorder_node', '--ros-args', '-p', f'output:={output}']
-    for p in params:
-        args += ['-p', p]
-    log = open(tmp_path / 'recorder.log', 'w')
-    return subprocess.Popen(args, cwd=REPO, env=ros_env, stdout=log, stderr=subprocess.STDOUT)
 
 
 def start_publisher(ros_env, duration):
@@ -145,7 +130,6 @@ def test_records_session_and_closes_valid_file_on_sigterm(ros_env, tmp_path, pla
         assert len(decoded) == summary.statistics.message_count
         assert all(message.data[:4] == b'\x00\x01\x00\x00' for _, _, message, _ in decoded)
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    from test_session_reader import assert_matches_mcap_ros2
     assert_matches_mcap_ros2(session, output)
 
     # the rosbag2 record is BagMetadata v9 with our custom_data
@@ -264,7 +248,6 @@ def test_subscription_qos_adapts_to_publishers():
 def test_a_recorder_started_after_the_plant_records_its_report(ros_env, tmp_path, plant_params):
     """The plant publishes its report once, at start; a recorder that starts later subscribes transient local (as
     every publisher offers it) and records it with that offered QoS."""
-    from test_plant_node import start_plant
     output = tmp_path / 'late.mcap'
     plant = start_plant(ros_env, plant_params, 'start_paused:=true', 'session_id:=late')
     try:

@@ -5,66 +5,19 @@ realtime), and the tests check the recorded commands against the controller file
 """
 import dataclasses
 import importlib.metadata
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ninode_ros import cli
-from ninode_ros.ros.env import node_executable, ros_environment, stop_process
+from ninode_ros.ros.env import node_executable, stop_process
 from ninode_ros.ros.playback import load_recording, playback_qos, playback_schedule
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import load_session_controller, session_record
 from ninode_ros.sessions.verify import ReplayError, node_tick, verify_commands
 
-REPO = Path(__file__).resolve().parents[1]
-PLANT = REPO / 'params' / 'plant_3mass.yaml'
-PROCESS_TIMEOUT = 300   # generous limits for a loaded machine; nothing is asserted about time
-
-
-def run_cli(*args, env=None, timeout=PROCESS_TIMEOUT):
-    return subprocess.run([sys.executable, '-m', 'ninode_ros.cli', *map(str, args)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=timeout)
-
-
-def session_env(folder: Path, offset: int) -> dict:
-    """A private ROS environment for the processes of one recorded session (domain from the pid and an offset)."""
-    base = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
-    return ros_environment(base, domain_id=1 + (os.getpid() * 7 + offset) % 100, log_dir=folder)
-
-
-def record_session(folder: Path, name: str, controller: Path, mode: str, duration: float, offset: int,
-                   plant: Path = PLANT) -> Path:
-    """Run `ninode session` (plant, controller, recorder processes) and return the recording."""
-    result = run_cli('session', '--duration', duration, '--mode', mode, '--plant', plant, '--controller', controller,
-                     '--out', folder, '--name', name, env=session_env(folder / f'{name}.env', offset))
-    assert result.returncode == 0, result.stdout + result.stderr
-    return folder / f'{name}.mcap'
-
-
-def shared_recordings(tmp_path_factory) -> dict:
-    """Two controllers (ninode seeds 0 and 1) and a 2 s lockstep and a 2 s realtime session of controller 0,
-    recorded once per pytest run (under the run's base temp folder) for test_replay and test_analysis."""
-    folder = tmp_path_factory.getbasetemp() / 'recorded'
-    paths = {'controllers': {seed: folder / f'ninode_seed{seed}.yaml' for seed in (0, 1)},
-             'lockstep': folder / 'lockstep.mcap', 'realtime': folder / 'realtime.mcap', 'folder': folder}
-    if (folder / 'complete').exists():
-        return paths
-    folder.mkdir(exist_ok=True)
-    for seed, controller in paths['controllers'].items():
-        assert cli.main(['init', '--plant', str(PLANT), '--out', str(controller), '--seed', str(seed)]) == 0
-    record_session(folder, 'lockstep', paths['controllers'][0], 'lockstep', 2.0, offset=11)
-    record_session(folder, 'realtime', paths['controllers'][0], 'realtime', 2.0, offset=12)
-    (folder / 'complete').touch()
-    return paths
-
-
-@pytest.fixture(scope='module')
-def recorded(tmp_path_factory):
-    return shared_recordings(tmp_path_factory)
+from support import rewrite, run_cli
 
 
 def test_verify_reproduces_a_lockstep_session_and_rejects_another_controller(recorded, capsys):
@@ -204,32 +157,6 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
 
 
 # ---------------------------------------------------------------------------------- forged copies of real sessions
-def rewrite(source: Path, target: Path, change) -> Path:
-    """A copy of a recorded session written as the recorder writes it, its messages -- a list of [topic, log_time,
-    publish_time, CDR bytes] in file order -- changed by `change(messages)` first."""
-    from ninode_ros.ros.recorder_node import SessionWriter
-    from ninode_ros.sessions.reader import read_raw_messages
-
-    raw = read_raw_messages(source)
-    session = read_session(source)
-    publish = {}
-    for topic, series in session.topics.items():
-        publish[topic] = list(series.publish_time)
-    messages, seen = [], dict.fromkeys(publish, 0)
-    for log, topic, data in raw.messages:
-        messages.append([topic, log, int(publish[topic][seen[topic]]), data])
-        seen[topic] += 1
-    messages = change(messages)
-    from ninode_ros.sessions import schema as ms
-    custom = {k: v for k, v in session.metadata.custom_data.items() if k != ms.KEY_END_NS}   # written on close
-    writer = SessionWriter(target, custom)
-    channels = {topic: writer.add_topic(topic, type_name, []) for topic, (type_name, _) in raw.topics.items()}
-    for topic, log, publish_time, data in messages:
-        writer.write(channels[topic], log, publish_time, data)
-    writer.close()
-    return target
-
-
 def _edit_message(messages, topic: str, index: int, change):
     """Messages with the index-th message of `topic` deserialized, changed and serialized again."""
     from rclpy.serialization import deserialize_message, serialize_message
@@ -245,10 +172,9 @@ def _edit_message(messages, topic: str, index: int, change):
     return messages
 
 
-def test_verify_refuses_forged_copies_of_a_realtime_session(recorded, tmp_path, capsys, monkeypatch):
+def test_verify_refuses_forged_copies_of_a_realtime_session(recorded, tmp_path, capsys, ament_prefix):
     """Realtime verification cannot be fooled either: a forged command, an extra command no controller state
     accounts for, an applied force that is no command, a NaN measurement each make it fail, naming why."""
-    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)       # the copies are written with the schemas installed
     record = session_record(read_session(recorded['realtime']))
     ticks = np.flatnonzero(np.any(record.forces != 0.0, axis=1))
     k = int(ticks[len(ticks) // 2])

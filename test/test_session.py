@@ -6,35 +6,27 @@
   second relative to the first second is within 10 % of the offline figure.
 """
 import subprocess
-import sys
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros.files import controller_file
-from ninode_ros.model import controllers, objective
+from ninode_ros.files.controller_file import load_controller
+from ninode_ros.model import objective
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
-from plant_sim.dynamics import chain_arrays, plant_eta
+from plant_sim.dynamics import chain_arrays
 
-NINODE = Path(sys.prefix) / 'bin' / 'ninode'
-TRAINED = sorted(Path(__file__).resolve().parents[1].glob('params/*ninode*.yaml'))
+from support import NINODE, PARAMS, generated_controller
 
-
-def generated(folder, kind):
-    chain = load_chain(Path(__file__).resolve().parents[1] / 'params' / 'plant_3mass.yaml')
-    path = folder / f'{kind}.yaml'
-    controller_file.save_controller(path, controllers.init_controller(kind, {'n': 3}, 0, plant_eta(chain)), plant=chain)
-    return path
+TRAINED = sorted(PARAMS.glob('*ninode*.yaml'))
 
 
 @pytest.fixture(scope='module')
 def controller_file(tmp_path_factory):
     """A trained NINODE from params/ if there is one, else a certified random initialisation (seed 0)."""
-    return TRAINED[0] if TRAINED else generated(tmp_path_factory.mktemp('controller'), 'ninode')
+    return TRAINED[0] if TRAINED else generated_controller(tmp_path_factory.mktemp('controller'), 'ninode')
 
 
 @pytest.fixture(scope='module')
@@ -44,7 +36,7 @@ def converging_controller(tmp_path_factory):
     Deliberately not the trained NINODE: that one brings |q| down by 1e-4 or more, a residual so small that a few
     late ticks on a loaded 2-core machine change it by far more than 10 %, so the comparison would measure the
     machine's load, not the loop."""
-    return generated(tmp_path_factory.mktemp('controller'), 'linear_ni')
+    return generated_controller(tmp_path_factory.mktemp('controller'), 'linear_ni')
 
 
 def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration=10.0):
@@ -58,7 +50,7 @@ def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration
 
 def offline(plant_params, controller_file, n_steps):
     chain = load_chain(plant_params)
-    params, _ = controller_file.load_controller(controller_file, plant=chain)
+    params, _ = load_controller(controller_file, plant=chain)
     return closed_loop.rollout(params, chain_arrays(chain), jnp.asarray(chain.initial_positions),
                                jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 

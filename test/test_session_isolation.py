@@ -9,9 +9,7 @@
 """
 import os
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -19,14 +17,12 @@ from ninode_ros.ros.env import LENT_DOMAIN_VARIABLE, node_executable, stop_proce
 from ninode_ros.ros.session import session_domain_id
 from ninode_ros.sessions.reader import read_session
 
-NINODE = Path(sys.prefix) / 'bin' / 'ninode'
-REPO = Path(__file__).resolve().parents[1]
-CONTROLLER = REPO / 'params' / 'ppf_3mass_r1.yaml'
+from support import NINODE, PLANT, TRAINED_NINODE, TRAINED_PPF
 
 
 def session_command(tmp_path, name, *extra, duration=2.0):
     return [str(NINODE), 'session', '--duration', str(duration), '--mode', 'lockstep', '--plant',
-            str(REPO / 'params' / 'plant_3mass.yaml'), '--controller', str(CONTROLLER), '--out',
+            str(PLANT), '--controller', str(TRAINED_PPF), '--out',
             str(tmp_path / 'sessions'), '--name', name, *extra]
 
 
@@ -65,7 +61,7 @@ def test_a_held_domain_is_refused_naming_the_holder(ros_env, tmp_path):
 def test_a_domain_with_a_running_plant_is_refused(ros_env, tmp_path):
     log = open(tmp_path / 'foreign_plant.log', 'w')
     plant = subprocess.Popen([str(node_executable('plant', env=ros_env)), '--ros-args', '--params-file',
-                              str(REPO / 'params' / 'plant_3mass.yaml'), '-p', 'start_paused:=true'],
+                              str(PLANT), '-p', 'start_paused:=true'],
                              env=ros_env, stdout=log, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + 60
@@ -100,11 +96,11 @@ def test_the_bypass_file_is_refused_by_the_session_before_any_node_starts(ros_en
     """The file that certified the stiff chain while the plant simulated a 20x softer one: the session now reads it
     as the plant node does (the soft chain) and refuses the controller on it."""
     bypass = tmp_path / 'bypass.yaml'
-    bypass.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text()
+    bypass.write_text(PLANT.read_text()
                       + '/**:\n  ros__parameters:\n    chain:\n      k_linear: [0.75, 0.5, 1.0]\n')
     command = session_command(tmp_path, 'bypass', duration=10.0)
     command[command.index('--plant') + 1] = str(bypass)
-    command[command.index('--controller') + 1] = str(REPO / 'params' / 'ninode_3mass_r1.yaml')
+    command[command.index('--controller') + 1] = str(TRAINED_NINODE)
     result = subprocess.run(command, env=ros_env, capture_output=True, text=True, timeout=120)
     one_line_refusal(result, 'certificate against the plant')
     assert 'eta = 0.128952' in result.stderr and 'margin = -3.02' in result.stderr

@@ -1,7 +1,6 @@
 """read_session: numpy fast path == mcap_ros2 on every message, generic fallback, recovery of cut/corrupt files."""
 import json
 import struct
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -10,7 +9,6 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import Twist
 from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -20,8 +18,6 @@ from ninode_ros.ros.recorder_node import SessionWriter
 from ninode_ros.sessions import schema as ms
 from ninode_ros.sessions.reader import (
     ClockSeries,
-    Float64Arrays,
-    Float64Series,
     JointStates,
     MessageList,
     SessionFileError,
@@ -29,12 +25,10 @@ from ninode_ros.sessions.reader import (
 )
 from plant_sim.chain import load_chain
 
+from support import assert_matches_mcap_ros2, bits
+
 NAMES = ['mass_1', 'mass_2', 'mass_3']
-
-
-@pytest.fixture(autouse=True)
-def ament_prefix(monkeypatch):
-    monkeypatch.setenv('AMENT_PREFIX_PATH', sys.prefix)
+pytestmark = pytest.mark.usefixtures('ament_prefix')
 
 
 # ---------------------------------------------------------------- an independent CDR encoder (nonzero padding)
@@ -163,45 +157,6 @@ def write_session(path, topics: dict, chunk_size=1024 * 1024, plant_params=None,
                 writer.write(channels[topic], 1_000 + k, 500 + k, msgs[k])
     writer.close()
     return Path(path)
-
-
-def _bits(a):
-    return np.asarray(a, dtype=np.float64).view(np.uint64)
-
-
-def assert_matches_mcap_ros2(session, path):
-    """Every message mcap_ros2 decodes from `path` equals the fast path's row for it, bit for bit."""
-    index = dict.fromkeys(session.topics, 0)
-    with open(path, 'rb') as f:
-        decoded = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-            log_time_order=False))
-    for _, channel, message, msg in decoded:
-        topic = channel.topic
-        i = index[topic]
-        index[topic] += 1
-        s = session[topic]
-        assert s.log_time[i] == message.log_time and s.publish_time[i] == message.publish_time
-        assert s.sequence[i] == message.sequence == i
-        if isinstance(s, JointStates):
-            assert s.stamp_ns[i] == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-            assert s.t[i] == msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            assert s.frame_id == msg.header.frame_id and list(s.names) == list(msg.name)
-            for ours, theirs in ((s.positions, msg.position), (s.velocities, msg.velocity),
-                                 (s.efforts, msg.effort)):
-                assert ours.shape[1] == len(theirs)
-                assert np.array_equal(_bits(ours[i]), _bits(theirs))
-        elif isinstance(s, Float64Arrays):
-            assert np.array_equal(_bits(s.data[i]), _bits(msg.data))
-            assert s.dims == tuple((d.label, d.size, d.stride) for d in msg.layout.dim)
-            assert s.data_offset == msg.layout.data_offset
-        elif isinstance(s, Float64Series):
-            assert _bits(s.data[i]) == _bits(msg.data)
-        elif isinstance(s, ClockSeries):
-            assert s.stamp_ns[i] == msg.clock.sec * 10**9 + msg.clock.nanosec
-        else:
-            assert isinstance(s, MessageList)
-            assert repr(s.messages[i]) == repr(msg)
-    assert index == {topic: len(s) for topic, s in session.topics.items()}
 
 
 # ---------------------------------------------------------------- tests
@@ -389,8 +344,8 @@ def _assert_prefix(part, full):
         assert np.array_equal(series.log_time, reference.log_time[:n])
         for field in ('positions', 'data', 'stamp_ns'):
             if hasattr(series, field):
-                assert np.array_equal(_bits(getattr(series, field)) if field != 'stamp_ns' else series.stamp_ns,
-                                      _bits(getattr(reference, field)[:n]) if field != 'stamp_ns'
+                assert np.array_equal(bits(getattr(series, field)) if field != 'stamp_ns' else series.stamp_ns,
+                                      bits(getattr(reference, field)[:n]) if field != 'stamp_ns'
                                       else reference.stamp_ns[:n])
         if isinstance(series, MessageList):
             assert [repr(m) for m in series.messages] == [repr(m) for m in reference.messages[:n]]

@@ -4,28 +4,23 @@ stiffness matrix), positive definite W and a Hurwitz closed loop for random weig
 plant stiffness recorded, stored eta_S re-checked), and that paper-version files are unchanged."""
 import dataclasses
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_layers import randomized
 
 from ninode_ros.cli import main
 from ninode_ros.files import controller_file
 from ninode_ros.model import certified_loop, controllers, ninode
 from ninode_ros.model.certificate import CertificateError, certificate, check_certificate, checked_constant
 from ninode_ros.training import engine
-from plant_sim.chain import load_chain, paper_chain, save_chain
+from plant_sim.chain import load_chain, save_chain
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness, potential_energy
 
-CHAIN = paper_chain(1.0)
-ETA = plant_eta(CHAIN)
+from support import ARRAYS, CHAIN, ETA, PARAMS, PLANT, SMALL, TRAINED_NINODE, randomized
+
 K = plant_stiffness(CHAIN)
-ARRAYS = chain_arrays(CHAIN)
-PARAMS = Path(__file__).resolve().parents[1] / 'params'
-SMALL = {'widths': (8,), 'jr_hidden': (8,)}
 SCALED = {**SMALL, 'design_stiffness': 'plant'}
 
 
@@ -177,7 +172,7 @@ def test_paper_version_files_do_not_carry_the_field(tmp_path):
     variant existed keep their hash, and the committed trained file still loads."""
     paper = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
     assert 'design_stiffness' not in controllers.config_dict(paper.config)
-    loaded, metadata = controller_file.load_controller(PARAMS / 'ninode_3mass_r1.yaml', plant=CHAIN)
+    loaded, metadata = controller_file.load_controller(TRAINED_NINODE, plant=CHAIN)
     assert not loaded.config.stiffness_scaled and metadata['certificate'].constant == 'eta'
 
 
@@ -213,7 +208,7 @@ def test_train_command_with_stiffness_scaled(tmp_path, capsys):
 def test_committed_scaled_controller_is_certified_and_reproduces_its_cost():
     """params/ninode_scaled_3mass_r1.yaml (the r = 1 NINODE of results/paper_stiffness_scaled): certified against the
     plant file, and its 10 s closed loop gives the J recorded at engine."""
-    chain = load_chain(PARAMS / 'plant_3mass.yaml')
+    chain = load_chain(PLANT)
     params, metadata = controller_file.load_controller(PARAMS / 'ninode_scaled_3mass_r1.yaml', plant=chain)
     assert params.config.stiffness_scaled and metadata['certificate'].holds
     assert metadata['certificate'].constant == 'eta_S' and metadata['certificate'].margin == pytest.approx(0.1)

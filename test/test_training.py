@@ -8,17 +8,10 @@ from ninode_ros.files import controller_file
 from ninode_ros.model import controllers, objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import closed_loop, engine
-from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta
 
-CHAIN = paper_chain()
-ARRAYS = chain_arrays(CHAIN)
-ETA = plant_eta(CHAIN)
+from support import ARRAYS, CHAIN, ETA, leaves_equal
+
 SHORT = dict(horizon=400, warmup_steps=2, learning_rate=0.05)
-
-
-def leaves_equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
 def test_training_lowers_the_cost_and_keeps_the_certificate():

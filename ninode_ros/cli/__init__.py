@@ -6,6 +6,8 @@ import argparse
 import importlib
 import sys
 
+from ninode_ros.text import clip
+
 # subcommand -> (module, one-line help). Modules are imported only when their subcommand runs.
 SUBCOMMANDS = {
     'certify': ('ninode_ros.cli.certify', 'print the certificate of a controller file against a plant'),
@@ -60,9 +62,6 @@ def is_input_error(error: BaseException) -> bool:
 
 
 def one_line(error: BaseException) -> str:
-    text = ' '.join(str(error).split())
-    return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS] + f'... ({len(text)} characters)'
+    """The error's message on one line, at most MAX_MESSAGE_CHARS characters (saying how long it was)."""
+    return clip(str(error), MAX_MESSAGE_CHARS, one_line=True)
 
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -18,7 +18,7 @@ from ninode_ros.ros.playback import (
     play_interruptible,
     playback_publishers,
 )
-from ninode_ros.sessions.reader import SessionFileError, clip, describe_rejected, one_line_warnings, read_session
+from ninode_ros.sessions.reader import SessionFileError, describe_rejected, one_line_warnings, read_session
 from ninode_ros.sessions.record import (
     AnalysisError,
     check_plant,
@@ -35,6 +35,7 @@ from ninode_ros.sessions.verify import (
     verdict,
     verify_commands,
 )
+from ninode_ros.text import clip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -28,44 +28,48 @@ CONFIG_TYPES = {'ninode': ninode.NinodeConfig, 'linear_ni': linear_ni.LinearNICo
 KINDS = tuple(FAMILIES)
 
 
-@jax.tree_util.register_pytree_node_class
-class ControllerParams:
+class _KindConfigPytree:
+    """A JAX pytree of kind (str) and config (the family's frozen config dataclass) as static aux data -- hashable,
+    so jit treats them as compile-time constants -- and one child, the attribute the subclass names in `_child`.
+    A subclass is registered with JAX when it is defined; its __init__ takes (kind, config, child)."""
+
+    _child: typing.ClassVar[str]
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        jax.tree_util.register_pytree_node_class(cls)
+
+    def tree_flatten(self):
+        return (getattr(self, self._child),), (self.kind, self.config)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(aux[0], aux[1], children[0])
+
+    def __repr__(self):
+        return f'{type(self).__name__}(kind={self.kind!r}, config={self.config!r})'
+
+
+class ControllerParams(_KindConfigPytree):
     """kind (str), config (the family's frozen config dataclass), weights (nested dict of arrays)."""
+
+    _child = 'weights'
 
     def __init__(self, kind: str, config, weights: dict):
         self.kind = kind
         self.config = config
         self.weights = weights
 
-    def tree_flatten(self):
-        return (self.weights,), (self.kind, self.config)
 
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(aux[0], aux[1], children[0])
-
-    def __repr__(self):
-        return f'ControllerParams(kind={self.kind!r}, config={self.config!r})'
-
-
-@jax.tree_util.register_pytree_node_class
-class PreparedController:
+class PreparedController(_KindConfigPytree):
     """A controller's explicit weights (`prepare(params)`): static aux (kind, config), children the explicit weights."""
+
+    _child = 'explicit'
 
     def __init__(self, kind: str, config, explicit):
         self.kind = kind
         self.config = config
         self.explicit = explicit
-
-    def tree_flatten(self):
-        return (self.explicit,), (self.kind, self.config)
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(aux[0], aux[1], children[0])
-
-    def __repr__(self):
-        return f'PreparedController(kind={self.kind!r}, config={self.config!r})'
 
 
 def _family(kind: str):

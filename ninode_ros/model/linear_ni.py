@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -121,28 +122,44 @@ def system(config: LinearNIConfig, weights: dict) -> LinearSystem:
     return LinearSystem(j, r, 2.0 * p, c)
 
 
-def explicit_weights(config, weights) -> LinearSystem:
-    return system(config, weights)
+class FamilyFunctions(NamedTuple):
+    """The functions controllers.FAMILIES calls on a family module, in this order."""
+
+    explicit_weights: Callable
+    storage: Callable
+    output: Callable
+    vector_field: Callable
+    step: Callable
+    certified_bounds: Callable
 
 
-def storage(config, explicit: LinearSystem, x2):
-    """H2 = x2^T P x2."""
-    return linear_storage(explicit, x2)
+def linear_family(kind: str, system: Callable[[Any, dict], LinearSystem]) -> FamilyFunctions:
+    """The family functions of a linear Hamiltonian controller whose weights give the LinearSystem
+    `system(config, weights)` (linear_ni's here, ppf's filter bank): the explicit weights are that LinearSystem,
+    storage 1/2 x2^T Q x2 (= x2^T P x2 for linear_ni), output C x2, the step by config.integrator, no extra input z
+    (`kind` names the family in the error for one), and the DC-gain bounds of `linear_certified_bounds`."""
+
+    def explicit_weights(config, weights) -> LinearSystem:
+        return system(config, weights)
+
+    def storage(config, explicit: LinearSystem, x2):
+        return linear_storage(explicit, x2)
+
+    def output(config, explicit: LinearSystem, x2):
+        return linear_output(explicit, x2)
+
+    def vector_field(config, explicit: LinearSystem, x2, q, z=None):
+        extra_input(z, 0, kind)
+        return linear_vector_field(explicit, x2, q)
+
+    def step(config, explicit: LinearSystem, x2, q, z, h):
+        extra_input(z, 0, kind)
+        return linear_step(explicit, config.integrator, x2, q, h)
+
+    def certified_bounds(config, weights) -> tuple[float, float]:
+        return linear_certified_bounds(system(config, weights))
+
+    return FamilyFunctions(explicit_weights, storage, output, vector_field, step, certified_bounds)
 
 
-def output(config, explicit: LinearSystem, x2):
-    return linear_output(explicit, x2)
-
-
-def vector_field(config, explicit: LinearSystem, x2, q, z=None):
-    extra_input(z, 0, 'linear_ni')
-    return linear_vector_field(explicit, x2, q)
-
-
-def step(config, explicit: LinearSystem, x2, q, z, h):
-    extra_input(z, 0, 'linear_ni')
-    return linear_step(explicit, config.integrator, x2, q, h)
-
-
-def certified_bounds(config, weights) -> tuple[float, float]:
-    return linear_certified_bounds(system(config, weights))
+explicit_weights, storage, output, vector_field, step, certified_bounds = linear_family('linear_ni', system)

@@ -17,15 +17,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ninode_ros.model.linear_ni import (
-    LinearSystem,
-    linear_certified_bounds,
-    linear_output,
-    linear_step,
-    linear_storage,
-    linear_vector_field,
-)
-from ninode_ros.model.ninode import check_integrator, extra_input
+from ninode_ros.model.linear_ni import LinearSystem, linear_family
+from ninode_ros.model.ninode import check_integrator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,29 +82,5 @@ def system(config: PPFConfig, weights: dict) -> LinearSystem:
     return LinearSystem(j, r, hessian, c)
 
 
-def explicit_weights(config, weights) -> LinearSystem:
-    return system(config, weights)
-
-
-def storage(config, explicit: LinearSystem, x2):
-    """1/2 xi^T Gamma xi + 1/2 xi'^T Gamma Omega^-2 xi'."""
-    return linear_storage(explicit, x2)
-
-
-def output(config, explicit: LinearSystem, x2):
-    return linear_output(explicit, x2)
-
-
-def vector_field(config, explicit: LinearSystem, x2, q, z=None):
-    extra_input(z, 0, 'ppf')
-    return linear_vector_field(explicit, x2, q)
-
-
-def step(config, explicit: LinearSystem, x2, q, z, h):
-    extra_input(z, 0, 'ppf')
-    return linear_step(explicit, config.integrator, x2, q, h)
-
-
-def certified_bounds(config, weights) -> tuple[float, float]:
-    """(1, sqrt(max g_i)): Gs(0) = Gamma."""
-    return linear_certified_bounds(system(config, weights))
+# storage 1/2 xi^T Gamma xi + 1/2 xi'^T Gamma Omega^-2 xi'; certified bounds (1, sqrt(max g_i)): Gs(0) = Gamma.
+explicit_weights, storage, output, vector_field, step, certified_bounds = linear_family('ppf', system)

@@ -74,6 +74,9 @@ matched (or require_plant_report is false), and its command publisher and measur
 with a peer. A plant with wait_for_controller takes no step before it; the recorder writes its mode, h and z into
 the session's custom_data (what replay --verify recomputes the commands with).
 
+What the node decides before it touches ROS (parameter ranges, which files, plant constant, certificate, h, z) is
+ninode_ros.files.controller_setup.controller_setup, a pure function of the parameter values.
+
 Guarantees: nothing runs unless the file validates (shapes, finite weights, hash, certificate against the plant
 eta; exit code 2 and a message naming the numbers otherwise) and, with require_plant_report, the running plant's
 report matched; the step is controllers.step, compiled once (AOT) before the first tick; a stale (older than
@@ -106,7 +109,14 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 from std_srvs.srv import Trigger
 
-from ninode_ros.files.controller_file import ControllerFileError, controller_section, load_controller
+from ninode_ros.files.controller_file import ControllerFileError, controller_section
+from ninode_ros.files.controller_setup import (
+    DEFAULT_MAX_ABS_POSITION,
+    NO_CONTROLLER_FILE,
+    ControllerSettings,
+    ControllerSetupError,
+    controller_setup,
+)
 from ninode_ros.interface import (
     CLOCK_TOPIC,
     CONTROLLER_NODE,
@@ -115,13 +125,7 @@ from ninode_ros.interface import (
     PLANT_REPORT_TOPIC,
 )
 from ninode_ros.model import controllers
-from ninode_ros.model.certificate import (
-    CERTIFIED_FAMILIES,
-    CertificateError,
-    check_certificate,
-    describe,
-    stiffness_scaled,
-)
+from ninode_ros.model.certificate import CertificateError, check_certificate
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.ros.env import (
     CONTROLLER_REPORT_FORMAT,
@@ -131,16 +135,11 @@ from ninode_ros.ros.env import (
     run_node,
     unknown_parameter_overrides,
 )
-from plant_sim.chain import ChainDescriptionError, load_chain
-from plant_sim.dynamics import plant_eta
 from plant_sim.plant_report import PlantReport, PlantReportError, mismatch
 
 NODE_NAME = CONTROLLER_NODE
-MODES = ('realtime', 'lockstep')
 WARN_PERIOD = 1.0
 COMPUTE_TIMES_KEPT = 200_000   # compute-time percentiles are over the last this many ticks
-DEFAULT_MAX_ABS_POSITION = 1000.0   # m: the paper's chain moves a few metres; a reading beyond 1 km is a fault
-MAX_SESSION_ID_LENGTH = 256         # as plant_sim.plant_report accepts
 REPORT_QUEUE_DEPTH = 10             # reports kept for the callback: one per plant on the domain
 # Parameter overrides allowed without a declaration: the controller file's own tables (read by
 # param_file.load_controller) and rclpy's QoS overrides.
@@ -200,22 +199,9 @@ def controller_file_from_args(argv) -> str:
         candidates.append(path)
     if len(candidates) != 1:
         raise ControllerStartError(
-            'no controller file: pass it as --ros-args --params-file <controller.yaml> (a file written by '
-            'param_file.save_controller) or set the parameter controller_file' if not candidates else
+            NO_CONTROLLER_FILE if not candidates else
             f'several --params-file arguments hold a controller ({candidates}); set controller_file to choose')
     return candidates[0]
-
-
-def declared_config_parameters(params, metadata, section_extra: dict) -> dict:
-    """The read-only parameters that describe the running controller: name -> value (as the file stores them)."""
-    out = {'controller.format_version': section_extra['format_version'], 'controller.type': params.kind,
-           'controller.content_hash': metadata['content_hash']}
-    for name, value in controllers.config_dict(params.config).items():
-        out[f'controller.config.{name}'] = value
-    for group in ('certificate', 'plant'):
-        for name, value in (section_extra.get(group) or {}).items():
-            out[f'controller.{group}.{name}'] = value
-    return {k: v for k, v in out.items() if not (isinstance(v, list) and not v)}
 
 
 def same_value(a, b) -> bool:
@@ -229,6 +215,10 @@ class ControllerNode(Node):
     """See the module docstring."""
 
     def __init__(self, argv=None):
+        """ROS work only: declare the parameters, hand their values to files.controller_setup.controller_setup (which
+        checks them and decides controller, plant constant, certificate, h and z; ControllerSetupError becomes
+        ControllerStartError with the same message), log its lines, declare the controller's read-only parameters,
+        compile the step and create the topics, service and timers."""
         super().__init__(NODE_NAME)
         configure_jax()
 
@@ -238,135 +228,59 @@ class ControllerNode(Node):
         table = [dataclasses.replace(spec, default=self._controller_file_default(argv))
                  if spec.name == 'controller_file' else spec for spec in CONTROLLER_PARAMETERS]
         p = declare_parameter_table(self, table, USE_SIM_TIME_DESCRIPTION)
-        controller_file, plant_file = p['controller_file'], p['plant_params_file']
-        eta_param, strict, require_certificate = float(p['plant_eta']), p['strict'], p['require_certificate']
-        self.mode, rate_hz = p['mode'], float(p['rate_hz'])
-        self.measurement_timeout = float(p['measurement_timeout'])
-        z_param, state_topic, qos_depth = p['z'], p['state_topic'], p['qos_depth']
-        self.session_id, require_plant_report = p['session_id'], p['require_plant_report']
-        self.max_abs_position = float(p['max_abs_position'])
+        state_topic, require_plant_report = p['state_topic'], p['require_plant_report']
         self._refuse_unknown_parameters()
-        if self.mode not in MODES:
-            raise ControllerStartError(f'mode = {self.mode!r}: must be one of {list(MODES)}')
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise ControllerStartError(f'rate_hz = {rate_hz}: must be positive')
-        if not (math.isfinite(self.measurement_timeout) and self.measurement_timeout > 0):
-            raise ControllerStartError(f'measurement_timeout = {self.measurement_timeout}: must be positive')
-        if qos_depth < 1:
-            raise ControllerStartError(f'qos_depth = {qos_depth}: must be >= 1')
-        if not (math.isfinite(eta_param) and eta_param >= 0):
-            raise ControllerStartError(f'plant_eta = {eta_param}: must be positive (or 0 = unset)')
-        if not self.max_abs_position > 0:
-            raise ControllerStartError(f'max_abs_position = {self.max_abs_position}: must be > 0 m (inf = no bound)')
-        if len(self.session_id) > MAX_SESSION_ID_LENGTH:
-            raise ControllerStartError(f'session_id: {len(self.session_id)} characters, at most '
-                                       f'{MAX_SESSION_ID_LENGTH}')
-
-        # -- the controller file, validated against the plant ------------------------------------------------------
+        controller_file, controller_file_problem = p['controller_file'], ''
         if not controller_file:
-            controller_file = controller_file_from_args(argv)    # ControllerStartError saying why there is none
-        self.controller_file = controller_file
-        chain = None
-        if plant_file:
             try:
-                chain = load_chain(plant_file)
-            except ChainDescriptionError as e:
-                raise ControllerStartError(f'plant_params_file: {e}') from None
+                controller_file = controller_file_from_args(argv)
+            except ControllerStartError as e:     # refused by controller_setup, after the parameter checks
+                controller_file_problem = str(e)
+        settings = ControllerSettings(
+            controller_file=controller_file, plant_params_file=p['plant_params_file'],
+            plant_eta=float(p['plant_eta']), strict=p['strict'], require_certificate=p['require_certificate'],
+            mode=p['mode'], rate_hz=float(p['rate_hz']), measurement_timeout=float(p['measurement_timeout']),
+            z=p['z'], qos_depth=p['qos_depth'], session_id=p['session_id'],
+            max_abs_position=float(p['max_abs_position']), controller_file_problem=controller_file_problem)
         try:
-            params, metadata = load_controller(controller_file, plant=chain)
-        except ControllerFileError as e:
+            setup = controller_setup(settings)
+        except ControllerSetupError as e:
+            self._log_lines(e.log)
             raise ControllerStartError(str(e)) from None
-        section = metadata['section']
-        cert = metadata['certificate']
-        stiffness = None          # the plant's stiffness matrix when there is no plant file (stiffness-scaled NINODE)
-        if chain is not None:
-            eta, eta_source = plant_eta(chain), f'plant_params_file {plant_file}'
-            recorded = metadata['plant_hash']
-            if recorded is not None and recorded != chain.content_hash():
-                message = (f'plant {plant_file} (hash {chain.content_hash()[:12]}) is not the plant the controller '
-                           f'was made for (hash {recorded[:12]})')
-                if strict:
-                    raise ControllerStartError(message + ' and strict is set')
-                log.warn(message)
-            elif recorded is None and strict:
-                raise ControllerStartError(f'strict: {controller_file} records no plant hash to compare with')
-        elif stiffness_scaled(params):
-            if eta_param > 0:
-                raise ControllerStartError(f'{controller_file}: a stiffness-scaled NINODE is certified against the '
-                                           "plant's stiffness matrix, not plant_eta: set plant_params_file")
-            if metadata['plant_stiffness'] is None:
-                raise ControllerStartError(f'{controller_file}: a stiffness-scaled NINODE needs the plant\'s '
-                                           'stiffness matrix: set plant_params_file (the file records none)')
-            eta, stiffness = metadata['plant_eta'], metadata['plant_stiffness']
-            eta_source = f'controller.plant.stiffness recorded in {controller_file}'
-            log.warn('no plant_params_file: checking the certificate against the recorded plant stiffness matrix')
-        elif eta_param > 0:
-            eta, eta_source = eta_param, 'parameter plant_eta'
-        elif metadata['plant_eta'] is not None:
-            eta, eta_source = metadata['plant_eta'], f'controller.plant.eta recorded in {controller_file}'
-            log.warn(f'no plant_params_file or plant_eta: checking the certificate against the recorded plant eta '
-                     f'{eta}')
-        else:
-            raise ControllerStartError('no plant eta to check the certificate against: set plant_params_file or '
-                                       'plant_eta')
-        if strict and chain is None:
-            raise ControllerStartError('strict needs plant_params_file (to compare the plant hash)')
-        if params.kind in ('ninode', 'linear_ni', 'ppf'):
-            if chain is not None:      # load_controller checked it against the plant already
-                log.info(f'certificate holds: {describe(cert)} ({eta_source})')
-            else:
-                cert = self._check_certificate(params, eta, eta_source, stiffness)
-        elif require_certificate:
-
-            raise ControllerStartError(f'{controller_file}: a {params.kind} controller has no stability certificate; '
-                                       'set require_certificate:=false to run it anyway')
-        else:
-            log.warn(f'{params.kind} controller: NO stability certificate (require_certificate is false)')
-        self.certificate = cert
-        self._declare_configuration(declared_config_parameters(params, metadata, section))
+        self._log_lines(setup.log)
+        self.setup = setup
+        self.mode, self.rate_hz = settings.mode, settings.rate_hz
+        self.measurement_timeout, self.max_abs_position = settings.measurement_timeout, settings.max_abs_position
+        self.session_id = settings.session_id
+        self.controller_file = setup.controller_file
+        self.certificate = setup.certificate
+        self._declare_configuration(setup.config_parameters)
         # what a plant report is checked against (check_plant_report)
-        self.params = params
-        self.plant_chain = chain
-        self.plant_file = plant_file
-        self.certified_against = (eta, eta_source)
-        self.certified_kind = params.kind in CERTIFIED_FAMILIES
-        self.recorded_plant_hash = metadata['plant_hash']
-        self.stiffness_scaled = stiffness_scaled(params)
+        self.params = params = setup.params
+        self.plant_chain = setup.chain
+        self.plant_file = setup.plant_file
+        self.certified_against = (setup.eta, setup.eta_source)
+        self.certified_kind = setup.certified_kind
+        self.recorded_plant_hash = setup.recorded_plant_hash
+        self.stiffness_scaled = setup.stiffness_scaled
+        self.n = n = setup.n
+        self.joint_names = list(setup.joint_names)
+        self.h, self.z_dim, self.z = setup.h, setup.z_dim, setup.z
+        self.content_hash = setup.content_hash
 
-        n = params.config.n
-        self.n = n
-        self.joint_names = chain.joint_names if chain is not None else [f'mass_{i + 1}' for i in range(n)]
-        if self.mode == 'lockstep' and chain is not None:
-            if abs(1.0 / rate_hz - chain.timestep) > 1e-9 * chain.timestep:
-                log.warn(f'lockstep: rate_hz = {rate_hz} ignored, h = the plant timestep {chain.timestep} s')
-            self.h = chain.timestep
-        else:
-            self.h = 1.0 / rate_hz
-        z_dim = getattr(params.config, 'z_dim', 0)
-        if z_param is None:
-            z = None if z_dim == 0 else np.zeros(z_dim)
-        else:
-            z = np.asarray(z_param, float)
-            if z.shape != (z_dim,) or not np.all(np.isfinite(z)):
-                raise ControllerStartError(f'z = {list(z_param)}: the controller needs {z_dim} finite extra inputs')
-        self.z_dim = z_dim
-        self.z = z
-        self.rate_hz = rate_hz
-        self.content_hash = metadata['content_hash']
-
-        # -- compile the tick once (AOT) ----------------------------------------------------------------------------
+        # -- compile the tick once (AOT); the finite-step check needs the compiled step, so it stays here ----------
         t0 = time.perf_counter()
-        self.compiled_tick, self.x2_initial = controllers.compile_tick(params, self.h, z)
+        self.compiled_tick, self.x2_initial = controllers.compile_tick(params, self.h, self.z)
         x2_check, force_check, _ = self.compiled_tick(self.x2_initial, np.zeros(n))
         if not (np.all(np.isfinite(np.asarray(force_check))) and np.all(np.isfinite(np.asarray(x2_check)))):
-            raise ControllerStartError(f'{controller_file}: the step from the rest state is not finite')
+            raise ControllerStartError(f'{self.controller_file}: the step from the rest state is not finite')
         self.x2 = self.x2_initial.copy()
-        log.info(f'{params.kind} controller {metadata["content_hash"][:12]} from {controller_file}: n = {n}, '
+        log.info(f'{params.kind} controller {self.content_hash[:12]} from {self.controller_file}: n = {n}, '
                  f'state {self.x2.size}, h = {self.h} s, mode {self.mode}, step compiled in '
                  f'{time.perf_counter() - t0:.2f} s')
 
         # -- ROS interfaces ------------------------------------------------------------------------------------------
-        qos = QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+        qos = QoSProfile(depth=settings.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         self.command_pub = self.create_publisher(Float64MultiArray, '~/commands', qos)
         self.state_pub = self.create_publisher(Float64MultiArray, '~/state', qos)
         self.storage_pub = self.create_publisher(Float64, '~/storage', qos)
@@ -404,7 +318,7 @@ class ControllerNode(Node):
         self.last_slot = -1
         self.zero_kind = None         # why the last ticks published zero force (None: they did not)
         self.zero_run = 0
-        self.period_ns = round(1e9 / rate_hz)
+        self.period_ns = round(1e9 / self.rate_hz)
         self.h_ns = round(self.h * 1e9)   # one period of the loop: the future-stamp tolerance with use_sim_time
         self.next_release_ns = None
         self.sim_now_ns = None
@@ -415,7 +329,7 @@ class ControllerNode(Node):
             self.create_subscription(ClockMsg, CLOCK_TOPIC, self.on_clock, qos)
         self.timer = None             # the wall-clock tick timer (realtime without use_sim_time)
         if self.mode == 'realtime' and not self.use_sim_time:
-            self.timer = self.create_timer(1.0 / rate_hz, self.on_timer,
+            self.timer = self.create_timer(1.0 / self.rate_hz, self.on_timer,
                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.ready_reported = False   # the controller report (ready) was published
         self.ready_timer = self.create_timer(READY_CHECK_PERIOD, self.report_when_ready,
@@ -428,15 +342,15 @@ class ControllerNode(Node):
             log.info(f'waiting for the plant report on {PLANT_REPORT_TOPIC} before applying any force')
 
     # -- parameters ------------------------------------------------------------------------------------------------
-    def _check_certificate(self, params, eta, eta_source, stiffness=None):
-        try:
-            cert = check_certificate(params, eta, stiffness)
-        except CertificateError as e:
-            against = f'eta = {eta}' if stiffness is None else 'the plant stiffness matrix'
-            raise ControllerStartError(f'{self.controller_file}: certificate against {against} ({eta_source}) '
-                                       f'fails: {e}') from None
-        self.get_logger().info(f'certificate holds: {describe(cert)} ({eta_source})')
-        return cert
+    def _log_lines(self, lines) -> None:
+        """Log controller_setup's (level, line) pairs, in order (one call site per severity: rclpy refuses a call
+        site whose severity changes)."""
+        log = self.get_logger()
+        for level, line in lines:
+            if level == 'warn':
+                log.warn(line)
+            else:
+                log.info(line)
 
     def _controller_file_default(self, argv) -> str:
         """The default of controller_file: the single --params-file holding a controller section ('' when there is

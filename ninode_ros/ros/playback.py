@@ -1,15 +1,14 @@
 """Playback of a recorded session on ROS 2 (`ninode replay SESSION.mcap`, like `ros2 bag play`).
 
-Playback (like `ros2 bag play`): every recorded message of the selected topics (default: all, /clock included) is
+Every recorded message of the selected topics (default: all, /clock included) is
 published again as the raw recorded CDR bytes (`Publisher.publish(bytes)` -> rcl publish_serialized; no decode and
 re-encode, so subscribers receive exactly what was recorded), in recording order (log_time), with the recorded
 inter-message timing divided by `--rate`; a gap longer than `--max-gap` wall seconds (default 1 s) is cut to it and
 counted in the output, so a message stamped far in the future never stalls the playback. Publisher QoS follows the
 recorded `offered_qos_profiles` as rosbag2's player does (reliability and durability of the offering publishers;
 depth as offered, at least 10; reliable depth 10 when nothing is recorded). `--loop` repeats until interrupted.
-The file is read by `session_reader.read_raw_messages` (the same bounded reader as everything else); every option
+The file is read by `sessions.reader.read_raw_messages` (the same bounded reader as everything else); every option
 is checked (finite, in range) and every problem is one line and exit status 2 before ROS starts.
-
 """
 from __future__ import annotations
 
@@ -27,8 +26,9 @@ from rclpy.signals import SignalHandlerOptions
 
 from ninode_ros.ros.recorder_node import RecorderError, message_class
 from ninode_ros.sessions import schema as ms
-from ninode_ros.sessions.reader import SessionFileError, clip, read_raw_messages, safe_yaml
+from ninode_ros.sessions.reader import SessionFileError, read_raw_messages, safe_yaml
 from ninode_ros.sessions.verify import ReplayError, checked_number
+from ninode_ros.text import clip
 
 DEFAULT_PLAYBACK_DEPTH = 10
 MAX_PLAYBACK_DEPTH = 100_000

@@ -5,7 +5,7 @@ each one's description; use_sim_time is read-only too and changes nothing: log t
 override the recorder does not know (`outptu`) ends it with exit code 2 and one line naming it, like any bad
 parameter (`recorder: error: ...`).
   output                  path of the .mcap file (default sessions/session_<UTC timestamp>.mcap); never overwritten
-  topics                  string array of "name:type" (default DEFAULT_TOPICS: mcap_schema.DEFAULT_SESSION_TOPICS and
+  topics                  string array of "name:type" (default DEFAULT_TOPICS: schema.DEFAULT_SESSION_TOPICS and
                           the controller report /ninode_controller/report:std_msgs/msg/String)
   plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
   controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
@@ -21,7 +21,7 @@ parameter (`recorder: error: ...`).
                           that share a domain share those topics.
 
 The file (rosbag2's MCAP layout, docs/sessions.md): profile `ros2`; one `ros2msg` schema per type with the full
-dependency text (mcap_schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles`
+dependency text (sessions.schema.message_definition); one `cdr` channel per topic with metadata `offered_qos_profiles`
 (the QoS the publishers offered when the recorder subscribed, v9 YAML) and `topic_type_hash`; messages are the raw
 wire bytes (encapsulation header included) with log_time = receive time (ns since the epoch), publish_time = the
 publisher's source timestamp, sequence = 0, 1, 2, ... per channel (the index of the message on its topic). A metadata
@@ -32,7 +32,7 @@ indexes) follow.
 Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
 paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that
 finishes the chunk, writes it and its message indexes and flushes the stream -- and the file is fsync'ed. After
-`kill -9` every chunk flushed before the kill is on disk and readable (session_reader.read_session recovers them);
+`kill -9` every chunk flushed before the kill is on disk and readable (sessions.reader.read_session recovers them);
 SIGINT/SIGTERM close a valid file with summary and statistics.
 
 The controller report (ninode_ros.interface.CONTROLLER_REPORT_TOPIC, recorded like any topic): the last valid one of

@@ -22,10 +22,12 @@ What it does, in order:
 4. The plant stops by itself after --duration sim seconds (its `duration` parameter); then the controller and the
    recorder get SIGINT (SIGTERM and SIGKILL if they do not end), and the recorder closes the file.
 5. Reads the file with ninode_ros.sessions.reader and prints one paragraph: messages per topic, the cost J of the run
-   (objective.cost over the recorded states and applied forces), |q| at the start and the end, controller ticks
-   while the plant ran (recorded commands from the plant's first state up to the first after its last state; the
-   zero-force ticks before and the stale ticks after are named apart, not counted as control), late ticks and
-   compute time (from the controller's summary line), rejected commands.
+   (sessions.record.recorded_cost over the recorded states and applied forces of the measurements that
+   sessions.record.check_stamps picks: `ninode analyze`'s J, except that a state following lost ones counts too),
+   |q| at the start and the end, controller ticks while the plant ran (recorded commands from the plant's first
+   state up to the first after its last state; the zero-force ticks before and the stale ticks after are named
+   apart, not counted as control), late ticks and compute time (from the controller's summary line), rejected
+   commands.
 
 Exit status: 0 if every process ran and ended cleanly, 1 if one failed (its log tail is printed), 2 for bad
 arguments, 130 after Ctrl-C (children are stopped; a partial recording is still summarised).
@@ -63,7 +65,6 @@ from ninode_ros.interface import (
 )
 from ninode_ros.model.certificate import CERTIFIED_FAMILIES
 from ninode_ros.model.jax_config import configure_jax
-from ninode_ros.model.objective import Trajectory, cost
 from ninode_ros.ros.env import (
     MAX_DOMAIN_ID,
     ExecutableNotFound,
@@ -76,6 +77,8 @@ from ninode_ros.ros.env import (
     stop_process,
 )
 from ninode_ros.sessions.reader import read_session
+from ninode_ros.sessions.record import check_stamps, recorded_cost
+from ninode_ros.text import clip
 
 TOPICS = {  # topic -> (publisher node, subscriber nodes)
     JOINT_STATES_TOPIC: (PLANT_NODE, {CONTROLLER_NODE, RECORDER_NODE}),
@@ -151,7 +154,7 @@ def session_domain_id(requested: int | None, environ=None) -> tuple[int, str | N
     from_env = None
     if text:
         if not text.isdigit() or not 0 <= int(text) <= MAX_DOMAIN_ID:
-            raise ValueError(f'ROS_DOMAIN_ID={text[:40]!r} in the environment: must be an integer in '
+            raise ValueError(f'ROS_DOMAIN_ID={clip(text, 40)!r} in the environment: must be an integer in '
                              f'0..{MAX_DOMAIN_ID}')
         from_env = int(text)
     if requested is not None:
@@ -392,17 +395,6 @@ class SessionProcesses:
         return match.group(0) if match else None
 
 
-def recorded_trajectory(session):
-    """The run as a objective.Trajectory from the recorded joint states (first message of each stamp): row k is
-    the state after step k and the force the plant applied during it (JointState.effort); plus the initial q."""
-
-    js = session.joint_states
-    _, first = np.unique(js.stamp_ns, return_index=True)
-    first = np.sort(first)
-    q, v, effort = js.positions[first], js.velocities[first], js.efforts[first]
-    return Trajectory(q[1:], v[1:], effort[1:], np.zeros((len(q) - 1, 0))), q[0]
-
-
 class ControlWindow:
     """The recorded commands counted as control: from the plant's first state (publish time) up to the first command
     published after its last state (the answer to it). ticks / zero_force: inside; before / after: outside (zero
@@ -441,15 +433,18 @@ def summarize(path, chain, mode: str, wall: float | None, controller: dict | Non
     counts = ', '.join(f'{len(series)} {topic}' for topic, series in sorted(session.topics.items())) or 'nothing'
     if JOINT_STATES_TOPIC not in session.topics or not len(session.joint_states):
         return f'Session {path} ({mode}): no joint states recorded; recorded {counts}.'
-    traj, q0 = recorded_trajectory(session)
-    steps = len(traj.q)
+    js = session.joint_states
+    rows = check_stamps(js.stamp_ns, js.positions, js.velocities, js.efforts).rows     # the measurements, in order
+    q = js.positions[rows]
+    steps = len(rows) - 1
     parts = [f'Session {path} ({mode}): {steps} steps = {steps * chain.timestep:.6g} s of sim time']
     if wall:
         parts[0] += f' in {wall:.2f} s wall ({steps / wall:.0f} steps/s)'
     parts.append(f'recorded {counts}')
     if steps:
-        j = float(cost(traj))
-        q_start, q_end = float(np.linalg.norm(q0)), float(np.linalg.norm(traj.q[-1]))
+        j = recorded_cost(js.stamp_ns[rows], q, js.velocities[rows], js.efforts[rows], chain.timestep,
+                          across_gaps=True)
+        q_start, q_end = float(np.linalg.norm(q[0])), float(np.linalg.norm(q[-1]))
         parts.append(f'cost J = {j:.8g}; |q| {q_start:.4g} -> {q_end:.4g} (x{q_end / q_start:.3g})'
                      if q_start else f'cost J = {j:.8g}; final |q| = {q_end:.4g}')
     if controller:

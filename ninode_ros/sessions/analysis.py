@@ -3,7 +3,8 @@
 Per session (report.json `sessions[i]`):
 * J: the session cost sum_k x_{k+1}^T Q x_{k+1} + u_k^T R u_k, x = (q, qdot), Q = I, R = 0.1 I -- the training cost
   (`objective.cost`, the one implementation) on the recorded plant states and the force the plant applied during
-  each step (JointState.effort of the state the step ended in).
+  each step (JointState.effort of the state the step ended in): `SessionRecord.cost` (sessions.record, which the
+  `ninode session` summary uses too), over the measurements one plant step after the one before.
 * q_final_ratio: |q_final| / |q_0| (`objective.q_final_ratio`).
 * convergence_rate (1/s): lambda of the least-squares fit log|q(t)| = a - lambda t over the session.
 * W_max_increase: the closed-loop storage W = H1 + H2 - q^T C2 (`certified_loop.lyapunov`, docs/model.md §4)
@@ -51,38 +52,28 @@ import numpy as np
 
 from ninode_ros.model import controllers
 from ninode_ros.model.certified_loop import lyapunov
-from ninode_ros.model.objective import Trajectory, cost
-from ninode_ros.sessions.reader import SessionFileError, clip, describe_rejected, read_session
-from ninode_ros.sessions.record import (
+from ninode_ros.sessions.reader import SessionFileError, describe_rejected, read_session
+from ninode_ros.sessions.record import (  # noqa: F401 -- session_cost: the J of recorded arrays, a metric too
+    Q_WEIGHT,
+    R_WEIGHT,
     AnalysisError,
     SessionController,
     SessionRecord,
     check_plant,
     load_session_controller,
     plant_step_problem,
+    session_cost,
     session_record,
 )
 from ninode_ros.sessions.verify import ReplayError, verify_commands
+from ninode_ros.text import clip
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
 
-Q_WEIGHT = 1.0
-R_WEIGHT = 0.1
 W_TOLERANCE = 0.05
 LATE_FACTOR = 1.5
 
 
 # ------------------------------------------------------------------------------------------------ pure metrics
-def session_cost(q_next, v_next, forces, q_weight: float = Q_WEIGHT, r_weight: float = R_WEIGHT) -> float:
-    """J = sum_k |x_{k+1}|^2_Q + |u_k|^2_R with x = (q, qdot): `objective.cost` on recorded arrays.
-    q_next, v_next: (K, n) the states after each step; forces: (K, n) the force applied during each step."""
-
-    q_next, v_next, forces = (np.asarray(a, float) for a in (q_next, v_next, forces))
-    if not (q_next.shape == v_next.shape == forces.shape):
-        raise AnalysisError(f'session_cost: shapes differ: q {q_next.shape}, v {v_next.shape}, u {forces.shape}')
-    traj = Trajectory(q_next, v_next, forces, np.zeros((len(forces), 0)))
-    return float(cost(traj, q_weight=q_weight, r_weight=r_weight))
-
-
 def convergence_fit(t, q) -> tuple[float, float]:
     """(rate, intercept) of the least-squares fit log|q(t)| = intercept - rate t (rate in 1/s; > 0 converges).
     Samples with q = 0 exactly (log undefined) or not finite are left out; needs two distinct times."""
@@ -201,9 +192,7 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
     if record.non_finite:
         raise AnalysisError(f'{record.path}: {record.non_finite[0]}: the metrics need finite recorded values')
     chain = record.chain
-    valid = record.transitions_valid
-    q_next, v_next, applied = record.q[1:][valid], record.v[1:][valid], record.effort[1:][valid]
-    cost = session_cost(q_next, v_next, applied)
+    cost = record.cost()
     q0_norm = float(np.linalg.norm(record.q[0]))
     q_final_ratio = float(np.linalg.norm(record.q[-1]) / q0_norm) if q0_norm > 0 else None
     fit = convergence_fit(record.t, record.q)

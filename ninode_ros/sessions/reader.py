@@ -67,6 +67,7 @@ from ninode_ros import interface
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.sessions import cdr
 from ninode_ros.sessions import schema as ms
+from ninode_ros.text import clip
 from plant_sim.chain import MAX_MASSES, ChainDescriptionError, chain_from_dict
 from plant_sim.plant_report import PlantReport, PlantReportError
 
@@ -88,7 +89,6 @@ MAX_METADATA_YAML_CHARS = 2 << 20      # nor a rosbag2 serialized_metadata longe
 MAX_PLANT_MASSES = MAX_MASSES       # as for a plant file: a larger recorded plant is refused (n x n eigenproblem)
 MAX_SESSION_ID_CHARS = 256
 MAX_REASONS = 3                        # reasons kept per topic for its rejected messages
-CLIP_CHARS = 200                       # longest value quoted in a message
 _READ_PIECE = 16 << 20
 
 # custom_data key of the session id (the recorder writes it; the plant puts it in JointState.header.frame_id and the
@@ -102,14 +102,6 @@ class SessionFileError(ValueError):
 
 class _Damaged(Exception):
     """Internal: the record at this point of the file is unusable; reading stops before it."""
-
-
-def clip(value, limit: int = CLIP_CHARS) -> str:
-    """`value` as text (str as is, anything else as repr) cut to `limit` characters, saying how long it was."""
-    text = value if isinstance(value, str) else repr(value)
-    if len(text) <= limit:
-        return text
-    return f'{text[:limit]}... ({len(text)} characters)'
 
 
 @contextlib.contextmanager
@@ -746,10 +738,6 @@ def _json_value(custom: dict, key: str, problems: list):
             problem = f'{key} is not valid JSON ({clip(str(e) or type(e).__name__, 100)})'
     problems.append(problem + '; ignored')
     return None, problem
-
-
-def _refuse_constant(name):
-    raise ValueError(f'{name} is not a number')
 
 
 _INTEGER = re.compile(r'-?[0-9]{1,19}')

@@ -7,6 +7,9 @@ back, is left out and reported). In lockstep mode command k answers measurement 
 plant's JointState.effort (state k+1 carries the force applied during step k, which must be command k bit for bit).
 A recording with non-finite recorded values is refused by the metrics (AnalysisError naming the first one); every
 malformed metadata value is a one-line AnalysisError, never a traceback.
+
+The session cost J of a recording (`recorded_cost`, `SessionRecord.cost`) is computed here for `ninode analyze` and
+the `ninode session` summary alike.
 """
 from __future__ import annotations
 
@@ -23,18 +26,15 @@ from ninode_ros.files.controller_file import ControllerFileError, load_controlle
 from ninode_ros.interface import CONTROLLER_STATE_TOPIC, CONTROLLER_STORAGE_TOPIC, CONTROLLER_TICK_TIME_TOPIC
 from ninode_ros.model import controllers
 from ninode_ros.model.certificate import CertificateError, describe
-from ninode_ros.sessions.reader import (
-    Float64Arrays,
-    Float64Series,
-    JointStates,
-    SessionFileError,
-    clip,
-    describe_rejected,
-)
+from ninode_ros.model.objective import Trajectory, cost
+from ninode_ros.sessions.reader import Float64Arrays, Float64Series, JointStates, SessionFileError, describe_rejected
+from ninode_ros.text import clip
 from plant_sim.chain import ChainDescriptionError
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step, plant_stiffness
 
 MAX_CONTROLLER_STEP = 1.0      # s; a recorded controller step beyond it is malformed metadata
+Q_WEIGHT = 1.0                 # the session cost J's weights (objective.cost's defaults)
+R_WEIGHT = 0.1
 # custom_data keys for the controller node's run settings (written by the session tool when it knows them).
 KEY_CONTROLLER_MODE = 'ninode.controller_mode'
 KEY_CONTROLLER_H = 'ninode.controller_h'
@@ -82,6 +82,37 @@ def check_stamps(stamp_ns, positions, velocities, efforts) -> StampCheck:
             differ |= np.any(_bits(values[repeats]) != _bits(values[owner]), axis=1)
     return StampCheck(rows=rows, republished=int(np.sum(~differ)), conflicting=repeats[differ],
                       backwards=np.flatnonzero(stamp_ns < latest))
+
+
+def one_plant_step_apart(stamp_ns, timestep: float) -> np.ndarray:
+    """(M-1,) True where consecutive measurement stamps are one plant step apart (no state lost in between)."""
+    return np.rint(np.diff(np.asarray(stamp_ns, np.int64)) * 1e-9 / timestep).astype(np.int64) == 1
+
+
+# ------------------------------------------------------------------------------------------------ the cost J
+def session_cost(q_next, v_next, forces, q_weight: float = Q_WEIGHT, r_weight: float = R_WEIGHT) -> float:
+    """J = sum_k |x_{k+1}|^2_Q + |u_k|^2_R with x = (q, qdot): `objective.cost` on recorded arrays.
+    q_next, v_next: (K, n) the states after each step; forces: (K, n) the force applied during each step."""
+
+    q_next, v_next, forces = (np.asarray(a, float) for a in (q_next, v_next, forces))
+    if not (q_next.shape == v_next.shape == forces.shape):
+        raise AnalysisError(f'session_cost: shapes differ: q {q_next.shape}, v {v_next.shape}, u {forces.shape}')
+    traj = Trajectory(q_next, v_next, forces, np.zeros((len(forces), 0)))
+    return float(cost(traj, q_weight=q_weight, r_weight=r_weight))
+
+
+def recorded_cost(stamp_ns, q, v, effort, timestep: float, across_gaps: bool = False) -> float:
+    """J of a recorded run from its measurements (`check_stamps` rows, in order): `session_cost` over every
+    measurement after the first -- the state after a step and the force the plant applied during it (its effort).
+
+    across_gaps=False (`ninode analyze`, SessionRecord.cost): only measurements one plant step after the one before
+    (a measurement that follows lost ones is left out); True (the `ninode session` summary): every recorded state
+    after the first counts, lost ones or not. The two agree on a recording that lost no measurement."""
+    q_next, v_next, applied = q[1:], v[1:], effort[1:]
+    if not across_gaps:
+        valid = one_plant_step_apart(stamp_ns, timestep)
+        q_next, v_next, applied = q_next[valid], v_next[valid], applied[valid]
+    return session_cost(q_next, v_next, applied)
 
 
 def _first_non_finite(what: str, values, label) -> str | None:
@@ -141,7 +172,11 @@ class SessionRecord:
     @property
     def transitions_valid(self) -> np.ndarray:
         """(M-1,) True where measurements k and k+1 are one plant step apart (no dropped state in between)."""
-        return np.rint(np.diff(self.stamp_ns) * 1e-9 / self.chain.timestep).astype(np.int64) == 1
+        return one_plant_step_apart(self.stamp_ns, self.chain.timestep)
+
+    def cost(self, across_gaps: bool = False) -> float:
+        """The session cost J of the recorded run (`recorded_cost`)."""
+        return recorded_cost(self.stamp_ns, self.q, self.v, self.effort, self.chain.timestep, across_gaps)
 
     def stamp_problems(self) -> list[str]:
         """One line per kind of stamp inconsistency (empty for a consistent recording)."""

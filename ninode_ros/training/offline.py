@@ -9,7 +9,7 @@
    stiffness-scaled NINODE, eta_design = eta_S of the identified stiffness matrix against its design stiffness.
 3. Train (`engine.train`, the training cost and optimiser) on the identified chain from the initial states found
    in the recordings (the first measurement of each session).
-4. Write the parameter file with the identified plant (`param_file.save_controller(plant=identified)`): its
+4. Write the parameter file with the identified plant (`controller_file.save_controller(plant=identified)`): its
    certificate is computed against the identified eta, and it records where it came from in its metadata.
 
 Recordings are data, not trusted: a session the reader cannot read, whose /joint_states stamps go backwards or

@@ -107,7 +107,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.interface import CLOCK_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC, PLANT_REPORT_TOPIC, SET_PAUSE_SERVICE
+from ninode_ros.interface import CLOCK_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC, PLANT_REPORT_TOPIC
 from ninode_ros.ros.env import (
     CONTROLLER_REPORT_TOPIC,
     ControllerReportError,
@@ -306,7 +306,7 @@ class PlantNode(Node):
                                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.create_subscription(String, CONTROLLER_REPORT_TOPIC, self.on_controller_report, controller_report_qos)
         self.create_service(Trigger, '~/reset', self.on_reset)
-        self.create_service(SetBool, SET_PAUSE_SERVICE, self.on_set_pause)
+        self.create_service(SetBool, '~/set_pause', self.on_set_pause)   # SET_PAUSE_SERVICE for the default name
         self.joint_state = JointState()
         self.joint_state.name = self.chain.joint_names
         self.joint_state.header.frame_id = self.session_id

@@ -33,7 +33,7 @@ from ninode_ros.text import clip
 MAX_FILE_BYTES = 8 << 20          # the largest committed controller file is ~0.1 MiB
 MAX_DEPTH = 64                    # nested mappings/sequences (a controller file needs ~10)
 MAX_SEQUENCE_LENGTH = 16384       # rcl's parser is quadratic in a list's length (700k entries: 235 s); controller
-                                  # files split arrays into chunks of 8192 (param_file.CHUNK)
+                                  # files split arrays into chunks of 8192 (controller_file.CHUNK)
 MAX_EVENTS = 4_000_000            # YAML events (scalars, keys, collections) in one file
 MAX_MESSAGE_CHARS = 200           # longest piece of a file or of rcl's error quoted in a message
 # An entry name: segments of ASCII word characters, or `*` / `**` wildcards (so rclpy's regex and ours agree).

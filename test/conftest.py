@@ -70,7 +70,7 @@ SLOW_TESTS = {
     'test/test_ninode.py::test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs',
     'test/test_ninode.py::test_vector_field_is_the_paper_form',
     'test/test_package_build.py::test_colcon_build_installs_ros2_run_layout',
-    'test/test_param_file.py::test_long_arrays_are_chunked',
+    'test/test_controller_file.py::test_long_arrays_are_chunked',
     'test/test_plant.py::test_energy_is_nearly_conserved_without_control_or_damping',
     'test/test_plant.py::test_jax_plant_matches_mujoco_c_over_5000_steps',
     'test/test_plant.py::test_mjx_backend_matches_mujoco_c',
@@ -110,8 +110,9 @@ def plant_params():
 
 @pytest.fixture
 def ament_prefix(monkeypatch):
-    """The venv as this process's AMENT_PREFIX_PATH, where the message schemas are installed (for mcap_schema and the
-    session writer in this process); a module uses it with `pytestmark = pytest.mark.usefixtures('ament_prefix')`."""
+    """The venv as this process's AMENT_PREFIX_PATH, where the message schemas are installed (for sessions.schema and
+    the session writer in this process); a module uses it with
+    `pytestmark = pytest.mark.usefixtures('ament_prefix')`."""
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(VENV))
 
 

@@ -31,7 +31,7 @@ from plant_sim.plant_report import PlantReport
 import session_publisher
 from support import PROCESS_TIMEOUT, REPO, assert_matches_mcap_ros2, start_plant, start_recorder
 
-pytestmark = pytest.mark.usefixtures('ament_prefix')     # for mcap_schema in this process
+pytestmark = pytest.mark.usefixtures('ament_prefix')     # for sessions.schema in this process
 RELIABLE_TOPICS = ('/ninode_controller/commands', '/ninode_controller/state', '/ninode_controller/storage')
 
 

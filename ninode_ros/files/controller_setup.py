@@ -34,7 +34,7 @@ MODES = ('realtime', 'lockstep')
 DEFAULT_MAX_ABS_POSITION = 1000.0   # m: the paper's chain moves a few metres; a reading beyond 1 km is a fault
 MAX_SESSION_ID_LENGTH = 256         # as plant_sim.plant_report accepts
 NO_CONTROLLER_FILE = ('no controller file: pass it as --ros-args --params-file <controller.yaml> (a file written by '
-                      'param_file.save_controller) or set the parameter controller_file')
+                      'ninode init / ninode train) or set the parameter controller_file')
 
 
 class ControllerSetupError(ValueError):

@@ -6,14 +6,14 @@ The controller file (written by ninode_ros.files.controller_file.save_controller
 node.
 Which file: the parameter `controller_file` if set; otherwise the one `--params-file` argument of the command line
 that holds a `controller` section for `ninode_controller` (the usual case: the file is passed once, rclpy parses it
-for `ros2 param`, and the node reads the same file with param_file.load_controller for the weights, hash and
+for `ros2 param`, and the node reads the same file with controller_file.load_controller for the weights, hash and
 certificate). The node declares `controller.type` (the family), `controller.content_hash`, `controller.format_version`,
 `controller.config.*`, `controller.certificate.*` and `controller.plant.*` (read-only, so `ros2 param get/dump` show
 what runs); a value given on the command line that disagrees with the file is refused.
 
 Parameters (all read-only: they act at start; declared from CONTROLLER_PARAMETERS, so `ros2 param describe` shows
 each one's description). A parameter override this node does not know, outside the controller file's
-`controller.*` tables (read by param_file.load_controller), e.g. `mdoe` or `plant_params_fil`, ends the process
+`controller.*` tables (read by controller_file.load_controller), e.g. `mdoe` or `plant_params_fil`, ends the process
 with exit code 2 and one line naming it (qos_overrides.* are allowed).
   use_sim_time          (rclpy's; read-only here) realtime ticks on /clock instead of the steady clock
   controller_file       see above; reads the file that runs, also when it came by --params-file
@@ -67,7 +67,7 @@ per joint), `/ninode_controller/state` (Float64MultiArray: x2 after the step), `
 Service `~/reset` (std_srvs/Trigger): x2 back to the initial state.
 
 The controller report (ninode_ros.interface.CONTROLLER_REPORT_TOPIC = /ninode_controller/report, std_msgs/String
-JSON, reliable + transient local, depth 1; parsed by ros_env.parse_controller_report): how this controller runs --
+JSON, reliable + transient local, depth 1; parsed by ros.env.parse_controller_report): how this controller runs --
 {format: 1, session_id, mode, h, rate_hz, use_sim_time, z (list or null), type, content_hash, plant_hash,
 controller_file}. Published once, when the controller is ready to control: the step compiled, the plant report
 matched (or require_plant_report is false), and its command publisher and measurement subscription are matched
@@ -142,7 +142,7 @@ WARN_PERIOD = 1.0
 COMPUTE_TIMES_KEPT = 200_000   # compute-time percentiles are over the last this many ticks
 REPORT_QUEUE_DEPTH = 10             # reports kept for the callback: one per plant on the domain
 # Parameter overrides allowed without a declaration: the controller file's own tables (read by
-# param_file.load_controller) and rclpy's QoS overrides.
+# controller_file.load_controller) and rclpy's QoS overrides.
 ALLOWED_EXTRA_PARAMETER_PREFIXES = ('controller.', 'qos_overrides.')
 EXIT_REFUSED = 2
 READY_CHECK_PERIOD = 0.02           # s between checks whether the controller is ready to report so
@@ -463,7 +463,7 @@ class ControllerNode(Node):
 
     # -- the controller report -------------------------------------------------------------------------------------
     def report(self) -> dict:
-        """How this controller runs (see the module docstring; ros_env.parse_controller_report reads it)."""
+        """How this controller runs (see the module docstring; ros.env.parse_controller_report reads it)."""
         return {'format': CONTROLLER_REPORT_FORMAT, 'session_id': self.session_id, 'mode': self.mode, 'h': self.h,
                 'rate_hz': self.rate_hz, 'use_sim_time': bool(self.use_sim_time),
                 'z': None if self.z is None else [float(v) for v in self.z], 'type': self.params.kind,

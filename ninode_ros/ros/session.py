@@ -8,7 +8,7 @@ What it does, in order:
    does (ament index -> <prefix>/lib/ninode_ros/<exe>; ninode_ros.ros.env.node_executable).
 2. Chooses the domain: --domain-id, else the environment's ROS_DOMAIN_ID (--domain-id wins, and says so), else the
    first free one from an id derived from the process id; holds it for the whole session (a lock file, see
-   ros_env.hold_domain), and refuses to start (exit 2) when another session holds it or the domain already has
+   ros.env.hold_domain), and refuses to start (exit 2) when another session holds it or the domain already has
    session nodes or publishers. Starts recorder, controller and plant (paused, and with wait_for_controller: it takes
    no step before the controller reports ready on /ninode_controller/report) with
    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, that domain and a fresh session id (every node accepts only messages of
@@ -108,7 +108,7 @@ class DomainBusy(SessionError):
 
 def controller_problem(controller_file, chain, allow_uncertified: bool) -> str | None:
     """Why the controller file cannot run on this plant (None if it can), checked before any node starts -- the same
-    check the controller node makes (param_file.load_controller against the chain the plant node will read)."""
+    check the controller node makes (controller_file.load_controller against the chain the plant node will read)."""
     configure_jax()
     try:
         params, _ = load_controller(controller_file, plant=chain)

@@ -21,9 +21,9 @@ Per session (report.json `sessions[i]`):
   late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in
   lockstep where no schedule exists; idle ticks, before the plant's first measurement or zero-force ticks after
   its last, are counted apart); in realtime the measurement a tick used is the one
-  `replay.verify_commands` matches to it; dropped messages (measurement stamp gaps, commands missing for answered
+  `verify.verify_commands` matches to it; dropped messages (measurement stamp gaps, commands missing for answered
   measurements, controller diagnostics missing for computed ticks).
-* command_deviation: max |recomputed - recorded command| (`replay.verify_commands`, the node's own tick function).
+* command_deviation: max |recomputed - recorded command| (`verify.verify_commands`, the node's own tick function).
 * messages (all topics), duration_s (sim time spanned by the measurements), wall_duration_s.
 * The plant that ran (`check_plant`): plant_report (content_hash, eta, n of the plant's own recorded report, null when
   none was recorded), plant_report_problem ('no plant report recorded', a malformed report, ...), plant_mismatch

@@ -351,7 +351,7 @@ class SessionController:
     """The controller file a session is checked against. hash_matches: its identity equals what the session recorded
     (the content hash; the file's sha256 where the session recorded no content hash; True when it recorded neither,
     see `recorded_identity`). plant_hash / plant_eta / plant_stiffness / certificate: the plant the file says the
-    controller was certified for (param_file.load_controller's metadata; None when the file records no plant)."""
+    controller was certified for (controller_file.load_controller's metadata; None when the file records no plant)."""
 
     params: object
     path: Path
@@ -380,7 +380,7 @@ class SessionController:
 
 def load_session_controller(session, override=None) -> SessionController:
     """The controller the session ran: `override` if given, else the parameter file named in the session metadata;
-    its content hash compared with the recorded one (param_file.load_controller refuses a corrupted file)."""
+    its content hash compared with the recorded one (controller_file.load_controller refuses a corrupted file)."""
 
 
     meta = session.metadata

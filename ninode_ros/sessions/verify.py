@@ -1,6 +1,7 @@
 """Offline verification of a recorded session (`ninode replay SESSION.mcap --verify`, no ROS graph).
 
-loaded, its content hash checked against the recorded one, and it is fed the recorded measurements in order through
+The controller named in the session's metadata (or `--controller FILE`) is loaded, its content hash checked against
+the recorded one, and it is fed the recorded measurements in order through
 the very function the controller node calls (see `verify_commands`). The maximum deviation of its forces from the
 recorded commands is printed, then one `FAIL:` line per reason the recording does not verify, or `OK`. A
 recording verifies only if nothing in it escapes the check: every recorded value finite; at least one tick compared;

@@ -1,4 +1,5 @@
-"""mcap_schema reproduces what rosbag2 writes: schema text, type hash, QoS YAML, BagMetadata v9, session custom_data."""
+"""sessions.schema reproduces what rosbag2 writes: schema text, type hash, QoS YAML, BagMetadata v9, session
+custom_data."""
 import hashlib
 import importlib.metadata
 import json

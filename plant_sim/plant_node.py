@@ -17,7 +17,7 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
   max_steps, duration   stop (exit 0) after this many steps / this many sim seconds; 0 = no limit (default)
   start_paused          start paused (default false); `~/set_pause false` starts stepping
   wait_for_controller   (default false) take no step before the controller reported that it is ready (its report
-                        on /ninode_controller/report, ninode_ros.ros.env.CONTROLLER_REPORT_TOPIC, of this session);
+                        on /ninode_controller/report, ninode_ros.interface.CONTROLLER_REPORT_TOPIC, of this session);
                         until then the plant is paused and a `~/set_pause false` is kept for that moment. Realtime:
                         the initial state is published then, and step 1 comes half a period after the first valid
                         command (the controller's answer to that state), so every step falls between two commands.
@@ -107,17 +107,21 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import SetBool, Trigger
 
-from ninode_ros.interface import CLOCK_TOPIC, COMMANDS_TOPIC, JOINT_STATES_TOPIC, PLANT_REPORT_TOPIC
-from ninode_ros.ros.env import (
+from ninode_ros.interface import (
+    CLOCK_TOPIC,
+    COMMANDS_TOPIC,
     CONTROLLER_REPORT_TOPIC,
-    ControllerReportError,
+    JOINT_STATES_TOPIC,
+    PLANT_REPORT_TOPIC,
+)
+from ninode_ros.ros.env import (
     ParameterSpec,
     declare_parameter_table,
     describe_unknown,
-    parse_controller_report,
     run_node,
     unknown_parameter_overrides,
 )
+from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
 from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
 from plant_sim.plant_report import PlantReport

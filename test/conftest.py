@@ -26,6 +26,17 @@ ROS_FIXTURES = {'ros_env', 'recorded', 'report', 'perturbed_session'}
 # Tests that start no ROS process but take about a second or more (compiling JAX, training, generated hostile
 # cases): `pytest -m "not ros" --durations=0` on the 2-core machine, 2026-12-15. Parametrized tests by function.
 SLOW_TESTS = {
+    # about 2 s or more on 2026-12-17, a day this machine ran ~4x slower (the quick loop then took 70 s)
+    'test/test_baselines.py::test_linear_ni_is_the_papers_linear_controller',
+    'test/test_certificate.py::test_ninode_designed_for_a_stiffer_plant_fails_on_a_softer_one',
+    'test/test_cli_certify.py::test_certify_lstm_has_no_certificate',
+    'test/test_closed_loop.py::test_lqr_stabilises_and_its_cost_is_the_riccati_value_on_the_linear_chain',
+    'test/test_controller_file.py::test_round_trip_is_exact',
+    'test/test_controller_file.py::test_values_are_ros_parameter_types',
+    'test/test_layers.py::test_mlp_shapes_and_linear_last_layer',
+    'test/test_ninode.py::test_bad_configs_and_shapes_are_refused_naming_the_problem',
+    'test/test_stiffness_scaled.py::test_w_is_positive_definite_with_the_scaled_bound',
+    # 2026-12-15
     'test/test_analysis.py::test_storage_rise_separates_integration_error_from_energy_injection',
     'test/test_baselines.py::test_certified_baselines_are_stable_by_the_harness',
     'test/test_baselines.py::test_implicit_midpoint_dissipates_exactly_and_is_the_discrete_gradient',

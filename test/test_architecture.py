@@ -162,3 +162,11 @@ def test_public_api_names_resolve(package):
     mod = importlib.import_module(package)
     for name in mod.__all__:
         assert getattr(mod, name) is not None, f'{package}.{name}'
+
+
+@pytest.mark.parametrize('name', sorted(m for m in MODULES if not m.endswith('__main__')))
+def test_every_module_imports(name):
+    """Every module imports (a name moved away from a module that its importers still name fails here, not in a
+    node process at run time). `python -m ninode_ros.cli`'s __main__ runs the command, so it is not imported."""
+    import importlib
+    importlib.import_module(name)

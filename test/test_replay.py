@@ -14,7 +14,7 @@ from ninode_ros import cli
 from ninode_ros.ros.env import node_executable, stop_process
 from ninode_ros.ros.playback import load_recording, playback_qos, playback_schedule
 from ninode_ros.sessions.reader import read_session
-from ninode_ros.sessions.record import load_session_controller, session_record
+from ninode_ros.sessions.record import load_session_controller, recorded_controller_settings, session_record
 from ninode_ros.sessions.verify import ReplayError, node_tick, verify_commands
 
 from support import rewrite, run_cli
@@ -154,6 +154,25 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
     assert 'FAIL: the recording is incomplete' in captured.out and 'OK' not in captured.out
     assert cli.main(['replay', str(cut), '--verify', '--allow-incomplete']) == 0
     assert 'OK: the recorded commands are reproduced (incomplete recording' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
+def test_a_recording_cut_before_its_closing_record_knows_how_its_controller_ran(recorded, tmp_path, mode):
+    """The closing rosbag2 record (which holds ninode.controller_mode/_h/_z) is what a killed recorder never writes;
+    the controller's own report, recorded at the start, then says how the controller ran: mode and h are the same
+    as the complete recording's, never inferred from a pairing that the cut may break."""
+    full = read_session(recorded[mode])
+    data = recorded[mode].read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    with pytest.warns(UserWarning, match='incomplete session file'):
+        session = read_session(cut)
+    assert 'ninode.controller_mode' not in session.metadata.custom_data      # the closing record is gone
+    settings = recorded_controller_settings(session)
+    assert settings['ninode.controller_mode'] == mode == full.metadata.custom_data['ninode.controller_mode']
+    assert float(settings['ninode.controller_h']) == float(full.metadata.custom_data['ninode.controller_h'])
+    record, complete = session_record(session), session_record(full)
+    assert (record.mode, record.h) == (complete.mode, complete.h) == (mode, complete.h)
 
 
 # ---------------------------------------------------------------------------------- forged copies of real sessions

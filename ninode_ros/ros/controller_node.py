@@ -128,13 +128,13 @@ from ninode_ros.model import controllers
 from ninode_ros.model.certificate import CertificateError, check_certificate
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.ros.env import (
-    CONTROLLER_REPORT_FORMAT,
     ParameterSpec,
     declare_parameter_table,
     describe_unknown,
     run_node,
     unknown_parameter_overrides,
 )
+from ninode_ros.sessions.controller_report import CONTROLLER_REPORT_FORMAT
 from plant_sim.plant_report import PlantReport, PlantReportError, mismatch
 
 NODE_NAME = CONTROLLER_NODE

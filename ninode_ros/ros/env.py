@@ -11,8 +11,6 @@
 * `run_node(name, make_node, start_errors)`: the main() of every node (init, construct, spin, clean stop, summary).
 * `StopRequest`: SIGINT/SIGTERM handling of a node process (the first asks for a stop, later ones are ignored).
 * `spin_until_done(executor, done)`: the spin loop of every ninode_ros node (see its docstring for why not spin()).
-* `CONTROLLER_REPORT_TOPIC`, `parse_controller_report(text)`: the controller's report of how it runs (mode, h, z,
-  content hash), published once it is ready to control; the plant waits for it, the recorder records it.
 
 Nothing here imports JAX; plant_sim.plant_node uses it too.
 """
@@ -21,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import gc
-import json
-import math
 import os
 import signal
 import subprocess
@@ -42,8 +38,6 @@ from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
-
-from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, TOPIC_TYPES
 
 PACKAGE = 'ninode_ros'
 NODE_EXECUTABLES = ('plant', 'controller', 'recorder')
@@ -320,53 +314,6 @@ def run_node(name: str, make_node, args=None, start_errors: tuple = (), executor
             node.destroy_node()
         rclpy.try_shutdown()
     return code
-
-
-# ------------------------------------------------------------------------------------------- controller report
-CONTROLLER_REPORT_TYPE = TOPIC_TYPES[CONTROLLER_REPORT_TOPIC]
-CONTROLLER_REPORT_FORMAT = 1
-MAX_CONTROLLER_REPORT_CHARS = 1 << 20
-
-
-class ControllerReportError(ValueError):
-    """A controller report that is malformed; the message says what is wrong."""
-
-
-def parse_controller_report(text) -> dict:
-    """The controller's report (JSON, published by ninode_ros.ros.controller_node once it is ready to control), checked:
-    {'format': 1, 'session_id': str, 'mode': 'realtime'|'lockstep', 'h': step s (finite, > 0), 'rate_hz': float,
-    'use_sim_time': bool, 'z': list of finite floats or None, 'type': family, 'content_hash': str,
-    'plant_hash': str or None, 'controller_file': str}. ControllerReportError (one line) otherwise."""
-    if isinstance(text, bytes):
-        try:
-            text = text.decode('utf-8')
-        except UnicodeDecodeError:
-            raise ControllerReportError('controller report: not UTF-8') from None
-    if not isinstance(text, str) or len(text) > MAX_CONTROLLER_REPORT_CHARS:
-        raise ControllerReportError('controller report: not a string of at most 1 MiB')
-    try:
-        doc = json.loads(text)
-    except (ValueError, RecursionError) as e:
-        raise ControllerReportError(f'controller report: not JSON ({e})') from None
-    if not isinstance(doc, dict) or doc.get('format') != CONTROLLER_REPORT_FORMAT:
-        raise ControllerReportError(f'controller report: not a format {CONTROLLER_REPORT_FORMAT} report')
-    problems = []
-    if not isinstance(doc.get('session_id'), str):
-        problems.append('session_id')
-    if doc.get('mode') not in ('realtime', 'lockstep'):
-        problems.append('mode')
-    h = doc.get('h')
-    if not (isinstance(h, (int, float)) and not isinstance(h, bool) and math.isfinite(h) and h > 0):
-        problems.append('h')
-    z = doc.get('z')
-    if z is not None and not (isinstance(z, list) and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in z)):
-        problems.append('z')
-    if not isinstance(doc.get('content_hash'), str):
-        problems.append('content_hash')
-    if problems:
-        raise ControllerReportError(f'controller report: invalid {", ".join(problems)}')
-    return doc
 
 
 class Participant:

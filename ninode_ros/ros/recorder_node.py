@@ -65,19 +65,17 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 
-from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, RECORDER_NODE
+from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, RECORDER_NODE, TOPIC_TYPES
 from ninode_ros.ros.env import (
-    CONTROLLER_REPORT_TYPE,
-    ControllerReportError,
     ParameterSpec,
     declare_parameter_table,
     describe_unknown,
-    parse_controller_report,
     run_node,
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions import schema as ms
 from ninode_ros.sessions.cdr import cdr_string, session_filter
+from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
 from ninode_ros.sessions.writer import SessionWriteError, SessionWriter
 
 DEFAULT_FLUSH_PERIOD = 0.5
@@ -85,7 +83,8 @@ MAX_FLUSH_PERIOD = 1.0
 DEFAULT_QUEUE_DEPTH = 1000
 DISCOVERY_PERIOD = 0.1
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
-DEFAULT_TOPICS = tuple(ms.DEFAULT_SESSION_TOPICS) + (f'{CONTROLLER_REPORT_TOPIC}:{CONTROLLER_REPORT_TYPE}',)
+DEFAULT_TOPICS = tuple(ms.DEFAULT_SESSION_TOPICS) + (
+    f'{CONTROLLER_REPORT_TOPIC}:{TOPIC_TYPES[CONTROLLER_REPORT_TOPIC]}',)
 
 # Every parameter of the node (all read-only: they act at start). The module docstring describes each at length.
 RECORDER_PARAMETERS = (

@@ -23,11 +23,24 @@ import numpy as np
 
 from ninode_ros import interface
 from ninode_ros.files.controller_file import ControllerFileError, load_controller
-from ninode_ros.interface import CONTROLLER_STATE_TOPIC, CONTROLLER_STORAGE_TOPIC, CONTROLLER_TICK_TIME_TOPIC
+from ninode_ros.interface import (
+    CONTROLLER_REPORT_TOPIC,
+    CONTROLLER_STATE_TOPIC,
+    CONTROLLER_STORAGE_TOPIC,
+    CONTROLLER_TICK_TIME_TOPIC,
+)
 from ninode_ros.model import controllers
 from ninode_ros.model.certificate import CertificateError, describe
 from ninode_ros.model.objective import Trajectory, cost
-from ninode_ros.sessions.reader import Float64Arrays, Float64Series, JointStates, SessionFileError, describe_rejected
+from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
+from ninode_ros.sessions.reader import (
+    Float64Arrays,
+    Float64Series,
+    JointStates,
+    MessageList,
+    SessionFileError,
+    describe_rejected,
+)
 from ninode_ros.text import clip
 from plant_sim.chain import ChainDescriptionError
 from plant_sim.dynamics import chain_arrays, plant_eta, plant_step, plant_stiffness
@@ -238,6 +251,30 @@ def plant_step_problem(record: SessionRecord, chain) -> str | None:
             f'{PLANT_STEP_TOLERANCE:g}): the states were not produced by it')
 
 
+def recorded_controller_settings(session) -> dict[str, str]:
+    """The controller's mode, h and z as the recorded controller report states them (the last valid report of the
+    session on interface.CONTROLLER_REPORT_TOPIC), in the custom_data keys the recorder writes on close -- so that a
+    recording cut before its closing record (a killed recorder) still says how its controller ran. Empty when no
+    valid report was recorded; the closing record's keys, when present, take precedence (the caller merges)."""
+    series = session.topics.get(CONTROLLER_REPORT_TOPIC)
+    if not isinstance(series, MessageList):
+        return {}
+    report, session_id = None, session.metadata.session_id
+    for message in series.messages:
+        try:
+            candidate = parse_controller_report(getattr(message, 'data', None))
+        except ControllerReportError:
+            continue
+        if session_id is None or candidate['session_id'] == session_id:
+            report = candidate
+    if report is None:
+        return {}
+    out = {KEY_CONTROLLER_MODE: report['mode'], KEY_CONTROLLER_H: repr(float(report['h']))}
+    if report.get('z'):
+        out[KEY_CONTROLLER_Z] = json.dumps(report['z'])
+    return out
+
+
 def _controller_settings(path, custom: dict, chain, commands: int, measurements: int, effort, forces):
     """(mode, h, z) from the session's custom_data (AnalysisError naming a malformed value), mode inferred when
     not recorded: lockstep when there is one command per distinct measurement and state k+1 was produced by
@@ -314,8 +351,8 @@ def session_record(session) -> SessionRecord:
     effort, forces = js.efforts[first], cmd.forces
     if forces.shape[1] != chain.n:
         raise AnalysisError(f'{path}: commands have {forces.shape[1]} entries for a {chain.n}-mass plant')
-    mode, h, z = _controller_settings(path, session.metadata.custom_data, chain, len(forces), len(first), effort,
-                                      forces)
+    custom = dict(recorded_controller_settings(session), **session.metadata.custom_data)
+    mode, h, z = _controller_settings(path, custom, chain, len(forces), len(first), effort, forces)
     diag = {name: session.topics.get(name) for name in (CONTROLLER_STATE_TOPIC, CONTROLLER_STORAGE_TOPIC,
                                                          CONTROLLER_TICK_TIME_TOPIC)}
     state = diag[CONTROLLER_STATE_TOPIC]

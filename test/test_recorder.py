@@ -279,7 +279,9 @@ def test_a_recorder_started_after_the_plant_records_its_report(ros_env, tmp_path
 
 def test_a_volatile_publisher_joining_a_transient_local_topic_is_recorded(ros_env, tmp_path):
     """A transient-local subscription does not match a volatile publisher: when one appears, the recorder
-    resubscribes volatile (as rosbag2 adapts), so its messages are recorded too."""
+    resubscribes volatile (as rosbag2 adapts), so its messages are recorded too; the transient-local message, which
+    may still be on its way to the old subscription, is not lost, and a message both subscriptions take is written
+    once."""
     from std_msgs.msg import String
     output = tmp_path / 'mixed.mcap'
     latched_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -304,6 +306,7 @@ def test_a_volatile_publisher_joining_a_transient_local_topic_is_recorded(ros_en
             probe.wait_for(lambda: volatile.get_subscription_count() > 0, PROCESS_TIMEOUT, 'the new subscription')
             probe.spin_for(0.3)
             volatile.publish(String(data='from the volatile publisher'))
+            latched.publish(String(data='again from the transient-local publisher'))
             probe.spin_for(1.0)
         finally:
             rc, log = stop(recorder, signal.SIGINT, tmp_path)
@@ -311,4 +314,5 @@ def test_a_volatile_publisher_joining_a_transient_local_topic_is_recorded(ros_en
     with open(output, 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         data = [message.data for _, _, _, message in reader.iter_decoded_messages()]
-    assert data == ['from the transient-local publisher', 'from the volatile publisher'], log
+    assert sorted(data) == sorted(['from the transient-local publisher', 'from the volatile publisher',
+                                   'again from the transient-local publisher']), log

@@ -47,7 +47,10 @@ QoS, as rosbag2 adapts it: a topic is subscribed once a publisher of the configu
 and transient_local only if every publisher offers it -- so a recorder that starts after the plant still gets the
 plant report (reliable + transient local, published once). A best-effort (or volatile) publisher appearing later on a
 reliable (or transient-local) subscription makes the recorder resubscribe best effort (volatile): a transient-local
-subscription does not match a volatile publisher.
+subscription does not match a volatile publisher. The old subscription is kept for RETIRE_PERIOD seconds
+after the new one is made, so a message already on its way to it (a transient-local publisher's history, delivered
+asynchronously after matching) is not lost; a message both take is written once (told apart by its source timestamp,
+publication sequence number and bytes), for OVERLAP_MEMORY seconds after the resubscription.
 """
 from __future__ import annotations
 
@@ -82,6 +85,8 @@ DEFAULT_FLUSH_PERIOD = 0.5
 MAX_FLUSH_PERIOD = 1.0
 DEFAULT_QUEUE_DEPTH = 1000
 DISCOVERY_PERIOD = 0.1
+RETIRE_PERIOD = 2.0               # s an old subscription stays after a resubscription (its pending messages)
+OVERLAP_MEMORY = 2 * RETIRE_PERIOD   # s the messages written during an overlap are remembered (duplicates)
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
 DEFAULT_TOPICS = tuple(ms.DEFAULT_SESSION_TOPICS) + (
     f'{CONTROLLER_REPORT_TOPIC}:{TOPIC_TYPES[CONTROLLER_REPORT_TOPIC]}',)
@@ -171,6 +176,9 @@ class Recorder(Node):
         self.subscribed: dict[str, tuple] = {}      # name -> (subscription, channel id, subscribed QoS)
         self.session_filters: dict[int, object] = {}   # channel id -> of_session(bytes) (session_id set only)
         self.foreign: dict[int, int] = {}           # channel id -> messages of other sessions dropped
+        self.retiring: list[tuple[float, object]] = []   # (steady time to destroy at, old subscription)
+        self.overlaps: dict[int, tuple] = {}        # channel id -> (steady end, keys written) while two
+                                                    # subscriptions of the channel may deliver one message
         self._warned_types: set[tuple[str, str]] = set()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(flush_period, self.session.flush, clock=steady)
@@ -220,8 +228,28 @@ class Recorder(Node):
                 if narrower:
                     self.get_logger().info(f'{name}: a {" and ".join(narrower)} publisher appeared, resubscribing '
                                            f'{qos.reliability.short_key}, {qos.durability.short_key}')
-                    self.destroy_subscription(subscription)
+                    now = time.monotonic()
+                    self.retiring.append((now + RETIRE_PERIOD, subscription))
+                    seen = self.overlaps.get(channel_id, (0.0, set()))[1]
+                    self.overlaps[channel_id] = (now + OVERLAP_MEMORY, seen)
                     self._subscribe(name, type_name, channel_id, qos)
+        self._retire(time.monotonic())
+
+    def _retire(self, now: float) -> None:
+        """Destroy the old subscriptions whose RETIRE_PERIOD is over; forget overlaps older than OVERLAP_MEMORY."""
+        while self.retiring and self.retiring[0][0] <= now:
+            self.destroy_subscription(self.retiring.pop(0)[1])
+        for channel_id in [c for c, (end, _) in self.overlaps.items() if end <= now]:
+            del self.overlaps[channel_id]
+
+    def _seen_during_overlap(self, channel_id: int, data: bytes, info: dict) -> bool:
+        """True for a message this channel already wrote while two of its subscriptions overlap (a duplicate)."""
+        seen = self.overlaps[channel_id][1]
+        key = (info.get('source_timestamp'), info.get('publication_sequence_number'), bytes(data))
+        if key in seen:
+            return True
+        seen.add(key)
+        return False
 
     def _subscribe(self, name: str, type_name: str, channel_id: int, qos: QoSProfile) -> None:
         subscription = self.create_subscription(message_class(type_name), name,
@@ -234,6 +262,8 @@ class Recorder(Node):
         of_session = self.session_filters.get(channel_id)
         if of_session is not None and not of_session(data):
             self.foreign[channel_id] += 1
+            return
+        if channel_id in self.overlaps and self._seen_during_overlap(channel_id, data, info):
             return
         received = info.get('received_timestamp') or time.time_ns()
         published = info.get('source_timestamp') or received

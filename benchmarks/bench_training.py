@@ -33,14 +33,14 @@ import numpy as np  # noqa: E402
 
 from ninode_ros.training import engine  # noqa: E402
 from plant_sim.chain import paper_chain  # noqa: E402
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness  # noqa: E402
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness  # noqa: E402
 
 
 def time_updates(name: str, population: int, repeats: int) -> tuple[float, float]:
     """(compile + first call seconds, seconds per update) of the vmapped training update for `population` members."""
     kind, overrides = engine.NAMED_CONTROLLERS[name]
     chain = paper_chain()
-    arrays, eta = chain_arrays(chain), plant_eta(chain)
+    arrays, eta = plant_arrays(chain), plant_eta(chain)
     config = engine.TrainConfig.from_dict(engine.train_config_values(kind))
     members = [engine.initial_controller(kind, engine.controller_config(kind, chain.n, overrides), seed, eta,
                                            stiffness=plant_stiffness(chain))

@@ -30,7 +30,12 @@ VALUE_RANGES = {'masses': (1e-9, 1e9), 'k_linear': (1e-9, 1e12), 'k_cubic': (0.0
 PLANT_NODE_NAME = PLANT_NODE
 
 
-class ChainDescriptionError(ValueError):
+class PlantDescriptionError(ValueError):
+    """A plant description (a chain or an MJCF model, plant_sim.plant_file) that cannot be used; the message names
+    the file or field and the problem."""
+
+
+class ChainDescriptionError(PlantDescriptionError):
     """A chain description that cannot describe a physical, simulable chain. The message names the field."""
 
 

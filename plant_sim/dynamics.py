@@ -5,6 +5,7 @@ tests all call it. Every function works on numpy arrays (returns numpy) and on J
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -31,9 +32,26 @@ class ChainArrays(NamedTuple):
     timestep: float
 
 
-def chain_arrays(chain: ChainDescription) -> ChainArrays:
-    return ChainArrays(np.asarray(chain.masses, float), np.asarray(chain.k_linear, float),
-                       np.asarray(chain.k_cubic, float), np.asarray(chain.damping, float), float(chain.timestep))
+class MjcfArrays(NamedTuple):
+    """An MJCF plant as a JAX pytree: its tree (plant_sim.tree.TreeArrays) and the certificate constants proved from
+    its model (plant_sim.mjcf_bounds; eta and the certified K, read by plant_eta/plant_stiffness outside traced
+    code), and its timestep."""
+
+    tree: object
+    eta: float
+    stiffness: np.ndarray
+    timestep: float
+
+
+def plant_arrays(plant):
+    """The plant as a JAX pytree for plant_step: ChainArrays for a ChainDescription, MjcfArrays for an MJCF plant
+    (plant_sim.mjcf_plant.MjcfDescription)."""
+    if isinstance(plant, ChainDescription):
+        return ChainArrays(np.asarray(plant.masses, float), np.asarray(plant.k_linear, float),
+                           np.asarray(plant.k_cubic, float), np.asarray(plant.damping, float), float(plant.timestep))
+    from plant_sim.tree import tree_arrays  # lazy: JAX, for MJCF plants in training only (never in the plant node)
+    return MjcfArrays(tree_arrays(plant.model), float(plant.eta), np.asarray(plant.stiffness, float),
+                      float(plant.timestep))
 
 
 def spring_stretch(q):
@@ -59,14 +77,24 @@ def potential_energy(k_linear, k_cubic, q):
     return (0.5 * k_linear * delta ** 2 + 0.25 * k_cubic * delta ** 4).sum(axis=-1)
 
 
+def diagonal_masses(plant):
+    """The chain's masses (its M is diagonal and constant), None for an MJCF plant (MjcfArrays: M(q) depends on q);
+    what the cost's 'qp' reading multiplies velocities by (objective.state_reading refuses 'qp' without it)."""
+    return plant.masses if isinstance(plant, ChainArrays) else None
+
+
 def kinetic_energy(masses, v):
     """1/2 v^T M v = 1/2 p^T M^-1 p with p = M v."""
     return 0.5 * (masses * v ** 2).sum(axis=-1)
 
 
-def plant_energy(chain: ChainArrays, q, v):
-    """The plant's storage H1(q, p) = V(q) + 1/2 p^T M^-1 p, evaluated from positions and velocities."""
-    return potential_energy(chain.k_linear, chain.k_cubic, q) + kinetic_energy(chain.masses, v)
+def plant_energy(plant, q, v):
+    """The plant's storage H1(q, p) = V(q) + 1/2 p^T M(q)^-1 p, evaluated from positions and velocities (V(0) = 0).
+    plant: ChainArrays or MjcfArrays (plant_arrays)."""
+    if isinstance(plant, ChainArrays):
+        return potential_energy(plant.k_linear, plant.k_cubic, q) + kinetic_energy(plant.masses, v)
+    from plant_sim.tree import tree_energy  # lazy: JAX, MJCF plants only (as plant_arrays)
+    return tree_energy(plant.tree, q, v)
 
 
 def stiffness_matrix(k_linear) -> np.ndarray:
@@ -78,8 +106,11 @@ def stiffness_matrix(k_linear) -> np.ndarray:
 
 
 def plant_eta(chain) -> float:
-    """The certificate constant eta = lambda_min(K): V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V(q) for all q.
-    chain: ChainDescription or ChainArrays."""
+    """The certificate constant eta: V(q) >= eta|q|^2/2 and |grad V|^2/2 >= eta V(q) for all q. For a chain
+    lambda_min(K) (ChainDescription or ChainArrays); for an MJCF plant its description's proved bound
+    (plant_sim.mjcf_bounds.eta_bound)."""
+    if not isinstance(chain, (ChainDescription, ChainArrays)):    # MjcfDescription or MjcfArrays
+        return float(chain.eta)
     return float(np.linalg.eigvalsh(plant_stiffness(chain))[0])
 
 
@@ -87,15 +118,29 @@ def plant_stiffness(chain) -> np.ndarray:
     """The certificate's stiffness matrix K = stiffness_matrix(k_linear) (n x n, positive definite): the springs
     harden (k_cubic >= 0), so V(q) >= q^T K q / 2 and q^T grad V(q) >= q^T K q for all q. The stiffness-scaled
     NINODE (docs/model.md §5) is certified against it; plant_eta is its smallest eigenvalue. chain: ChainDescription or
-    ChainArrays."""
+    ChainArrays. An MJCF plant: its description's certified K (plant_sim.mjcf_bounds.certified_stiffness).
+    """
+    if not isinstance(chain, (ChainDescription, ChainArrays)):
+        return np.asarray(chain.stiffness, float)
     return stiffness_matrix(np.asarray(chain.k_linear))
 
 
-def plant_step(chain: ChainArrays, q, v, force):
-    """One step of MuJoCo's Euler integrator for the chain (joint damping implicit, as MuJoCo's eulerdamp does).
+def plant_step(chain, q, v, force):
+    """One step of MuJoCo's integrator: for the chain (ChainArrays) MuJoCo's Euler with joint damping implicit (as
+    MuJoCo's eulerdamp does), for an MJCF plant (MjcfArrays) plant_sim.tree.tree_step (the model's own integrator).
 
-    v' = v + h (M + h D)^-1 (f_spring(q) + force - D v),   q' = q + h v'.
+    Chain: v' = v + h (M + h D)^-1 (f_spring(q) + force - D v),   q' = q + h v'.
+    q, v, force: (n,) or a batch (..., n) of independent steps.
     """
+    if not isinstance(chain, ChainArrays):
+        from plant_sim.tree import tree_step  # lazy: JAX, MJCF plants only (as plant_arrays)
+        if np.ndim(q) > 1:      # a batch of states (..., n), as the chain's formula takes them
+            import jax  # lazy: as above
+            step = functools.partial(tree_step, chain.tree)
+            for _ in range(np.ndim(q) - 1):
+                step = jax.vmap(step)
+            return step(q, v, force)
+        return tree_step(chain.tree, q, v, force)
     h = chain.timestep
     total = spring_force(chain.k_linear, chain.k_cubic, q) + force - chain.damping * v
     v_next = v + h * total / (chain.masses + h * chain.damping)

@@ -64,28 +64,35 @@ class MujocoWarning:
 
 
 class MujocoPlant:
-    """The chain simulated by MuJoCo C. `step(force)` applies the force for one timestep (zero-order hold) and
-    returns the MuJoCo warnings of that step (see the module docstring)."""
+    """The plant simulated by MuJoCo C: the chain (its MJCF from chain_mjcf, springs applied as qfrc_applied) or an
+    MJCF plant (plant_sim.mjcf_plant.MjcfDescription: its own model, whose springs MuJoCo applies). `step(force)`
+    applies the force for one timestep (zero-order hold; ctrl = force, one gear-1 motor per joint) and returns the
+    MuJoCo warnings of that step (see the module docstring). Positions are q = qpos - springref (the chain's
+    springref is 0)."""
 
-    def __init__(self, chain: ChainDescription):
+    def __init__(self, chain):
         self.chain = chain
-        self.model = mujoco.MjModel.from_xml_string(chain_mjcf(chain))
+        self._is_chain = isinstance(chain, ChainDescription)
+        text = chain_mjcf(chain) if self._is_chain else chain.mjcf_text
+        self.model = mujoco.MjModel.from_xml_string(text)
         self.data = mujoco.MjData(self.model)
-        self._k_linear = np.asarray(chain.k_linear, float)
-        self._k_cubic = np.asarray(chain.k_cubic, float)
+        self._reference = np.asarray(self.model.qpos_spring, float).copy()
+        if self._is_chain:
+            self._k_linear = np.asarray(chain.k_linear, float)
+            self._k_cubic = np.asarray(chain.k_cubic, float)
         self.reset()
 
     def reset(self, q0=None, v0=None) -> None:
-        """Back to the chain's initial state (or the given one), time 0."""
+        """Back to the plant's initial state (or the given one), time 0."""
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = self.chain.initial_positions if q0 is None else q0
+        self.data.qpos[:] = self._reference + np.asarray(self.chain.initial_positions if q0 is None else q0, float)
         self.data.qvel[:] = self.chain.initial_velocities if v0 is None else v0
         mujoco.mj_forward(self.model, self.data)
         self.data.warning.number[:] = 0
 
     @property
     def q(self) -> np.ndarray:
-        return self.data.qpos.copy()
+        return self.data.qpos - self._reference
 
     @property
     def v(self) -> np.ndarray:
@@ -101,7 +108,8 @@ class MujocoPlant:
         if force.shape != (self.chain.n,) or not np.all(np.isfinite(force)):
             raise ValueError(f'force must be {self.chain.n} finite numbers, got {force!r}')
         self.data.ctrl[:] = force
-        self.data.qfrc_applied[:] = spring_force(self._k_linear, self._k_cubic, self.data.qpos)
+        if self._is_chain:
+            self.data.qfrc_applied[:] = spring_force(self._k_linear, self._k_cubic, self.data.qpos)
         mujoco.mj_step(self.model, self.data)
         counts = self.data.warning.number
         if not counts.any():      # the common case: no warning, nothing allocated

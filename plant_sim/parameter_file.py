@@ -168,8 +168,9 @@ def node_entry_applies(entry_name: str, node_fqn: str) -> bool:
     return re.fullmatch(name.replace('/*', r'(/\w+)'), node_fqn, flags=re.ASCII) is not None
 
 
-def read_file_bytes(path, limit: int = MAX_FILE_BYTES) -> bytes:
-    """The bytes of a regular file of at most `limit` bytes (ParameterFileError otherwise; never reads more)."""
+def read_file_bytes(path, limit: int = MAX_FILE_BYTES, what: str = 'a parameter file') -> bytes:
+    """The bytes of a regular file of at most `limit` bytes (ParameterFileError otherwise, naming the file and `what`
+    it is; never reads more)."""
     try:
         info = os.stat(path)
     except OSError as e:
@@ -177,14 +178,14 @@ def read_file_bytes(path, limit: int = MAX_FILE_BYTES) -> bytes:
     if not stat.S_ISREG(info.st_mode):
         raise ParameterFileError(f'{path}: not a regular file')
     if info.st_size > limit:
-        raise ParameterFileError(f'{path}: {info.st_size} bytes, more than the {limit} a parameter file may have')
+        raise ParameterFileError(f'{path}: {info.st_size} bytes, more than the {limit} {what} may have')
     try:
         with open(path, 'rb') as f:
             data = f.read(limit + 1)
     except OSError as e:
         raise ParameterFileError(f'{path}: cannot read ({e.strerror})') from None
     if len(data) > limit:
-        raise ParameterFileError(f'{path}: more than the {limit} bytes a parameter file may have')
+        raise ParameterFileError(f'{path}: more than the {limit} bytes {what} may have')
     return data
 
 
@@ -280,3 +281,16 @@ def fully_qualified(node_name: str, namespace: str = '/') -> str:
     return f'{namespace}/{node_name}'
 
 
+def params_files_from_args(argv) -> list[str]:
+    """The `--params-file` paths among the ROS arguments of a command line, in order (the files rcl applies, a
+    later one overriding an earlier one)."""
+    files, in_ros_args = [], False
+    argv = list(argv)
+    for i, arg in enumerate(argv):
+        if arg == '--ros-args':
+            in_ros_args = True
+        elif arg == '--':
+            in_ros_args = False
+        elif in_ros_args and arg == '--params-file' and i + 1 < len(argv):
+            files.append(argv[i + 1])
+    return files

@@ -1,4 +1,5 @@
-"""ROS 2 node `plant`: the MuJoCo C chain, stepped on a wall-clock schedule or in lockstep with a controller.
+"""ROS 2 node `plant`: the MuJoCo C plant (the chain or an MJCF model), stepped on a wall-clock schedule or in
+lockstep with a controller.
 
     plant --ros-args --params-file params/plant_3mass.yaml [-p mode:=lockstep] [-p duration:=10.0]
 
@@ -10,6 +11,11 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
   chain.masses, chain.k_linear, chain.k_cubic, chain.timestep, [chain.damping, chain.initial_positions,
   chain.initial_velocities]   the ChainDescription (plant_sim.chain.chain_from_dict validates it; a bad description
                               ends the process with exit code 2 and a message naming the field)
+  model.mjcf, [model.initial_positions, model.initial_velocities]
+                              or an MJCF plant instead of a chain
+                              (plant_sim.mjcf_plant: the model must be in the class; a relative path resolves against
+                              the directory of the params file that sets it, or the working directory for -p);
+                              positions published are q = qpos - springref, joint names the model's
   mode                  'realtime' (default) or 'lockstep'
   real_time_factor      realtime mode: sim seconds per wall second (default 1.0); <= 0 steps as fast as possible
   command_topic         the force command topic (default /ninode_controller/commands)
@@ -93,6 +99,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -122,13 +129,17 @@ from ninode_ros.ros.env import (
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
-from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, ChainDescriptionError, chain_from_dict
+from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, PlantDescriptionError
+from plant_sim.mjcf_bounds import gravity_hessian_bound, spring_stiffness
 from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
+from plant_sim.parameter_file import ParameterFileError, params_files_from_args, read_parameters
+from plant_sim.plant_file import PlantDescription, plant_from_parameters
 from plant_sim.plant_report import PlantReport
 
 MODES = ('realtime', 'lockstep')
 INVALID_COMMAND_POLICIES = ('hold', 'zero')
 CHAIN_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping', 'timestep', 'initial_positions', 'initial_velocities')
+MODEL_FIELDS = ('mjcf', 'initial_positions', 'initial_velocities')
 DEFAULT_COMMAND_TOPIC = COMMANDS_TOPIC
 MAX_CATCH_UP = 25         # realtime: most steps taken in one timer callback to catch up with the schedule
 WARN_PERIOD = 1.0         # s between repeated warnings of one kind
@@ -144,7 +155,10 @@ WRONG_LENGTH, NON_FINITE, OVER_FORCE_LIMIT = 'wrong_length', 'non_finite', 'over
 # Every parameter of the node (all read-only: they act at start). The module docstring describes each at length.
 PLANT_PARAMETERS = tuple(
     ParameterSpec(f'chain.{name}', None, f'ChainDescription.{name} (from the plant params file)', dynamic_typing=True)
-    for name in CHAIN_FIELDS) + (
+    for name in CHAIN_FIELDS) + tuple(
+    ParameterSpec(f'model.{name}', None, f'MJCF plant: model.{name} (plant_sim.mjcf_plant; mjcf relative to the '
+                  'params file)', dynamic_typing=True)
+    for name in MODEL_FIELDS) + (
     ParameterSpec('mode', 'realtime', "'realtime' (wall-clock schedule) or 'lockstep' (one step per answer)"),
     ParameterSpec('real_time_factor', 1.0, 'realtime: sim seconds per wall second; <= 0 as fast as possible'),
     ParameterSpec('command_topic', DEFAULT_COMMAND_TOPIC, 'force command topic (std_msgs/Float64MultiArray)'),
@@ -166,15 +180,35 @@ class PlantConfigError(ValueError):
     """A plant parameter that cannot work; the message names the parameter."""
 
 
-def default_force_limit(chain: ChainDescription) -> float:
+def default_force_limit(chain: PlantDescription) -> float:
     """FORCE_LIMIT_MULTIPLE x the force of the stiffest spring stretched by FORCE_LIMIT_EXTENSION: far above what a
-    controller of this chain needs, far below what makes MuJoCo diverge in one step."""
+    controller of this plant needs, far below what makes MuJoCo diverge in one step. An MJCF plant: the largest row
+    sum of |K_s| (its spring stiffness) plus its gravity Hessian bound, times FORCE_LIMIT_EXTENSION (m or rad)."""
     d = FORCE_LIMIT_EXTENSION
-    stiffest = max(k * d + c * d ** 3 for k, c in zip(chain.k_linear, chain.k_cubic))
+    if isinstance(chain, ChainDescription):
+        stiffest = max(k * d + c * d ** 3 for k, c in zip(chain.k_linear, chain.k_cubic))
+    else:
+        rows = np.abs(spring_stiffness(chain.model)).sum(axis=1)
+        stiffest = (float(rows.max()) + gravity_hessian_bound(chain.model)) * d
     return min(FORCE_LIMIT_MULTIPLE * stiffest, MJ_MAXVAL)
 
 
-def effective_force_limit(value: float, chain: ChainDescription) -> float:
+def mjcf_base_directory(args: list[str], node_fqn: str) -> Path:
+    """Where a relative model.mjcf of this node resolves: the directory of the last --params-file that sets it for
+    the node (rcl's precedence), or the working directory when a -p override sets it or no file does."""
+    for i, token in enumerate(args):
+        if token in ('-p', '--param') and i + 1 < len(args) and args[i + 1].startswith('model.mjcf:='):
+            return Path.cwd()
+    for path in reversed(params_files_from_args(args)):
+        try:
+            if 'model.mjcf' in read_parameters(path, node_fqn):
+                return Path(path).resolve().parent
+        except ParameterFileError:
+            continue
+    return Path.cwd()
+
+
+def effective_force_limit(value: float, chain: PlantDescription) -> float:
     """The force_limit parameter as applied: 0 = default_force_limit, above MJ_MAXVAL (inf too) = MJ_MAXVAL."""
     if math.isnan(value) or value < 0:
         raise PlantConfigError(f'force_limit = {value}: must be > 0 N (0 = the default, '
@@ -217,14 +251,15 @@ class PlantNode(Node):
     is published before the first step and describes the chain that runs.
     """
 
-    def __init__(self):
+    def __init__(self, args: list[str] | None = None):
         super().__init__(PLANT_NODE_NAME)
         p = declare_parameter_table(self, PLANT_PARAMETERS, USE_SIM_TIME_DESCRIPTION)
         unknown = unknown_parameter_overrides(self, ALLOWED_EXTRA_PARAMETER_PREFIXES)
         if unknown:
             raise PlantConfigError(describe_unknown(unknown, self._parameters))
-        chain_fields = {name: (value if isinstance(value, (bool, int, float, str)) else list(value))
-                        for name in CHAIN_FIELDS if (value := p[f'chain.{name}']) is not None}
+        plant_parameters = {kind: {name: (value if isinstance(value, (bool, int, float, str)) else list(value))
+                                   for name in fields if (value := p[f'{kind}.{name}']) is not None} or None
+                            for kind, fields in (('chain', CHAIN_FIELDS), ('model', MODEL_FIELDS))}
         mode, on_invalid_command = p['mode'], p['on_invalid_command']
         self.real_time_factor = float(p['real_time_factor'])
         self.command_topic = command_topic = p['command_topic']
@@ -233,10 +268,11 @@ class PlantNode(Node):
         self.resend_period = float(p['lockstep_resend_period'])
         qos_depth, self.session_id, force_limit = p['qos_depth'], p['session_id'], float(p['force_limit'])
 
-        if not chain_fields:
-            raise ChainDescriptionError('no chain.* parameters: start the plant with '
+        if not any(plant_parameters.values()):
+            raise PlantDescriptionError('no chain.* or model.* parameters: start the plant with '
                                         '--ros-args --params-file <plant params file>')
-        self.chain = chain_from_dict(chain_fields)
+        base = mjcf_base_directory(sys.argv if args is None else args, self.get_fully_qualified_name())
+        self.chain = plant_from_parameters(plant_parameters, base, 'plant parameters')
         self.mode = self._choice('mode', mode, MODES)
         self.on_invalid_command = self._choice('on_invalid_command', on_invalid_command, INVALID_COMMAND_POLICIES)
         if max_steps < 0:
@@ -360,7 +396,7 @@ class PlantNode(Node):
         stamp = Duration(nanoseconds=round(self.sim_time_ticks * self.chain.timestep * 1e9)).to_msg()
         js = self.joint_state
         js.header.stamp.sec, js.header.stamp.nanosec = stamp.sec, stamp.nanosec
-        js.position = self.plant.data.qpos.tolist()
+        js.position = self.plant.q.tolist()
         js.velocity = self.plant.data.qvel.tolist()
         js.effort = self.applied.tolist()
         self.joint_state_pub.publish(js)
@@ -633,8 +669,7 @@ class PlantNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node('plant', lambda _: PlantNode(), args,
-                    start_errors=(ChainDescriptionError, PlantConfigError))
+    return run_node('plant', PlantNode, args, start_errors=(PlantDescriptionError, PlantConfigError))
 
 
 if __name__ == '__main__':

@@ -19,8 +19,9 @@ import math
 import numpy as np
 
 from ninode_ros.text import clip, refuse_constant
-from plant_sim.chain import ChainDescription, ChainDescriptionError, chain_from_dict
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.plant_file import PlantDescription, plant_from_dict
 
 PLANT_REPORT_TYPE = 'std_msgs/msg/String'
 REPORT_FORMAT = 1
@@ -36,7 +37,7 @@ class PlantReportError(ValueError):
 class PlantReport:
     """What a plant node simulates. Every instance is consistent: content_hash, eta and stiffness follow from chain."""
 
-    chain: ChainDescription
+    chain: PlantDescription        # a ChainDescription or an MjcfDescription
     session_id: str = ''
     force_limit: float = math.inf
 
@@ -98,8 +99,8 @@ class PlantReport:
             raise PlantReportError(f'plant report: force_limit {clip(repr(limit), 60)} must be a positive number or '
                                    'null')
         try:
-            chain = chain_from_dict(doc.get('description'))
-        except ChainDescriptionError as e:
+            chain = plant_from_dict(doc.get('description'))
+        except PlantDescriptionError as e:
             raise PlantReportError(f'plant report: description: {e}') from None
         report = cls(chain=chain, session_id=session_id, force_limit=float(limit))
         if doc.get('content_hash') != report.content_hash:
@@ -119,7 +120,7 @@ class PlantReport:
         return report
 
 
-def mismatch(report: PlantReport, expected: ChainDescription) -> str | None:
+def mismatch(report: PlantReport, expected: PlantDescription) -> str | None:
     """Why the reported plant is not `expected` (None when it is): content hash and size compared."""
     if report.chain.n != expected.n:
         return f'the plant simulates {report.chain.n} masses, expected {expected.n}'

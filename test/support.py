@@ -40,7 +40,7 @@ from ninode_ros.sessions.reader import (
     read_session,
 )
 from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta
+from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.mujoco_plant import MujocoPlant
 from plant_sim.plant_report import PlantReport
 
@@ -57,7 +57,7 @@ NINODE = VENV / 'bin' / 'ninode'
 
 CHAIN = paper_chain(1.0)
 ETA = plant_eta(CHAIN)
-ARRAYS = chain_arrays(CHAIN)
+ARRAYS = plant_arrays(CHAIN)
 # A small NINODE configuration (one MonLip sub-layer, one hidden J/R layer) for the checks that compile many
 # functions: the guarantees do not depend on the sizes; the default configuration is checked by the closed-loop tests.
 SMALL = {'widths': (8,), 'jr_hidden': (8,)}

@@ -23,7 +23,7 @@ from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import AnalysisError
 from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta
+from plant_sim.dynamics import plant_arrays, plant_eta
 
 from support import PLANT, rewrite
 
@@ -77,7 +77,7 @@ def test_lockstep_figures_equal_the_offline_rollout(report):
     """Lockstep is deterministic: J, |q_f|/|q_0|, the fitted rate and W from the recording equal an offline rollout
     (closed_loop.rollout) of the same controller on the same plant."""
     chain = load_chain(PLANT)
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     params, _ = load_controller(report['controller'])
     q0, v0 = np.array(chain.initial_positions), np.array(chain.initial_velocities)
     traj = closed_loop.rollout_jit(params, arrays, q0, v0, n_steps=1000)
@@ -110,7 +110,7 @@ def test_storage_rise_separates_integration_error_from_energy_injection():
     """Under the certified controller W only oscillates (semi-implicit Euler); pumping energy into the plant with a
     velocity-proportional force makes W rise far beyond the tolerance."""
     chain = paper_chain(1.0)
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     params = controllers.init_controller('linear_ni', {'n': 3}, 0, plant_eta(chain))
     q0, v0 = np.array(chain.initial_positions), np.zeros(3)
     x20 = controllers.initial_state(params)

@@ -8,7 +8,7 @@ import pytest
 
 from ninode_ros.model import controllers, objective
 from ninode_ros.training import closed_loop, lqr, open_loop
-from plant_sim.dynamics import chain_arrays, plant_step, stiffness_matrix
+from plant_sim.dynamics import plant_arrays, plant_step, stiffness_matrix
 
 from support import ARRAYS, CHAIN, ETA
 
@@ -107,7 +107,7 @@ def test_open_loop_trajectory_is_plant_step_applied_to_the_forces():
     traj = closed_loop.open_loop_trajectory(ARRAYS, Q0, V0, forces)
     q, v = np.asarray(Q0), np.asarray(V0)
     for k in range(50):
-        q, v = plant_step(chain_arrays(CHAIN), q, v, forces[k])
+        q, v = plant_step(plant_arrays(CHAIN), q, v, forces[k])
         np.testing.assert_allclose(traj.q[k], q, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(traj.v[k], v, rtol=1e-13, atol=1e-13)
 
@@ -127,7 +127,7 @@ def test_lqr_stabilises_and_its_cost_is_the_riccati_value_on_the_linear_chain(re
     eigenvalues = np.linalg.eigvals(lqr.closed_loop_matrix(solution))
     assert np.max(np.abs(eigenvalues)) < 1.0
     # P solves the DARE with cross term: P = Qb + A^T P A - (A^T P B + S)(Rb + B^T P B)^-1 (B^T P A + S^T)
-    linear = chain_arrays(dataclasses.replace(CHAIN, k_cubic=(0.0, 0.0, 0.0)))
+    linear = plant_arrays(dataclasses.replace(CHAIN, k_cubic=(0.0, 0.0, 0.0)))
     a, b = lqr.linearise(linear)
     masses = np.array(CHAIN.masses)
     t = np.eye(6) if reading == 'qv' else np.diag(np.concatenate([np.ones(3), masses]))
@@ -154,7 +154,7 @@ def finite_horizon_optimum(a, b, x0, n_steps, q_weight=1.0, r_weight=0.1):
 
 
 def test_open_loop_optimum_reaches_the_finite_horizon_riccati_optimum_on_the_linear_chain():
-    linear = chain_arrays(dataclasses.replace(CHAIN, k_cubic=(0.0, 0.0, 0.0)))
+    linear = plant_arrays(dataclasses.replace(CHAIN, k_cubic=(0.0, 0.0, 0.0)))
     n_steps = 1000   # 2 s: short enough that the finite horizon matters (the LQR warm start is not optimal)
     a, b = lqr.linearise(linear)
     optimum = finite_horizon_optimum(a, b, np.concatenate([np.asarray(Q0), np.zeros(3)]), n_steps)

@@ -9,7 +9,7 @@ from ninode_ros.files import controller_file
 from ninode_ros.model import objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import closed_loop, experiment
-from plant_sim.dynamics import chain_arrays, plant_eta
+from plant_sim.dynamics import plant_arrays, plant_eta
 
 from support import CHAIN
 
@@ -53,7 +53,7 @@ def test_every_trained_ninode_is_certified_and_its_file_reproduces_its_J(quick_r
         params, metadata = controller_file.load_controller(out / row['params_file'], plant=CHAIN)
         assert check_certificate(params, eta).holds and metadata['certificate'].holds
         q0 = r * np.array([1.0, 2.0, 3.0])
-        traj = closed_loop.rollout_jit(params, chain_arrays(CHAIN), q0, np.zeros(3), n_steps=5000)
+        traj = closed_loop.rollout_jit(params, plant_arrays(CHAIN), q0, np.zeros(3), n_steps=5000)
         assert float(objective.cost(traj)) == pytest.approx(row['J'], rel=1e-12)
     for name in ('linear_ni', 'ppf'):
         assert all(by(rows, name, r)['certified'] for r in experiment.QUICK_PLAN.r_values)

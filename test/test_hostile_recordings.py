@@ -98,11 +98,11 @@ def simulate(controller_path: Path, steps: int, session_id: str | None, chain=No
     from ninode_ros.files.controller_file import load_controller
     from ninode_ros.model import controllers
     from plant_sim.chain import load_chain
-    from plant_sim.dynamics import chain_arrays, plant_step
+    from plant_sim.dynamics import plant_arrays, plant_step
     from plant_sim.plant_report import PlantReport
 
     chain = load_chain(PLANT) if chain is None else chain
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     params, _ = load_controller(controller_path)
     tick, x2 = controllers.compile_tick(params, chain.timestep, None)
     q, v, applied = np.array(chain.initial_positions), np.array(chain.initial_velocities), np.zeros(chain.n)

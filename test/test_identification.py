@@ -11,7 +11,7 @@ from ninode_ros.training.identification import (
     regression_matrix,
 )
 from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_step
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
 
 from support import record_session
@@ -60,7 +60,7 @@ def test_recovers_a_perturbed_chain_from_mujoco_data_to_round_off(seed):
 def test_regression_matrix_is_the_euler_step():
     """A @ theta reproduces the applied forces for the true theta (the model is the plant step itself)."""
     true = perturbed_chain(3, damping=(0.02, 0.01, 0.0))
-    ca = chain_arrays(true)
+    ca = plant_arrays(true)
     rng = np.random.default_rng(3)
     q, v = np.array(true.initial_positions), np.zeros(3)
     qs, vs, us = [q], [v], []
@@ -170,7 +170,7 @@ def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, 
 
     # on the true plant (the one the session ran on), from the recorded initial state, over the session's length
     original, _ = load_controller(perturbed_session['controller'])
-    true_plant = chain_arrays(perturbed_session['plant'])
+    true_plant = plant_arrays(perturbed_session['plant'])
     q0 = np.array(perturbed_session['plant'].initial_positions)
     j_before, _, _ = engine.evaluate(original, true_plant, q0, config=config)
     j_after, _, _ = engine.evaluate(tuned, true_plant, q0, config=config)

@@ -24,7 +24,7 @@ def test_docstring_names_every_parameter_of_the_table(module, table):
     doc = module.__doc__
     for spec in table:
         listed = rf'(?m)^\s+(?:[\w.]+,\s)*{re.escape(spec.name)}[\s,]'     # '  name  text' or '  a, name  text'
-        pattern = re.escape(spec.name) if spec.name.startswith('chain.') else listed
+        pattern = re.escape(spec.name) if spec.name.startswith(('chain.', 'model.')) else listed
         assert re.search(pattern, doc), f'{module.__name__}: {spec.name} missing from the docstring table'
         assert spec.description and spec.read_only, spec
 

@@ -14,7 +14,7 @@ from plant_sim.chain import (
     save_chain,
 )
 from plant_sim.dynamics import (
-    chain_arrays,
+    plant_arrays,
     plant_energy,
     plant_eta,
     plant_rollout,
@@ -45,7 +45,7 @@ def test_jax_plant_matches_mujoco_c_over_5000_steps(n):
     chain = paper_chain(1.0) if n == 3 else random_chain(n, seed=n)
     forces = np.random.default_rng(7).uniform(-5.0, 5.0, (5000, n))
     q_mj, v_mj = MujocoPlant(chain).rollout(forces)
-    q_jx, v_jx = plant_rollout(chain_arrays(chain), jnp.asarray(chain.initial_positions),
+    q_jx, v_jx = plant_rollout(plant_arrays(chain), jnp.asarray(chain.initial_positions),
                                jnp.asarray(chain.initial_velocities), jnp.asarray(forces))
     assert np.abs(q_mj - np.asarray(q_jx)).max() <= 1e-9
     assert np.abs(v_mj - np.asarray(v_jx)).max() <= 1e-9
@@ -96,7 +96,7 @@ def test_spring_force_is_minus_grad_of_potential():
 
 def test_energy_is_nearly_conserved_without_control_or_damping():
     chain = paper_chain(1.0)
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     q, v = plant_rollout(arrays, jnp.asarray(chain.initial_positions), jnp.zeros(3), jnp.zeros((5000, 3)))
     energy = np.asarray(plant_energy(arrays, q, v))
     assert plant_energy(arrays, np.asarray(chain.initial_positions), np.zeros(3)) == pytest.approx(25.0)

@@ -16,7 +16,7 @@ from ninode_ros.model import objective
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
-from plant_sim.dynamics import chain_arrays
+from plant_sim.dynamics import plant_arrays
 
 from support import NINODE, PARAMS, generated_controller
 
@@ -51,7 +51,7 @@ def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration
 def offline(plant_params, controller_file, n_steps):
     chain = load_chain(plant_params)
     params, _ = load_controller(controller_file, plant=chain)
-    return closed_loop.rollout(params, chain_arrays(chain), jnp.asarray(chain.initial_positions),
+    return closed_loop.rollout(params, plant_arrays(chain), jnp.asarray(chain.initial_positions),
                                jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 
 

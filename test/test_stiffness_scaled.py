@@ -16,7 +16,7 @@ from ninode_ros.model import certified_loop, controllers, ninode
 from ninode_ros.model.certificate import CertificateError, certificate, check_certificate, checked_constant
 from ninode_ros.training import engine
 from plant_sim.chain import load_chain, save_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness, potential_energy
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness, potential_energy
 
 from support import ARRAYS, CHAIN, ETA, PARAMS, PLANT, SMALL, TRAINED_NINODE, randomized
 
@@ -212,7 +212,7 @@ def test_committed_scaled_controller_is_certified_and_reproduces_its_cost():
     params, metadata = controller_file.load_controller(PARAMS / 'ninode_scaled_3mass_r1.yaml', plant=chain)
     assert params.config.stiffness_scaled and metadata['certificate'].holds
     assert metadata['certificate'].constant == 'eta_S' and metadata['certificate'].margin == pytest.approx(0.1)
-    j, ratio, _ = engine.evaluate(params, chain_arrays(chain), engine.paper_direction(3), None,
+    j, ratio, _ = engine.evaluate(params, plant_arrays(chain), engine.paper_direction(3), None,
                                     engine.TrainConfig())
     assert j == pytest.approx(metadata['extra']['J'], rel=1e-9) and ratio < 1e-3
 

@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
 # The project's errors that mean "this input cannot be used" (each message names the file, field or number). A
 # subcommand that lets one escape still ends with one line and exit 2, never a traceback.
-INPUT_ERRORS = {'plant_sim.chain.ChainDescriptionError', 'plant_sim.parameter_file.ParameterFileError',
+INPUT_ERRORS = {'plant_sim.chain.PlantDescriptionError', 'plant_sim.parameter_file.ParameterFileError',
                 'plant_sim.plant_report.PlantReportError', 'ninode_ros.files.controller_file.ControllerFileError',
                 'ninode_ros.model.certificate.CertificateError', 'ninode_ros.sessions.reader.SessionFileError',
                 'ninode_ros.sessions.schema.SessionDescriptionError', 'ninode_ros.sessions.record.AnalysisError',

@@ -10,8 +10,9 @@ import sys
 from ninode_ros.files.controller_file import ControllerFileError, load_controller
 from ninode_ros.model.certificate import certificate, describe
 from ninode_ros.model.jax_config import configure_jax
-from plant_sim.chain import ChainDescriptionError, load_chain
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.plant_file import load_plant
 
 EXIT_HOLDS, EXIT_FAILS, EXIT_BAD_FILE = 0, 1, 2
 
@@ -25,9 +26,9 @@ def run(args) -> int:
     configure_jax()
 
     try:
-        chain = load_chain(args.plant)
+        chain = load_plant(args.plant)
         params, metadata = load_controller(args.controller)
-    except (ChainDescriptionError, ControllerFileError) as e:
+    except (PlantDescriptionError, ControllerFileError) as e:
         print(f'ninode certify: {e}', file=sys.stderr)
         return EXIT_BAD_FILE
     if params.config.n != chain.n:

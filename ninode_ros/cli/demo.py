@@ -25,9 +25,9 @@ from ninode_ros.model import controllers
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.model.objective import Trajectory, cost
 from ninode_ros.training import engine
-from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.mujoco_plant import MujocoPlant
+from plant_sim.plant_file import load_plant
 
 PARAMS = Path(__file__).resolve().parents[1] / 'params'
 # run in this order, each from params/<name>_3mass_r1.yaml (else a random engine.NAMED_CONTROLLERS[name])
@@ -86,7 +86,7 @@ def run(args) -> int:
     configure_jax()
     directory = params_dir()
     plant_file = args.plant or directory / 'plant_3mass.yaml'
-    chain = load_chain(plant_file)
+    chain = load_plant(plant_file)
     eta = plant_eta(chain)
     print(f'plant {plant_file}: {chain.n} masses {list(chain.masses)} kg, k_linear {list(chain.k_linear)}, '
           f'k_cubic {list(chain.k_cubic)}, eta = lambda_min(K) = {eta:.6f}, q0 = {list(chain.initial_positions)}')

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
-from plant_sim.chain import load_chain
+from plant_sim.plant_file import load_plant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +41,7 @@ def run(args) -> int:
         for kind in overrides:
             overrides[kind]['steps'] = args.steps
         plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
-    chain = load_chain(args.plant) if args.plant else None
+    chain = load_plant(args.plant) if args.plant else None
     command = 'ninode ' + ' '.join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ['experiment'] else None
     rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command)
     print((Path(args.out) / 'results.md').read_text())

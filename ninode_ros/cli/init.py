@@ -9,8 +9,9 @@ from ninode_ros.model.certificate import certificate
 from ninode_ros.model.controllers import init_controller
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.model.ninode import STIFFNESS_SCALED
-from plant_sim.chain import ChainDescriptionError, load_chain
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.plant_file import load_plant
 
 KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
 KINDS_WITH_M = ('ninode', 'linear_ni')
@@ -32,8 +33,8 @@ def run(args) -> int:
     configure_jax()
 
     try:
-        chain = load_chain(args.plant)
-    except ChainDescriptionError as e:
+        chain = load_plant(args.plant)
+    except PlantDescriptionError as e:
         print(f'ninode init: {e}', file=sys.stderr)
         return 2
     config = {'n': chain.n}

@@ -15,7 +15,8 @@ from ninode_ros.ros.session import (
     run_on_domain,
     session_domain_id,
 )
-from plant_sim.chain import ChainDescriptionError, load_chain
+from plant_sim.chain import PlantDescriptionError
+from plant_sim.plant_file import load_plant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,8 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     try:
-        chain = load_chain(args.plant)
-    except ChainDescriptionError as e:
+        chain = load_plant(args.plant)
+    except PlantDescriptionError as e:
         print(f'ninode session: --plant: {e}', file=sys.stderr)
         return 2
     if not args.controller.is_file():

@@ -26,9 +26,9 @@ from ninode_ros.model import controllers, ninode
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, offline
-from plant_sim.chain import load_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
+from plant_sim.plant_file import load_plant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +85,7 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
 
-    chain = load_chain(args.plant)
+    chain = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
     if args.stiffness_scaled:
         if args.kind != 'ninode':
@@ -105,7 +105,7 @@ def run(args) -> int:
     else:
         q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     params = engine.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain),
                                          stiffness=plant_stiffness(chain))
     start = time.perf_counter()

@@ -40,9 +40,9 @@ import yaml
 from ninode_ros.interface import CONTROLLER_NODE
 from ninode_ros.model import controllers, ninode
 from ninode_ros.model.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
-from plant_sim.chain import ChainDescription
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.parameter_file import ParameterFileError, nested, read_parameters
+from plant_sim.parameter_file import MAX_FILE_BYTES, ParameterFileError, nested, read_parameters
+from plant_sim.plant_file import PlantDescription
 
 NODE_NAME = CONTROLLER_NODE
 FORMAT_VERSION = 2
@@ -133,7 +133,7 @@ def _check_metadata_value(key: str, value):
                               'non-empty list of one of them)')
 
 
-def controller_document(params: controllers.ControllerParams, plant: ChainDescription | None = None,
+def controller_document(params: controllers.ControllerParams, plant: PlantDescription | None = None,
                         metadata: dict | None = None) -> dict:
     """The parameter-file document (a dict ready for YAML) of a controller."""
     if not isinstance(params, controllers.ControllerParams):
@@ -169,13 +169,19 @@ def controller_document(params: controllers.ControllerParams, plant: ChainDescri
     return {NODE_NAME: {'ros__parameters': {'controller': section}}}
 
 
-def save_controller(path, params: controllers.ControllerParams, plant: ChainDescription | None = None,
+def save_controller(path, params: controllers.ControllerParams, plant: PlantDescription | None = None,
                     metadata: dict | None = None) -> None:
     """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against the plant (its eta,
     or its stiffness matrix for the stiffness-scaled NINODE) and the plant's eta, stiffness matrix and content hash
-    are recorded; without one, against the config's eta_design."""
+    are recorded; without one, against the config's eta_design. ControllerFileError (nothing written) for a file
+    larger than the MAX_FILE_BYTES every reader accepts: a file no node could load is never written."""
     text = yaml.dump(controller_document(params, plant, metadata), Dumper=_Dumper, sort_keys=False,
                      default_flow_style=None, width=120)
+    size = len(text.encode('utf-8'))
+    if size > MAX_FILE_BYTES:
+        raise ControllerFileError(f'{path}: the controller file would have {size} bytes, more than the '
+                                  f'{MAX_FILE_BYTES} a parameter file may have (a smaller controller: fewer states m '
+                                  'or narrower layers)')
     Path(path).write_text(text)
 
 
@@ -291,7 +297,7 @@ def controller_section(path) -> dict:
     return _get(parameters, 'controller', f'{NODE_NAME}.ros__parameters', dict, path)
 
 
-def load_controller(path, plant: ChainDescription | None = None):
+def load_controller(path, plant: PlantDescription | None = None):
     """Read a controller file: returns (params, metadata), metadata = {'content_hash', 'certificate' (Certificate or
     None), 'plant_eta', 'plant_hash', 'plant_stiffness' (n x n array; None when saved without a plant or before the
     file format recorded it), 'extra' (the caller's metadata)}.

@@ -27,8 +27,9 @@ from ninode_ros.model.certificate import (
     describe,
     stiffness_scaled,
 )
-from plant_sim.chain import ChainDescription, ChainDescriptionError, load_chain
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta
+from plant_sim.plant_file import PlantDescription, load_plant
 
 MODES = ('realtime', 'lockstep')
 DEFAULT_MAX_ABS_POSITION = 1000.0   # m: the paper's chain moves a few metres; a reading beyond 1 km is a fault
@@ -81,7 +82,7 @@ class ControllerSetup:
     plant_file: str
     params: controllers.ControllerParams
     metadata: dict
-    chain: ChainDescription | None
+    chain: PlantDescription | None
     eta: float
     eta_source: str
     stiffness: np.ndarray | None
@@ -175,8 +176,8 @@ def controller_setup(settings: ControllerSettings) -> ControllerSetup:
     chain = None
     if plant_file:
         try:
-            chain = load_chain(plant_file)
-        except ChainDescriptionError as e:
+            chain = load_plant(plant_file)
+        except PlantDescriptionError as e:
             raise refuse(f'plant_params_file: {e}') from None
     try:
         params, metadata = load_controller(controller_file, plant=chain)

@@ -122,7 +122,8 @@ def _convert(kind: str, name: str, value, annotation, strict: bool):
 
 def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffness=None):
     """The family's validated config from a dict. strict=True (parameter files): every field present with its exact
-    type (an empty optional list may be absent). strict=False (init): missing fields take their defaults and `eta`
+    type (an empty optional list may be absent). strict=False (init): missing fields take their defaults (m: max(6,
+2n)) and `eta`
     becomes eta_design; for the NINODE, design_stiffness = 'plant' takes the plant's stiffness matrix `stiffness`, and
     with a design stiffness eta_design is the plant's eta_S (1 for 'plant'). Raises ValueError naming the field."""
     _family(kind)
@@ -135,6 +136,8 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffne
     if unknown:
         raise ValueError(f'{kind} config: unknown field(s) {unknown}; known: {names}')
     values = dict(values)
+    if not strict and 'm' in hints and 'm' not in values and isinstance(values.get('n'), int):
+        values['m'] = max(6, 2 * values['n'])     # the paper's m = 2n = 6 for n = 3; C2 needs m >= n
     if not strict and 'eta_design' in hints:
         if 'eta_design' in values:
             raise ValueError(f'{kind} config: eta_design comes from the eta argument of init_controller, '

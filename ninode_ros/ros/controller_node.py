@@ -135,6 +135,7 @@ from ninode_ros.ros.env import (
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions.controller_report import CONTROLLER_REPORT_FORMAT
+from plant_sim.parameter_file import params_files_from_args
 from plant_sim.plant_report import PlantReport, PlantReportError, mismatch
 
 NODE_NAME = CONTROLLER_NODE
@@ -171,20 +172,6 @@ USE_SIM_TIME_DESCRIPTION = ('read-only: realtime ticks once per period of /clock
 
 class ControllerStartError(ValueError):
     """The controller cannot start: the message names the parameter, file or numbers at fault."""
-
-
-def params_files_from_args(argv) -> list[str]:
-    """The `--params-file` paths among the ROS arguments of a command line (in order)."""
-    files, in_ros_args = [], False
-    argv = list(argv)
-    for i, arg in enumerate(argv):
-        if arg == '--ros-args':
-            in_ros_args = True
-        elif arg == '--':
-            in_ros_args = False
-        elif in_ros_args and arg == '--params-file' and i + 1 < len(argv):
-            files.append(argv[i + 1])
-    return files
 
 
 def controller_file_from_args(argv) -> str:

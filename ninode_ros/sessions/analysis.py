@@ -67,7 +67,7 @@ from ninode_ros.sessions.record import (  # noqa: F401 -- session_cost: the J of
 )
 from ninode_ros.sessions.verify import ReplayError, verify_commands
 from ninode_ros.text import clip
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 W_TOLERANCE = 0.05
 LATE_FACTOR = 1.5
@@ -97,18 +97,18 @@ def max_storage_increase(w) -> float:
 
 
 @jax.jit
-def _storage_trace(params, chain_arrays, q, v, x2):
+def _storage_trace(params, plant_arrays, q, v, x2):
 
-    return jax.vmap(lambda qk, vk, xk: lyapunov(params, chain_arrays, qk, vk, xk))(q, v, x2)
+    return jax.vmap(lambda qk, vk, xk: lyapunov(params, plant_arrays, qk, vk, xk))(q, v, x2)
 
 
-def storage_trace(params, chain_arrays, q, v, x2) -> np.ndarray:
+def storage_trace(params, plant_arrays, q, v, x2) -> np.ndarray:
     """W_k = H1(q_k, v_k) + H2(x2_k) - q_k^T C2(x2_k) for every row (`certified_loop.lyapunov`, float64).
     q, v: (K, n) plant states; x2: (K, m) the controller state paired with each."""
     q, v, x2 = (np.asarray(a, float) for a in (q, v, x2))
     if q.shape != v.shape or q.shape[0] != x2.shape[0]:
         raise AnalysisError(f'storage_trace: q {q.shape}, v {v.shape} and x2 {x2.shape} do not pair row by row')
-    return np.asarray(_storage_trace(params, chain_arrays, q, v, x2))
+    return np.asarray(_storage_trace(params, plant_arrays, q, v, x2))
 
 
 def stamp_gaps(stamp_ns, timestep: float) -> int:
@@ -214,7 +214,7 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
             cert = controllers.certificate(controller.params, *_plant_constants(chain))
             certified = bool(cert is not None and cert.holds)
         rows, x2 = controller_states_at_measurements(record, controllers.initial_state(controller.params))
-        w = storage_trace(controller.params, chain_arrays(chain), record.q[rows], record.v[rows], x2)
+        w = storage_trace(controller.params, plant_arrays(chain), record.q[rows], record.v[rows], x2)
         w_t = record.t[rows]
         w_increase = max_storage_increase(w)
 

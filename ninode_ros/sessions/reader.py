@@ -68,7 +68,8 @@ from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.sessions import cdr
 from ninode_ros.sessions import schema as ms
 from ninode_ros.text import clip
-from plant_sim.chain import MAX_MASSES, ChainDescriptionError, chain_from_dict
+from plant_sim.chain import MAX_MASSES, PlantDescriptionError
+from plant_sim.plant_file import plant_from_dict
 from plant_sim.plant_report import PlantReport, PlantReportError
 
 MAGIC = b'\x89MCAP0\r\n'
@@ -212,7 +213,7 @@ class SessionMetadata:
     library: str
     start_ns: int | None
     end_ns: int | None
-    plant: dict | None            # ChainDescription fields (None if absent or unusable: see plant_problem)
+    plant: dict | None            # the plant description's fields (None if absent or unusable: see plant_problem)
     plant_content_hash: str | None
     plant_params_yaml: str | None
     controller_params_file: str | None
@@ -225,11 +226,11 @@ class SessionMetadata:
     plant_problem: str | None = None  # why `plant` is None although the session has a plant description
 
     def plant_chain(self):
-        """The recorded plant as a validated ChainDescription (SessionFileError if the session has none)."""
+        """The recorded plant as a validated description (chain or MJCF) (SessionFileError if the session has none)."""
         if self.plant is None:
             raise SessionFileError(self.plant_problem or 'the session has no plant description (recorder ran without '
                                    'plant_params_file)')
-        return chain_from_dict(self.plant)
+        return plant_from_dict(self.plant)
 
 
 @dataclass(frozen=True)
@@ -762,8 +763,8 @@ def _checked_plant(description, recorded_hash, problems: list) -> tuple[dict | N
         problem = f'{ms.KEY_PLANT_DESCRIPTION}: {len(masses)} masses, more than the {MAX_PLANT_MASSES} accepted'
     else:
         try:
-            chain = chain_from_dict(description)
-        except (ChainDescriptionError, RecursionError) as e:
+            chain = plant_from_dict(description)
+        except (PlantDescriptionError, RecursionError) as e:
             problem = f'{ms.KEY_PLANT_DESCRIPTION} is not a valid plant: {clip(str(e), 200)}'
         else:
             if recorded_hash is not None and recorded_hash != chain.content_hash():

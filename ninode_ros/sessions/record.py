@@ -42,8 +42,8 @@ from ninode_ros.sessions.reader import (
     describe_rejected,
 )
 from ninode_ros.text import clip
-from plant_sim.chain import ChainDescriptionError
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_step, plant_stiffness
+from plant_sim.chain import PlantDescriptionError
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_step, plant_stiffness
 
 MAX_CONTROLLER_STEP = 1.0      # s; a recorded controller step beyond it is malformed metadata
 Q_WEIGHT = 1.0                 # the session cost J's weights (objective.cost's defaults)
@@ -237,7 +237,7 @@ def plant_step_problem(record: SessionRecord, chain) -> str | None:
     if chain.n != record.q.shape[1] or len(record.q) < 2:
         return None if len(record.q) < 2 else f'the plant has {chain.n} masses, the states {record.q.shape[1]}'
     with np.errstate(all='ignore'):
-        q, v = (np.asarray(a) for a in plant_step(chain_arrays(chain), record.q[:-1], record.v[:-1],
+        q, v = (np.asarray(a) for a in plant_step(plant_arrays(chain), record.q[:-1], record.v[:-1],
                                                    record.effort[1:]))
         error = np.maximum(np.max(np.abs(q - record.q[1:]) / np.maximum(1.0, np.abs(record.q[1:])), axis=1),
                            np.max(np.abs(v - record.v[1:]) / np.maximum(1.0, np.abs(record.v[1:])), axis=1))
@@ -314,7 +314,7 @@ def _recorded_chain(session):
     """(chain, where it comes from): the recording's plant description, else the plant's own report."""
     try:
         return session.metadata.plant_chain(), 'the recorded plant description'
-    except (SessionFileError, ChainDescriptionError) as e:
+    except (SessionFileError, PlantDescriptionError) as e:
         if session.plant_report is not None:
             return session.plant_report.chain, 'the plant report (the recording\'s plant description is unusable)'
         raise AnalysisError(f'{session.path}: {clip(str(e), 300)}') from None
@@ -494,7 +494,7 @@ def check_plant(session, controller: SessionController | None) -> PlantCheck:
     report = session.plant_report
     try:
         described = session.metadata.plant_chain()
-    except (SessionFileError, ChainDescriptionError):
+    except (SessionFileError, PlantDescriptionError):
         described = None
     mismatches = []
     if report is not None and described is not None and report.content_hash != described.content_hash():

@@ -28,8 +28,9 @@ from pathlib import Path
 import yaml
 
 from ninode_ros.interface import CONTROLLER_NODE, CONTROLLER_REPORT_TOPIC, TOPIC_TYPES
-from plant_sim.chain import MAX_PLANT_FILE_BYTES, ChainDescriptionError, load_chain
+from plant_sim.chain import MAX_PLANT_FILE_BYTES, PlantDescriptionError
 from plant_sim.parameter_file import ParameterFileError, nested, read_file_bytes, read_parameters
+from plant_sim.plant_file import load_plant
 
 BAG_METADATA_VERSION = 9
 SCHEMA_ENCODING = 'ros2msg'
@@ -292,11 +293,11 @@ def plant_description(path) -> dict[str, str]:
     """custom_data entries describing the plant parameter file: path, text, chain fields, content hash."""
     path = Path(path)
     try:
-        chain = load_chain(path)       # bounded: at most MAX_PLANT_FILE_BYTES, UTF-8
+        chain = load_plant(path)       # bounded: at most MAX_PLANT_FILE_BYTES, UTF-8
         text = read_file_bytes(path, MAX_PLANT_FILE_BYTES).decode('utf-8')
     except (ParameterFileError, UnicodeDecodeError) as e:
         raise SessionDescriptionError(f'plant_params_file {path}: {e}') from None
-    except ChainDescriptionError as e:
+    except PlantDescriptionError as e:
         raise SessionDescriptionError(f'plant_params_file: {e}') from None
     return {KEY_PLANT_FILE: str(path.resolve()), KEY_PLANT_YAML: text,
             KEY_PLANT_DESCRIPTION: _json(chain.to_dict()), KEY_PLANT_HASH: chain.content_hash()}

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from ninode_ros.model import certificate, controllers, ninode, objective
 from ninode_ros.training import closed_loop
-from plant_sim.dynamics import ChainArrays, plant_eta, plant_stiffness
+from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
 CHECKPOINT_NAME = 'checkpoint.npz'
@@ -170,7 +170,7 @@ def initial_state_arrays(initial_states, n: int):
 def zero_control_cost(chain: ChainArrays, q0, v0, horizon: int, q_weight=1.0, r_weight=0.1, reading='qv') -> float:
     """J of the uncontrolled chain (all forces 0): the 'zero' row and the default normaliser."""
     traj = closed_loop.open_loop_trajectory(chain, q0, v0, jnp.zeros((horizon, np.shape(q0)[-1])))
-    return float(objective.cost(traj, jnp.asarray(chain.masses), q_weight, r_weight, reading))
+    return float(objective.cost(traj, diagonal_masses(chain), q_weight, r_weight, reading))
 
 
 def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray:
@@ -188,7 +188,7 @@ def rollout_costs(params, chain: ChainArrays, q0s, v0s, config: TrainConfig):
     """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost."""
     traj = jax.vmap(lambda q0, v0: closed_loop.rollout(params, chain, q0, v0, config.horizon,
                                                        checkpoint_every=config.remat_block))(q0s, v0s)
-    return objective.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+    return objective.cost(traj, diagonal_masses(chain), config.q_weight, config.r_weight, config.reading)
 
 
 def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
@@ -405,5 +405,5 @@ def evaluate(params, chain: ChainArrays, q0, v0=None, config: TrainConfig = Trai
     q0 = jnp.asarray(q0, float)
     v0 = jnp.zeros_like(q0) if v0 is None else jnp.asarray(v0, float)
     traj = closed_loop.rollout_jit(params, chain, q0, v0, n_steps=config.horizon)
-    j = objective.cost(traj, jnp.asarray(chain.masses), config.q_weight, config.r_weight, config.reading)
+    j = objective.cost(traj, diagonal_masses(chain), config.q_weight, config.r_weight, config.reading)
     return float(j), float(objective.q_final_ratio(traj, q0)), traj

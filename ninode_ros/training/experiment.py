@@ -34,7 +34,7 @@ from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
 from ninode_ros.training import closed_loop, engine, lqr, open_loop
 from plant_sim.chain import paper_chain
-from plant_sim.dynamics import chain_arrays, plant_eta, plant_stiffness
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 TRAINED_KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
@@ -92,7 +92,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     out_dir = Path(out_dir)
     (out_dir / 'params').mkdir(parents=True, exist_ok=True)
     chain = paper_chain() if chain is None else chain
-    arrays = chain_arrays(chain)
+    arrays = plant_arrays(chain)
     eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     n = chain.n
     direction = engine.paper_direction(n)

@@ -48,7 +48,7 @@ from ninode_ros.training.identification import (
     identify_sessions,
 )
 from plant_sim.chain import save_chain
-from plant_sim.dynamics import chain_arrays, plant_stiffness
+from plant_sim.dynamics import plant_arrays, plant_stiffness
 
 
 class OfflineTrainingError(ValueError):
@@ -140,7 +140,7 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
     if controller.params.config.n != identification.chain.n:
         raise OfflineTrainingError(f'{controller.path}: controller for n = {controller.params.config.n}, the recorded '
                                    f'plant has {identification.chain.n} masses')
-    identified = chain_arrays(identification.chain)
+    identified = plant_arrays(identification.chain)
     if config is None:
         try:
             config = engine.TrainConfig.from_dict({**engine.train_config_values(controller.params.kind),

@@ -1,0 +1,159 @@
+"""A plant described by a MuJoCo MJCF model: the description that plant files, plant reports and recordings carry.
+
+A plant file names the model instead of a chain:
+
+    plant:
+      ros__parameters:
+        model:
+          mjcf: arm_3link.xml               # relative to the plant file
+          initial_positions: [0.8, -0.4, 0.3]   # q0 = qpos - springref (default 0)
+          initial_velocities: [0.0, 0.0, 0.0]   # v0 (default 0)
+
+The description is the model's TEXT (one self-contained MJCF file: no <include>, no mesh, height field, texture or
+skin files, so nothing outside the text changes the plant) with the initial state; its content hash is the sha256
+of the text. The model must be in the class that plant_sim.mjcf_class checks (hinge and slide joints, one gear-1
+motor per joint, no contacts, constraints or limits, linear springs, optional gravity and damping, Euler or RK4):
+every MjcfDescription instance holds a model that passed those checks and has a positive certified eta
+(plant_sim.mjcf_bounds). Coordinates: q = qpos - springref (joint order), v = qvel; the joint names are the model's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from ninode_ros.text import clip
+from plant_sim.chain import PlantDescriptionError
+from plant_sim.mjcf_bounds import certified_stiffness, check_certifiable, eta_bound
+from plant_sim.mjcf_class import compile_mjcf_text, read_mjcf_text
+
+MAX_STATE_MAGNITUDE = 1e6         # |q0|, |v0| entries (as for the chain's initial state)
+MODEL_FIELDS = ('mjcf', 'initial_positions', 'initial_velocities')
+
+
+class MjcfDescriptionError(PlantDescriptionError):
+    """An MJCF plant description that cannot be used; the message names the file or field and the problem."""
+
+
+def compile_plant_model(text: str, source: str = 'model') -> mujoco.MjModel:
+    """plant_sim.mjcf_class.compile_mjcf_text of `text`, with a positive certified eta (mjcf_bounds.check_certifiable):
+    the model of an MJCF plant. MjcfClassError (a PlantDescriptionError) naming `source` otherwise."""
+    model = compile_mjcf_text(text, source)
+    check_certifiable(model)
+    return model
+
+
+def _state(name: str, value, n: int) -> tuple[float, ...]:
+    if value is None:
+        return (0.0,) * n
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, '__len__'):
+        raise MjcfDescriptionError(f'model.{name}: expected a list of {n} doubles, got {clip(repr(value), 80)}')
+    if len(value) != n:
+        raise MjcfDescriptionError(f'model.{name}: {len(value)} entries, the model has {n} joints')
+    out = []
+    for i, x in enumerate(value):
+        if isinstance(x, (bool, int, str, bytes)) or not isinstance(x, (float, np.floating)):
+            hint = ' (write doubles with a decimal point, e.g. 1.0)' if isinstance(x, int) else ''
+            raise MjcfDescriptionError(f'model.{name}[{i}] = {clip(repr(x), 80)}: expected a double{hint}')
+        if not (math.isfinite(x) and abs(x) <= MAX_STATE_MAGNITUDE):
+            raise MjcfDescriptionError(f'model.{name}[{i}] = {x!r}: must be finite and at most {MAX_STATE_MAGNITUDE:g}'
+                                       ' in magnitude')
+        out.append(float(x))
+    return tuple(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class MjcfDescription:
+    """A validated MJCF plant: its model text compiles, is in the class and has a positive eta bound; the initial
+    state has one finite entry per joint. `source` (where the text came from) is informational, not hashed."""
+
+    mjcf_text: str
+    initial_positions: tuple[float, ...] | None = None     # None: zeros
+    initial_velocities: tuple[float, ...] | None = None
+    source: str = 'model'
+
+    def __post_init__(self):
+        model = compile_plant_model(self.mjcf_text, self.source)
+        object.__setattr__(self, '_model', model)
+        n = model.njnt
+        object.__setattr__(self, 'initial_positions', _state('initial_positions', self.initial_positions, n))
+        object.__setattr__(self, 'initial_velocities', _state('initial_velocities', self.initial_velocities, n))
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The compiled model (shared: do not modify it; MujocoPlant compiles its own)."""
+        return self._model
+
+    @property
+    def n(self) -> int:
+        return self._model.njnt
+
+    @property
+    def timestep(self) -> float:
+        return float(self._model.opt.timestep)
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [mujoco.mj_id2name(self._model, mujoco.mjtObj.mjOBJ_JOINT, i) or f'joint_{i}' for i in range(self.n)]
+
+    @property
+    def spring_reference(self) -> np.ndarray:
+        """qpos at q = 0 (the joints' springref), so qpos = spring_reference + q."""
+        return np.asarray(self._model.qpos_spring, float).copy()
+
+    @functools.cached_property
+    def eta(self) -> float:
+        """plant_sim.mjcf_bounds.eta_bound of the model: a proved lower bound on inf_q lambda_min(Hessian of V)."""
+        return eta_bound(self._model)
+
+    @functools.cached_property
+    def stiffness(self) -> np.ndarray:
+        """plant_sim.mjcf_bounds.certified_stiffness: K with Hessian V(q) >= K for every q (for the stiffness-scaled
+        variant)."""
+        return certified_stiffness(self._model)
+
+    def content_hash(self) -> str:
+        """sha256 of the model text: the plant's physics is its text (the initial state is not hashed)."""
+        return hashlib.sha256(b'mjcf\0' + self.mjcf_text.encode('utf-8')).hexdigest()
+
+    def to_dict(self) -> dict:
+        """The description with the model text inline (plant reports and recordings carry this)."""
+        return {'mjcf_text': self.mjcf_text, 'initial_positions': list(self.initial_positions),
+                'initial_velocities': list(self.initial_velocities)}
+
+    def with_initial_state(self, q0, v0=None) -> MjcfDescription:
+        v0 = [0.0] * self.n if v0 is None else v0
+        return dataclasses.replace(self, initial_positions=tuple(float(x) for x in q0),
+                                   initial_velocities=tuple(float(x) for x in v0))
+
+
+def mjcf_from_parameters(fields: dict, base_directory) -> MjcfDescription:
+    """The description from a plant file's `model` namespace: {'mjcf': path, 'initial_positions': [...], ...};
+    a relative `mjcf` path is relative to `base_directory` (the plant file's directory)."""
+    if not isinstance(fields, dict):
+        raise MjcfDescriptionError(f'model: expected a mapping, got {type(fields).__name__}')
+    unknown = sorted(set(fields) - set(MODEL_FIELDS))
+    if unknown:
+        raise MjcfDescriptionError(f'model: unknown field(s) {clip(repr(unknown), 80)}; known: {list(MODEL_FIELDS)}')
+    mjcf = fields.get('mjcf')
+    if not isinstance(mjcf, str) or not mjcf:
+        raise MjcfDescriptionError(f'model.mjcf: expected the path of an MJCF file, got {clip(repr(mjcf), 80)}')
+    path = Path(base_directory, mjcf)
+    text = read_mjcf_text(path)
+    return MjcfDescription(text, fields.get('initial_positions'), fields.get('initial_velocities'), source=str(path))
+
+
+def mjcf_from_dict(doc) -> MjcfDescription:
+    """The description from its to_dict() form (plant reports, recordings); MjcfDescriptionError if malformed."""
+    if not isinstance(doc, dict):
+        raise MjcfDescriptionError(f'MJCF description: expected a mapping, got {type(doc).__name__}')
+    unknown = sorted(set(doc) - {'mjcf_text', 'initial_positions', 'initial_velocities'})
+    if unknown:
+        raise MjcfDescriptionError(f'MJCF description: unknown field(s) {clip(repr(unknown), 80)}')
+    return MjcfDescription(doc.get('mjcf_text'), doc.get('initial_positions'), doc.get('initial_velocities'),
+                           source='MJCF description')

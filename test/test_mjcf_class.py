@@ -1,0 +1,229 @@
+"""The MJCF class (plant_sim.mjcf_class): hostile files, every kind of out-of-class model, the committed examples."""
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+from plant_sim.mjcf_chain import CHAIN_3MASS, chain_100mass, linear_chain_mjcf
+from plant_sim.mjcf_class import MAX_MJCF_BYTES, MjcfClassError, check_class, load_model
+
+from support import REPO
+
+PARAMS = REPO / 'params'
+EXAMPLES = ['arm_3link', 'beam_10link', 'chain_3mass_linear', 'chain_100mass_linear']
+
+# One hinge pendulum hanging at its spring reference, one motor: in the class. The cases below change one thing.
+OPTION = '<option timestep="0.002" integrator="Euler"><flag contact="disable"/></option>'
+BODY = ('<body name="link"><joint name="swing" type="hinge" axis="0 1 0" stiffness="10"/>'
+        '<inertial pos="0 0 -0.2" mass="1" diaginertia="0.01 0.01 0.01"/>'
+        '<geom name="rod" type="capsule" fromto="0 0 0 0 0 -0.4" size="0.02" mass="0"/></body>')
+MOTOR = '<actuator><motor name="drive" joint="swing"/></actuator>'
+
+
+def mjcf(option=OPTION, body=BODY, actuator=MOTOR, extra='') -> str:
+    return f'<mujoco>{option}<worldbody>{body}</worldbody>{extra}{actuator}</mujoco>'
+
+
+def write(tmp_path, text, name='model.xml'):
+    path = tmp_path / name
+    path.write_text(text) if isinstance(text, str) else path.write_bytes(text)
+    return path
+
+
+SLIDER = '<body name="cart"><joint name="slide" type="slide" axis="1 0 0" stiffness="5"/><inertial pos="0 0 0" ' \
+         'mass="1" diaginertia="0.01 0.01 0.01"/></body>'
+TWO = mjcf(body=BODY + SLIDER, actuator='<actuator><motor joint="swing"/><motor joint="slide"/></actuator>')
+
+OUT_OF_CLASS = {
+    'free joint': (mjcf(body=BODY.replace('type="hinge" axis="0 1 0"', 'type="free"'), actuator=''),
+                   r"joint 0 \('swing'\) is a mjJNT_FREE joint: only hinge and slide"),
+    'ball joint': (mjcf(body=BODY.replace('type="hinge" axis="0 1 0"', 'type="ball"'), actuator=''),
+                   r"joint 0 \('swing'\) is a mjJNT_BALL joint"),
+    'two joints on a body': (mjcf(body=BODY.replace('<inertial', '<joint name="twist" axis="1 0 0"/><inertial'),
+                                  actuator='<actuator><motor joint="swing"/><motor joint="twist"/></actuator>'),
+                             r"body 1 \('link'\) has 2 joints: .*split it into a chain of child bodies"),
+    'no actuator': (mjcf(actuator=''), r'0 actuators for 1 joints: exactly one motor per joint'),
+    'two actuators on a joint': (mjcf(body=BODY + SLIDER,
+                                      actuator='<actuator><motor joint="swing"/><motor joint="swing"/></actuator>'),
+                                 r"joint 0 \('swing'\) has two actuators"),
+    'actuator on a tendon': (mjcf(extra='<tendon><fixed name="t"><joint joint="swing" coef="1"/></fixed></tendon>',
+                                  actuator='<actuator><motor tendon="t"/></actuator>'),
+                             r'actuator 0 acts through mjTRN_TENDON: only motors on a joint'),
+    'actuator on a site': (mjcf(body=BODY.replace('<geom', '<site name="tip"/><geom'),
+                                actuator='<actuator><motor site="tip"/></actuator>'),
+                           r'acts through mjTRN_SITE'),
+    'gear not 1': (mjcf(actuator='<actuator><motor name="drive" joint="swing" gear="2"/></actuator>'),
+                   r"actuator 0 \('drive'\) has gear \[2\.0, 0\.0.*must be \[1, 0, 0, 0, 0, 0\]"),
+    'position servo': (mjcf(actuator='<actuator><position name="drive" joint="swing" kp="5"/></actuator>'),
+                       r"actuator 0 \('drive'\) (is not a plain motor|has a bias force)"),
+    'gain not 1': (mjcf(actuator='<actuator><general name="drive" joint="swing" gainprm="3"/></actuator>'),
+                   r"is not a plain motor \(gain type mjGAIN_FIXED, gain 3\.0\)"),
+    'activation dynamics': (mjcf(actuator='<actuator><general joint="swing" dyntype="filter" dynprm="0.1"/>'
+                                          '</actuator>'), r'has activation dynamics \(mjDYN_FILTER\)'),
+    'ctrl limits': (mjcf(actuator='<actuator><motor joint="swing" ctrllimited="true" ctrlrange="-1 1"/></actuator>'),
+                    r'has ctrllimited: control limits are refused'),
+    'force limits': (mjcf(actuator='<actuator><motor joint="swing" forcelimited="true" forcerange="-1 1"/>'
+                                   '</actuator>'), r'has forcelimited: force limits are refused'),
+    'joint limits': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" limited="true" range="-1 1"')),
+                     r"joint 0 \('swing'\) has a range \(limited\): joint limits are refused"),
+    'contacts on': (mjcf(option='<option integrator="Euler"/>', body=BODY.replace('mass="0"', 'mass="0"') +
+                         '<geom name="floor" type="plane" pos="0 0 -1" size="1 1 0.1"/>'),
+                    r'geoms \d and \d can collide \(contype/conaffinity bit 0\): disable contacts'),
+    'contact pair': (mjcf(option='<option integrator="Euler"/>',
+                          body=BODY.replace('<geom ', '<geom contype="0" conaffinity="0" ')
+                          + '<geom name="floor" type="plane" pos="0 0 -1" size="1 1 0.1" contype="0" conaffinity="0"/>',
+                          extra='<contact><pair geom1="rod" geom2="floor"/></contact>'),
+                     r'1 explicit contact pairs: disable contacts'),
+    'equality': (mjcf(body=BODY + SLIDER, extra='<equality><joint joint1="swing" joint2="slide"/></equality>',
+                      actuator='<actuator><motor joint="swing"/><motor joint="slide"/></actuator>'),
+                 r'1 equality constraints: constraints are refused'),
+    'frictionloss': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" frictionloss="0.1"')),
+                     r"joint 0 \('swing'\) has frictionloss 0\.1: friction is refused"),
+    'spatial tendon': (mjcf(body=BODY.replace('<geom', '<site name="tip"/><geom') + '<site name="post" pos="1 0 0"/>',
+                            extra='<tendon><spatial name="cable"><site site="post"/><site site="tip"/></spatial>'
+                                  '</tendon>'),
+                       r"tendon 0 \('cable'\) is a spatial tendon: only fixed tendons"),
+    'tendon limits': (mjcf(extra='<tendon><fixed name="t" limited="true" range="-1 1"><joint joint="swing" coef="1"/>'
+                                 '</fixed></tendon>'), r"tendon 0 \('t'\) has a range \(limited\)"),
+    'tendon deadband': (TWO.replace('</worldbody>', '</worldbody><tendon><fixed name="coupling" stiffness="3" '
+                                    'springlength="-0.1 0.1"><joint joint="swing" coef="1"/><joint joint="slide" '
+                                    'coef="-1"/></fixed></tendon>'),
+                        r"tendon 0 \('coupling'\) has spring length \[-0\.1, 0\.1\] but its length at the spring "
+                        r'reference \(q = 0\) is 0\.0: set springlength to it \(no deadband\)'),
+    'tendon rest length off': (TWO.replace('</worldbody>', '</worldbody><tendon><fixed name="coupling" stiffness="3" '
+                                           'springlength="0.5 0.5"><joint joint="swing" coef="1"/></fixed></tendon>'),
+                               r"tendon 0 \('coupling'\) has spring length \[0\.5, 0\.5\]"),
+    'negative stiffness': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="-10"')),
+                           r"joint 0 \('swing'\) has stiffness -10\.0: must be >= 0"),
+    'nonlinear stiffness': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10 2 3"')),
+                            r"joint 0 \('swing'\) has nonlinear stiffness \(stiffnesspoly \[2\.0, 3\.0\]\)"),
+    'nonlinear damping': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" damping="1 2 3"')),
+                          r"joint 0 \('swing'\) has nonlinear damping"),
+    'plastic spring': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" springyield="1"')),
+                       r"joint 0 \('swing'\) has a plastic spring \(springyield\)"),
+    'negative damping': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" damping="-1"')),
+                         r"joint 0 \('swing'\) has damping -1\.0: must be >= 0"),
+    'negative tendon stiffness': (mjcf(extra='<tendon><fixed name="t" stiffness="-1"><joint joint="swing" coef="1"/>'
+                                             '</fixed></tendon>'), r"tendon 0 \('t'\) has stiffness -1\.0"),
+    'implicit integrator': (mjcf(option=OPTION.replace('Euler', 'implicit')),
+                            r'integrator mjINT_IMPLICIT is refused: only Euler and RK4'),
+    'implicitfast integrator': (mjcf(option=OPTION.replace('Euler', 'implicitfast')),
+                                r'integrator mjINT_IMPLICITFAST is refused'),
+    'mocap body': (mjcf(body=BODY + '<body name="target" mocap="true"/>'), r'1 mocap bodies'),
+    'fluid density': (mjcf(option=OPTION.replace('integrator', 'density="1.2" integrator')),
+                      r'fluid forces are refused: density 1\.2'),
+    'fluid viscosity': (mjcf(option=OPTION.replace('integrator', 'viscosity="0.1" integrator')),
+                        r'fluid forces are refused: .*viscosity 0\.1'),
+    'wind': (mjcf(option=OPTION.replace('integrator', 'wind="1 0 0" integrator')), r'fluid forces .*wind \[1\.0'),
+    'gravity compensation': (mjcf(body=BODY.replace('<body name="link">', '<body name="link" gravcomp="1">')),
+                             r"body 1 \('link'\) has gravcomp 1\.0: gravity compensation is refused"),
+    'springs disabled': (mjcf(option=OPTION.replace('<flag contact="disable"/>',
+                                                    '<flag contact="disable" spring="disable"/>')),
+                         r'springs are disabled \(mjDSBL_SPRING\)'),
+    'not an equilibrium': (mjcf(body=BODY.replace('pos="0 0 -0.2"', 'pos="0.1 0 -0.2"')),
+                           r'q = 0 is not an equilibrium: net force \[.*\] at the spring reference; set springref '
+                           r'so gravity is balanced or turn the model'),
+    'springref off the hanging pose': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" springref="30"')),
+                                       r'q = 0 is not an equilibrium'),
+}
+
+
+@pytest.mark.parametrize('case', sorted(OUT_OF_CLASS))
+def test_out_of_class_model_is_refused_with_the_reason(tmp_path, case):
+    text, reason = OUT_OF_CLASS[case]
+    with pytest.raises(MjcfClassError, match=reason) as refused:
+        load_model(write(tmp_path, text))
+    assert '\n' not in str(refused.value)
+
+
+def test_the_base_model_is_in_the_class(tmp_path):
+    load_model(write(tmp_path, mjcf()))
+    load_model(write(tmp_path, mjcf(option=OPTION.replace('Euler', 'RK4'))))
+    # contacts off by geom bits instead of the flag; gravity disabled by the flag (then any springref is at rest)
+    load_model(write(tmp_path, mjcf(option='<option/>', body=BODY.replace('<geom ', '<geom contype="0" '
+                                                                                    'conaffinity="0" '))))
+    off = BODY.replace('stiffness="10"', 'stiffness="10" springref="30"')
+    load_model(write(tmp_path, mjcf(option=OPTION.replace('contact="disable"', 'contact="disable" gravity="disable"'),
+                                    body=off)))
+
+
+def test_too_many_joints_is_refused(tmp_path):
+    text = linear_chain_mjcf([1.0] * 1001, [1.0] * 1001, name='too_long')
+    assert len(text.encode()) <= MAX_MJCF_BYTES
+    with pytest.raises(MjcfClassError, match='1001 joints, more than 1000'):
+        load_model(write(tmp_path, text))
+
+
+def test_malformed_xml_is_refused_on_one_clipped_line(tmp_path):
+    with pytest.raises(MjcfClassError, match=r"MuJoCo cannot compile .*XML parse error") as refused:
+        load_model(write(tmp_path, '<mujoco><worldbody><body>\n' + 'x' * 1000))
+    message = str(refused.value)
+    assert '\n' not in message and len(message) < 200 + 150 + len(str(tmp_path))
+
+
+def test_unknown_element_is_refused(tmp_path):
+    with pytest.raises(MjcfClassError, match=r'MuJoCo cannot compile .*unrecognized'):
+        load_model(write(tmp_path, mjcf(extra='<spaceship/>')))
+
+
+def test_a_directory_is_refused(tmp_path):
+    with pytest.raises(MjcfClassError, match='not a regular file'):
+        load_model(tmp_path)
+
+
+def test_a_fifo_is_refused_without_blocking(tmp_path):
+    fifo = tmp_path / 'pipe.xml'
+    os.mkfifo(fifo)
+    with pytest.raises(MjcfClassError, match='not a regular file'):
+        load_model(fifo)
+
+
+def test_a_missing_file_is_refused(tmp_path):
+    with pytest.raises(MjcfClassError, match='cannot read .*No such file'):
+        load_model(tmp_path / 'absent.xml')
+
+
+def test_an_oversized_file_is_refused_unread(tmp_path):
+    path = tmp_path / 'huge.xml'
+    with open(path, 'wb') as file:
+        file.truncate(MAX_MJCF_BYTES + 1)       # sparse: the size alone refuses it
+    with pytest.raises(MjcfClassError, match=f'{MAX_MJCF_BYTES + 1} bytes, more than the {MAX_MJCF_BYTES} an MJCF'):
+        load_model(path)
+
+
+def test_a_nul_byte_is_refused(tmp_path):
+    with pytest.raises(MjcfClassError, match='contains a NUL byte at offset 8'):
+        load_model(write(tmp_path, b'<mujoco>\0</mujoco>'))
+
+
+def test_non_utf8_is_refused(tmp_path):
+    with pytest.raises(MjcfClassError, match=r'is not UTF-8 \(byte offset 15\)'):
+        load_model(write(tmp_path, b'<mujoco model="\xff"/>'))
+
+
+@pytest.mark.parametrize('name', EXAMPLES)
+def test_examples_are_in_the_class(name):
+    model = load_model(PARAMS / f'{name}.xml')
+    check_class(model)
+    assert model.opt.timestep == 0.002 and model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_EULER)
+    assert model.nu == model.njnt
+
+
+def test_committed_chains_are_the_generator_output():
+    three = linear_chain_mjcf(CHAIN_3MASS['masses'], CHAIN_3MASS['k_linear'], 0.002, 'chain_3mass_linear')
+    assert (PARAMS / 'chain_3mass_linear.xml').read_text() == three
+    hundred = chain_100mass()
+    assert (PARAMS / 'chain_100mass_linear.xml').read_text() == linear_chain_mjcf(
+        hundred['masses'], hundred['k_linear'], 0.002, 'chain_100mass_linear')
+
+
+def test_chain_positions_are_absolute_and_springs_linear():
+    model = load_model(PARAMS / 'chain_3mass_linear.xml')
+    data = mujoco.MjData(model)
+    data.qpos[:] = [0.1, 0.3, -0.2]
+    mujoco.mj_forward(model, data)
+    delta = np.array([0.1, 0.2, -0.5])            # stretches q_i - q_{i-1}, q_0 = 0 the wall
+    tension = np.array(CHAIN_3MASS['k_linear']) * delta
+    assert np.allclose(data.qfrc_passive, -tension + np.append(tension[1:], 0), rtol=0, atol=1e-12)
+    assert np.allclose(model.body_mass[1:], CHAIN_3MASS['masses'])

@@ -83,7 +83,7 @@ def tree_rates(model: mujoco.MjModel, steps: int, repeats: int) -> dict:
                 grad_compile=grad_first - grad_seconds, qs=np.asarray(qs))
 
 
-def mjx_rates(model: mujoco.MjModel, steps: int, repeats: int) -> dict:
+def mjx_rates(model: mujoco.MjModel, steps: int, repeats: int, with_gradient: bool) -> dict:
     mjx_model = mjx.put_model(model)
     actuated_dof = jnp.asarray(model.jnt_dofadr[model.actuator_trnid[:, 0]])
     qpos0 = jnp.full(model.nv, 0.01) + model.qpos_spring
@@ -91,19 +91,36 @@ def mjx_rates(model: mujoco.MjModel, steps: int, repeats: int) -> dict:
 
     def rollout(u):
         def body(data, force):
-            data = mjx.step(mjx_model, data.replace(ctrl=(force + u)[actuated_dof]))
-            return data, (data.qpos - model.qpos_spring, data.qvel)
+            stepped = mjx.step(mjx_model, data.replace(ctrl=(force + u)[actuated_dof]))
+            # MJX 3.17 under float64 returns some tendon index arrays as int64 that make_data made int32
+            stepped = jax.tree_util.tree_map(lambda new, old: new.astype(old.dtype), stepped, data)
+            return stepped, (stepped.qpos - model.qpos_spring, stepped.qvel)
 
         start = mjx.make_data(mjx_model).replace(qpos=qpos0)
         return jax.lax.scan(body, start, forces)[1]
 
     forward = jax.jit(rollout)
-    gradient = jax.jit(jax.value_and_grad(lambda u: quadratic_cost(*rollout(u))))
     zero = jnp.zeros(model.nv)
     first, seconds = best_seconds(lambda: forward(zero), repeats)
-    grad_first, grad_seconds = best_seconds(lambda: gradient(zero), repeats)
-    return dict(rate=steps / seconds, compile=first - seconds, grad_rate=steps / grad_seconds,
-                grad_compile=grad_first - grad_seconds, qs=np.asarray(forward(zero)[0]))
+    result = dict(rate=steps / seconds, compile=first - seconds, qs=np.asarray(forward(zero)[0]))
+    if with_gradient:
+        gradient = jax.jit(jax.value_and_grad(lambda u: quadratic_cost(*rollout(u))))
+        grad_first, grad_seconds = best_seconds(lambda: gradient(zero), repeats)
+        result.update(grad_rate=steps / grad_seconds, grad_compile=grad_first - grad_seconds)
+    return result
+
+
+def mjx_cells(tree: dict, mjx_result: dict | None, mjx_steps: int) -> str:
+    """The table's MJX columns: rates, tree/MJX ratios and the largest deviation of MJX's positions from the tree's."""
+    if mjx_result is None:
+        return f'{"-":>11} {"-":>10} {"-":>9} {"-":>13} {"-":>17}'
+    deviation = np.max(np.abs(mjx_result['qs'] - tree['qs'][:mjx_steps]))
+    if 'grad_rate' in mjx_result:
+        gradient = f'{mjx_result["grad_rate"]:10.0f}', f'{tree["grad_rate"] / mjx_result["grad_rate"]:13.1f}'
+    else:
+        gradient = f'{"(skipped)":>10}', f'{"-":>13}'
+    return (f'{mjx_result["rate"]:11.0f} {gradient[0]} {tree["rate"] / mjx_result["rate"]:9.1f} {gradient[1]} '
+            f'{deviation:17.2e}')
 
 
 def main() -> None:
@@ -111,6 +128,9 @@ def main() -> None:
     parser.add_argument('--steps', type=int, default=5000)
     parser.add_argument('--mjx-steps', type=int, default=500)
     parser.add_argument('--repeats', type=int, default=3)
+    parser.add_argument('--mjx-grad-max-nv', type=int, default=3,
+                        help='MJX gradients only for models with at most this many dofs: XLA takes minutes to compile '
+                             'them beyond (beam_10link: 2 min on 2 cores, 2026-12-17)')
     args = parser.parse_args()
     paths = sorted((REPO / 'params').glob('*.xml'))
     print(f'JAX {jax.__version__} on {jax.devices()[0].platform}, MuJoCo {mujoco.__version__}; tree: {args.steps} '
@@ -124,21 +144,17 @@ def main() -> None:
         tree = tree_rates(model, args.steps, args.repeats)
         compiles.append(f'{path.stem}: tree {tree["compile"]:.1f} s, tree gradient {tree["grad_compile"]:.1f} s')
         try:
-            mjx_result = mjx_rates(model, args.mjx_steps, args.repeats)
+            mjx_result = mjx_rates(model, args.mjx_steps, args.repeats, model.nv <= args.mjx_grad_max_nv)
         except NotImplementedError as error:        # a feature MJX does not support
             mjx_result = None
             compiles[-1] += f'; MJX: not supported ({error})'
-        if mjx_result is None:
-            mjx_cells = f'{"-":>11} {"-":>10} {"-":>9} {"-":>13} {"-":>17}'
-        else:
-            compiles[-1] += f'; MJX {mjx_result["compile"]:.1f} s, MJX gradient {mjx_result["grad_compile"]:.1f} s'
-            deviation = np.max(np.abs(mjx_result['qs'] - tree['qs'][:args.mjx_steps]))
-            speedup = tree['rate'] / mjx_result['rate']
-            grad_speedup = tree['grad_rate'] / mjx_result['grad_rate']
-            mjx_cells = (f'{mjx_result["rate"]:11.0f} {mjx_result["grad_rate"]:10.0f} {speedup:9.1f} '
-                         f'{grad_speedup:13.1f} {deviation:17.2e}')
+        if mjx_result is not None:
+            compiles[-1] += f'; MJX {mjx_result["compile"]:.1f} s'
+            if 'grad_compile' in mjx_result:
+                compiles[-1] += f', MJX gradient {mjx_result["grad_compile"]:.1f} s'
+        cells = mjx_cells(tree, mjx_result, args.mjx_steps)
         rows.append(f'{path.stem:24} {model.nv:4d} {c_rate:10.0f} {tree["rate"]:12.0f} {tree["grad_rate"]:11.0f} '
-                    + mjx_cells)
+                    + cells)
         print(rows[-1], flush=True)
     print('\n' + '\n'.join(rows))
     print('\ncompile times (first call less a warm call):\n  ' + '\n  '.join(compiles))

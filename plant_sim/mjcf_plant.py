@@ -18,6 +18,7 @@ every MjcfDescription instance holds a model that passed those checks and has a 
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import functools
 import hashlib
@@ -157,3 +158,112 @@ def mjcf_from_dict(doc) -> MjcfDescription:
         raise MjcfDescriptionError(f'MJCF description: unknown field(s) {clip(repr(unknown), 80)}')
     return MjcfDescription(doc.get('mjcf_text'), doc.get('initial_positions'), doc.get('initial_velocities'),
                            source='MJCF description')
+
+
+# ------------------------------------------------------------------------------------------------ changed parameters
+# MuJoCo's XML writer prints numbers with a global precision (6 significant digits unless set; 17 round-trip every
+# double) and leaves out an attribute within DBL_EPSILON of its default (mjXUtil::SameVector).
+XML_PRECISION = 17
+XML_DEFAULT_TOLERANCE = float(np.finfo(float).eps)
+CHANGEABLE_FIELDS = ('jnt_stiffness', 'dof_damping', 'tendon_stiffness')
+
+
+def _libmujoco() -> ctypes.CDLL:
+    """The MuJoCo library the bindings use (loading it again gives the same, already loaded, library)."""
+    found = sorted(Path(mujoco.__file__).parent.glob('libmujoco.so*')) + sorted(
+        Path(mujoco.__file__).parent.glob('libmujoco*.dylib'))
+    if not found:
+        raise MjcfDescriptionError('cannot find the MuJoCo library to set its XML precision')
+    return ctypes.CDLL(str(found[0]))
+
+
+def full_precision_xml(spec: mujoco.MjSpec) -> str:
+    """spec.to_xml() with every number written to 17 significant digits (MuJoCo's default writes 6); MuJoCo's global
+    XML precision is set back to what it was before returning."""
+    lib = _libmujoco()
+    get_precision, set_precision = lib._mjPRIVATE__get_xml_precision, lib._mjPRIVATE__set_xml_precision
+    get_precision.restype, set_precision.argtypes = ctypes.c_int, [ctypes.c_int]
+    before = get_precision()
+    set_precision(XML_PRECISION)
+    try:
+        return spec.to_xml()
+    finally:
+        set_precision(before)
+
+
+def _requested(name: str, values, count: int, current) -> np.ndarray:
+    if values is None:
+        return np.asarray(current, float).copy()
+    out = np.asarray(values, float)
+    if out.shape != (count,):
+        raise MjcfDescriptionError(f'{name}: expected {count} values, got shape {out.shape}')
+    if not np.all(np.isfinite(out) & (out >= 0)):
+        raise MjcfDescriptionError(f'{name}: {clip(repr(out.tolist()), 80)}: every value must be finite and >= 0')
+    return out
+
+
+def as_written(values) -> np.ndarray:
+    """What MuJoCo's XML writer makes of `values`: it leaves out an attribute within DBL_EPSILON of its default (0
+    for stiffness and damping), so a value of that magnitude becomes 0; every other value is written exactly."""
+    values = np.asarray(values, float)
+    return np.where(np.abs(values) <= XML_DEFAULT_TOLERANCE, 0.0, values)
+
+
+def model_differences(a: mujoco.MjModel, b: mujoco.MjModel) -> list[str]:
+    """The names of the MjModel arrays and MjOption fields that differ between a and b (NaN equal to NaN)."""
+    out = []
+    for owner, x, y in (('', a, b), ('opt.', a.opt, b.opt)):
+        for name in dir(x):
+            if name.startswith('_'):
+                continue
+            first, second = getattr(x, name), getattr(y, name)
+            if not isinstance(first, (np.ndarray, int, float)) or callable(first):
+                continue
+            first, second = np.asarray(first), np.asarray(second)
+            same = first.shape == second.shape and np.array_equal(
+                first, second, equal_nan=bool(np.issubdtype(first.dtype, np.floating)))
+            if not same:
+                out.append(owner + name)
+    return out
+
+
+def with_parameters(description: MjcfDescription, joint_stiffness=None, joint_damping=None,
+                    tendon_stiffness=None) -> MjcfDescription:
+    """The description with the joints' stiffness (n values), the joints' damping (n) and the fixed tendons'
+    stiffness (ntendon) replaced by the given values (None: unchanged), the initial state kept.
+
+    The text is the model rebuilt by mujoco.MjSpec (from_string, the attributes set on each joint / tendon by its
+    compiled id, to_xml at 17 significant digits), so comments and layout are MuJoCo's, not the original's.
+    Guarantee: the new text compiles to a model equal to the original in every MjModel array and option except
+    jnt_stiffness, dof_damping and tendon_stiffness, which are exactly as_written(requested) -- the requested values,
+    those of magnitude <= DBL_EPSILON written as 0 (MuJoCo's writer) -- else MjcfDescriptionError (also for a value
+    within DBL_EPSILON of a nonzero <default> class value, which the writer would leave out). The new model must be in
+    the class with a positive eta, as every description (MjcfDescriptionError / MjcfClassError otherwise)."""
+    model = description.model
+    wanted = {'jnt_stiffness': _requested('joint_stiffness', joint_stiffness, model.njnt, model.jnt_stiffness),
+              'dof_damping': _requested('joint_damping', joint_damping, model.nv, model.dof_damping),
+              'tendon_stiffness': _requested('tendon_stiffness', tendon_stiffness, model.ntendon,
+                                             model.tendon_stiffness)}
+    spec = mujoco.MjSpec.from_string(description.mjcf_text)
+    spec.compile()                                    # gives every element its compiled id
+    for joint in spec.joints:
+        for attribute, field in (('stiffness', 'jnt_stiffness'), ('damping', 'dof_damping')):
+            coefficients = np.array(getattr(joint, attribute), float)
+            coefficients[0] = wanted[field][joint.id]    # hinge/slide: one dof per joint, dof id = joint id
+            setattr(joint, attribute, coefficients)
+    for tendon in spec.tendons:
+        coefficients = np.array(tendon.stiffness, float)
+        coefficients[0] = wanted['tendon_stiffness'][tendon.id]
+        tendon.stiffness = coefficients
+    text = full_precision_xml(spec)
+    changed = MjcfDescription(text, description.initial_positions, description.initial_velocities,
+                              source=description.source)
+    others = [name for name in model_differences(model, changed.model) if name not in CHANGEABLE_FIELDS]
+    if others:
+        raise MjcfDescriptionError(f'{description.source}: rebuilding the model with MjSpec changed {others[:5]}')
+    for field, values in wanted.items():
+        got = np.asarray(getattr(changed.model, field), float)
+        if not np.array_equal(got, as_written(values)):
+            raise MjcfDescriptionError(f'{description.source}: the rebuilt model has {field} {got.tolist()}, '
+                                       f'not the requested {values.tolist()}')
+    return changed

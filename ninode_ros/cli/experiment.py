@@ -1,4 +1,6 @@
-"""`ninode experiment paper --out DIR`: the paper's comparison (training.experiment) with its settings from flags."""
+"""`ninode experiment paper --out DIR`: the paper's comparison (training.experiment) with its settings from flags;
+`ninode experiment plant --plant FILE --out DIR`: the same comparison on any plant file (a chain or an MJCF model),
+from r times the file's initial state. `paper --plant FILE` is accepted too and runs the same as `plant`."""
 from __future__ import annotations
 
 import argparse
@@ -13,19 +15,37 @@ from plant_sim.plant_file import load_plant
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument('name', choices=['paper'], help='which experiment (the paper\'s 3-mass comparison)')
+    parser.add_argument('name', choices=['paper', 'plant'],
+                        help="which experiment: 'paper' (the paper's 3-mass comparison; with --plant on that plant) "
+                             "or 'plant' (the same rows on the plant of --plant, required: q0 = r * its "
+                             'initial_positions, qdot0 = r * its initial_velocities)')
     parser.add_argument('--out', required=True, help='output folder')
     parser.add_argument('--quick', action='store_true', help='a few training steps at two r (minutes)')
-    parser.add_argument('--plant', default=None, help='plant parameter file (default: the paper\'s chain)')
+    parser.add_argument('--plant', default=None,
+                        help="plant parameter file, a chain or an MJCF model (default for 'paper': the paper's chain)")
     parser.add_argument('--r', type=float, nargs='+', default=None, help='override the r values')
     parser.add_argument('--kinds', nargs='+', choices=TRAINED_KINDS, default=None, help='trained kinds to run')
     parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
+    parser.add_argument('--horizon', type=int, default=None,
+                        help='steps of every rollout (training, evaluation, reference rows; default 5000)')
     parser.add_argument('--stiffness-scaled', action='store_true',
                         help='train the stiffness-scaled NINODE (docs/model.md §5) in place of the paper\'s')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
 def run(args) -> int:
+    if args.name == 'plant' and not args.plant:
+        print('ninode experiment: error: `plant` needs --plant FILE (a plant parameter file)', file=sys.stderr)
+        return 2
+    if args.horizon is not None and args.horizon < 1:
+        print(f'ninode experiment: error: --horizon {args.horizon}: must be at least 1', file=sys.stderr)
+        return 2
+    if args.steps is not None and args.steps < 0:
+        print(f'ninode experiment: error: --steps {args.steps}: must be at least 0', file=sys.stderr)
+        return 2
+    if args.r is not None and not all(r > 0 and r < float('inf') for r in args.r):
+        print(f'ninode experiment: error: --r {args.r}: every r must be positive and finite', file=sys.stderr)
+        return 2
     configure_jax()
 
     plan = QUICK_PLAN if args.quick else FULL_PLAN
@@ -36,6 +56,8 @@ def run(args) -> int:
         plan = dataclasses.replace(plan, kinds=tuple(args.kinds))
     if args.stiffness_scaled:
         plan = dataclasses.replace(plan, stiffness_scaled=True)
+    if args.horizon is not None:
+        plan = dataclasses.replace(plan, horizon=args.horizon)
     if args.steps is not None:
         overrides = {kind: dict(dict(plan.train_overrides).get(kind, ())) for kind in TRAINED_KINDS}
         for kind in overrides:
@@ -43,6 +65,6 @@ def run(args) -> int:
         plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
     chain = load_plant(args.plant) if args.plant else None
     command = 'ninode ' + ' '.join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ['experiment'] else None
-    rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command)
+    rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command, plant_name=args.plant)
     print((Path(args.out) / 'results.md').read_text())
     return 0 if rows else 1

@@ -17,26 +17,36 @@ import jax.numpy as jnp
 from ninode_ros.model import controllers
 from ninode_ros.model.integrators import chain_discrete_gradient_step
 from plant_sim.dynamics import ChainArrays, plant_energy, spring_force
+from plant_sim.tree import bias_force, mass_matrix, passive_force
 
 
-def closed_loop_field(params, chain: ChainArrays, state: jnp.ndarray) -> jnp.ndarray:
-    """d/dt (q, v, x2) with q' = v, M v' = spring_force(q) - c v + C2(x2), x2' = controller field(x2, q)."""
-    n = chain.masses.shape[0]
+def plant_acceleration(chain, q, v, force):
+    """The plant's continuous-time acceleration qdd(q, v, force): for the chain (spring_force(q) - c v + force) / m;
+    for an MJCF plant (plant_sim.dynamics.MjcfArrays) M(q)^-1 (force + qfrc_passive - qfrc_bias) of its tree."""
+    if isinstance(chain, ChainArrays):
+        return (spring_force(chain.k_linear, chain.k_cubic, q) - chain.damping * v + force) / chain.masses
+    tree = chain.tree
+    return jnp.linalg.solve(mass_matrix(tree, q), force + passive_force(tree, q, v) - bias_force(tree, q, v))
+
+
+def closed_loop_field(params, chain, state: jnp.ndarray) -> jnp.ndarray:
+    """d/dt (q, v, x2) with q' = v, v' = plant_acceleration(q, v, C2(x2)), x2' = controller field(x2, q).
+    chain: ChainArrays or MjcfArrays (plant_sim.dynamics.plant_arrays)."""
+    n = params.config.n
     q, v, x2 = state[:n], state[n:2 * n], state[2 * n:]
     force = controllers.output(params, x2)
-    acceleration = (spring_force(chain.k_linear, chain.k_cubic, q) - chain.damping * v + force) / chain.masses
-    return jnp.concatenate([v, acceleration, controllers.vector_field(params, x2, q)])
+    return jnp.concatenate([v, plant_acceleration(chain, q, v, force), controllers.vector_field(params, x2, q)])
 
 
-def origin_jacobian(params, chain: ChainArrays) -> jnp.ndarray:
+def origin_jacobian(params, chain) -> jnp.ndarray:
     """The closed loop's Jacobian at the origin (2n + m square): Hurwitz when the certificate holds."""
-    n = chain.masses.shape[0]
+    n = params.config.n
     origin = jnp.zeros(2 * n + params.config.state_dim)
     return jax.jacfwd(lambda s: closed_loop_field(params, chain, s))(origin)
 
 
-def lyapunov(params, chain: ChainArrays, q, v, x2):
-    """W = V(q) + 1/2 v^T M v + H2(x2) - q^T C2(x2)."""
+def lyapunov(params, chain, q, v, x2):
+    """W = V(q) + 1/2 v^T M(q) v + H2(x2) - q^T C2(x2) (chain or MJCF plant: plant_sim.dynamics.plant_energy)."""
     return plant_energy(chain, q, v) + controllers.storage(params, x2) - q @ controllers.output(params, x2)
 
 

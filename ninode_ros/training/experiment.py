@@ -1,12 +1,19 @@
 """`ninode experiment paper --out DIR [--quick]`: the paper's comparison (docs/model.md §8), every controller at
-every r.
+every r; `ninode experiment plant --plant FILE --out DIR` (or `paper --plant FILE`): the same comparison on any
+plant file (a chain or an MJCF model, plant_sim.plant_file.load_plant).
 
 For each r in (1/8, 1/4, 1/2, 1, 2, 4): q0 = r (1, 2, 3), v0 = 0, x2_0 = 0, h = 2 ms, 5000 steps (10 s),
-J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). Rows:
+J = sum_k x_{k+1}^T x_{k+1} + 0.1 u_k^T u_k with x = (q, qdot). On another plant: q0 = r * its initial_positions,
+v0 = r * its initial_velocities (the paper's chain has (1, 2, 3) and 0), h = its timestep, the cost as above (reading
+'qv'). Rows:
 
 * ninode, linear_ni, ppf, lstm: trained on J at that r (one controller per r; `inits` initialisations per r
-  trained side by side in one vmapped population, the best kept), certified kinds checked after training;
-* lqr_full_state: discrete LQR on the linearised plant (sees q and qdot), run on the nonlinear chain;
+  trained side by side in one vmapped population, the best kept), certified kinds checked after training (the NI
+  controllers have m = max(6, 2n) states, controllers.make_config);
+* lqr_full_state: discrete LQR on the linearised plant (lqr.linearise: the Jacobians of plant_step at the origin;
+  sees q and qdot), run on the nonlinear plant; uncertified;
+* lqg_output_feedback: the same LQR gain on a steady-state Kalman filter's estimate from the measured q only (the
+  NINODE's information; the observer starts from x_hat = 0, lqg.py), run on the nonlinear plant; uncertified;
 * open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
 * zero: no control.
 
@@ -32,21 +39,29 @@ from ninode_ros.files import controller_file
 from ninode_ros.model import controllers, objective
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
-from ninode_ros.training import closed_loop, engine, lqr, open_loop
-from plant_sim.chain import paper_chain
+from ninode_ros.training import closed_loop, engine, lqg, lqr, open_loop
+from plant_sim.chain import PlantDescriptionError, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 TRAINED_KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
-REFERENCE_ROWS = ('lqr_full_state', 'open_loop_optimum', 'zero')
+REFERENCE_ROWS = ('lqr_full_state', 'lqg_output_feedback', 'open_loop_optimum', 'zero')
+# What each row's controller measures and whether it carries a certificate (results.md, section "Rows").
+ROW_FEEDBACK = {'ninode': 'q', 'linear_ni': 'q', 'ppf': 'q', 'lstm': 'q', 'lqr_full_state': 'q and qdot',
+                'lqg_output_feedback': 'q', 'open_loop_optimum': 'nothing (a force sequence per r)',
+                'zero': 'nothing'}
+CERTIFIED_KINDS = ('ninode', 'linear_ni', 'ppf')
+PAPER_PLANT_NAME = "the paper's 3-mass chain"
 
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """What one experiment run does: the r values, the trained kinds, per-kind training overrides (merged over
     engine.DEFAULT_TRAIN_CONFIGS), the initialisations per r (seed, NINODE initial log_scale: None = the default
-    engine.INITIAL_LOG_SCALE; ignored by the other kinds), the open-loop optimiser's iteration cap, and whether the
-    NINODE is the stiffness-scaled variant (docs/model.md §5; controller config design_stiffness = the plant's K)."""
+    engine.INITIAL_LOG_SCALE; ignored by the other kinds), the open-loop optimiser's iteration cap, whether the
+    NINODE is the stiffness-scaled variant (docs/model.md §5; controller config design_stiffness = the plant's K), and
+    the horizon (steps of every rollout: training, evaluation and the reference rows; a train_overrides horizon of
+    a kind wins for that kind's training)."""
 
     r_values: tuple[float, ...] = PAPER_R
     kinds: tuple[str, ...] = TRAINED_KINDS
@@ -56,10 +71,11 @@ class Plan:
     trajectory_r: float = 1.0
     substep_check: int = 16
     stiffness_scaled: bool = False
+    horizon: int = engine.TrainConfig().horizon
 
     def train_values(self, kind: str) -> dict:
 
-        values = engine.train_config_values(kind)
+        values = {'horizon': self.horizon, **engine.train_config_values(kind)}
         values.update(dict(dict(self.train_overrides).get(kind, ())))
         return values
 
@@ -83,46 +99,74 @@ def _r_name(r: float) -> str:
     return f'{r:g}'.replace('.', 'p')
 
 
-def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,
-                   command: str | None = None) -> list[dict]:
-    """Run the plan, write every output into out_dir, return the rows (also in results.json)."""
+def initial_direction(plant, plant_name: str = 'plant') -> tuple[np.ndarray, np.ndarray]:
+    """(q_dir, v_dir) = the plant description's initial_positions and initial_velocities: the experiment starts at
+    r (q_dir, v_dir). PlantDescriptionError naming plant_name if the initial positions are all zero (then there is
+    nothing to regulate and |q(T)| / |q0| is undefined)."""
+    q_dir = np.asarray(plant.initial_positions, float)
+    v_dir = np.asarray(plant.initial_velocities, float)
+    if not np.any(q_dir != 0.0):
+        raise PlantDescriptionError(f'{plant_name}: initial_positions are all zero; the experiment starts from r times '
+                                    'them (set model.initial_positions or chain.initial_positions)')
+    return q_dir, v_dir
 
+
+def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,
+                   command: str | None = None, plant_name: str | None = None) -> list[dict]:
+    """Run the plan on `chain` (any plant description: a ChainDescription or an MjcfDescription; None = the
+    paper's chain) from r times its initial state, write every output into out_dir, return the rows (also in
+    results.json). plant_name (default: the paper's chain, or the description's source) is what results.md
+    names. PlantDescriptionError for a plant with zero initial positions."""
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
-    (out_dir / 'params').mkdir(parents=True, exist_ok=True)
+    if plant_name is None:
+        plant_name = PAPER_PLANT_NAME if chain is None else str(getattr(chain, 'source', 'a chain'))
     chain = paper_chain() if chain is None else chain
+    direction, v_direction = initial_direction(chain, plant_name)
+    (out_dir / 'params').mkdir(parents=True, exist_ok=True)
     arrays = plant_arrays(chain)
     eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     n = chain.n
-    direction = engine.paper_direction(n)
     rows: list[dict] = []
     trajectories: dict = {}
-    timings: dict = {'command': command}
+    timings: dict = {'command': command, 'plant': plant_name, 'n': n, 'timestep': float(chain.timestep),
+                     'horizon': plan.horizon, 'initial_positions': direction.tolist(),
+                     'initial_velocities': v_direction.tolist()}
 
     def add_row(r, name, j, ratio, seconds=None, params_file=None, **extra):
         rows.append({'r': float(r), 'controller': name, 'J': float(j), 'q_final_ratio': float(ratio),
                      'train_seconds': None if seconds is None else float(seconds), 'params_file': params_file,
                      **extra})
 
-    # references: zero control, LQR, open-loop optimum
+    # references: zero control, LQR, LQG, open-loop optimum
     solution = lqr.solve_lqr(arrays)
+    lqg_solution = lqg.design_lqg(arrays, lqr_solution=solution)
+    lqr_radius = lqg.spectral_radius(lqr.closed_loop_matrix(solution))
+    observer_radius = lqg.spectral_radius(lqg.observer_matrix(lqg_solution))
     timings['open_loop_seconds'] = 0.0
-    horizon = engine.TrainConfig().horizon
+    horizon = plan.horizon
     for r in plan.r_values:
-        q0, v0 = jnp.asarray(r * direction), jnp.zeros(n)
+        q0, v0 = jnp.asarray(r * direction), jnp.asarray(r * v_direction)
         zero = closed_loop.open_loop_trajectory(arrays, q0, v0, jnp.zeros((horizon, n)))
         add_row(r, 'zero', objective.cost(zero), objective.q_final_ratio(zero, q0))
         lqr_traj = lqr.lqr_rollout_jit(solution, arrays, q0, v0, n_steps=horizon)
         add_row(r, 'lqr_full_state', objective.cost(lqr_traj), objective.q_final_ratio(lqr_traj, q0),
-                spectral_radius=float(np.max(np.abs(np.linalg.eigvals(lqr.closed_loop_matrix(solution))))))
+                spectral_radius=lqr_radius)
+        lqg_traj = lqg.lqg_rollout_jit(lqg_solution, arrays, q0, v0, n_steps=horizon)
+        estimate_error = np.asarray(lqg_traj.x2[-1]) - np.concatenate([lqg_traj.q[-1], lqg_traj.v[-1]])
+        add_row(r, 'lqg_output_feedback', objective.cost(lqg_traj), objective.q_final_ratio(lqg_traj, q0),
+                certified=None, spectral_radius=lqr_radius, observer_spectral_radius=observer_radius,
+                final_estimate_error=float(np.linalg.norm(estimate_error)),
+                process_noise=float(lqg_solution.process_noise[n, n]),
+                measurement_noise=float(lqg_solution.measurement_noise[0, 0]))
         result = open_loop.optimise_forces(arrays, q0, v0, horizon, max_iterations=plan.open_loop_iterations)
         timings['open_loop_seconds'] += result.seconds
         ol_traj = closed_loop.open_loop_trajectory(arrays, q0, v0, result.forces)
         add_row(r, 'open_loop_optimum', result.J, objective.q_final_ratio(ol_traj, q0), seconds=result.seconds,
                 iterations=result.iterations, grad_norm=result.grad_norm, warm_start_J=result.J_initial)
-        log(f'r = {r:g}: J_zero = {rows[-3]["J"]:.6g}, J_lqr = {rows[-2]["J"]:.6g}, J_open_loop_opt = {result.J:.6g} '
-            f'({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
+        log(f'r = {r:g}: J_zero = {rows[-4]["J"]:.6g}, J_lqr = {rows[-3]["J"]:.6g}, J_lqg = {rows[-2]["J"]:.6g}, '
+            f'J_open_loop_opt = {result.J:.6g} ({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
 
     # trained controllers: one population per kind (every r x every initialisation, trained side by side)
     for kind in plan.kinds:
@@ -139,7 +183,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
             distinct.setdefault((r, controller_file.content_hash(params)), index)
         kept = sorted(distinct.values())
         members, initial = [members[i] for i in kept], [initial[i] for i in kept]
-        states = [np.array([r * direction]) for r, _, _ in members]
+        states = [(np.array([r * direction]), np.array([r * v_direction])) for r, _, _ in members]
         start = time.perf_counter()
         trained, histories = engine.train_population(initial, arrays, states, config, progress=progress,
                                                        description=f'{kind} x{len(members)}')
@@ -151,7 +195,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
             candidates = []
             for index, ((r_m, seed, log_scale), params, history) in enumerate(zip(members, trained, histories)):
                 if r_m == r:
-                    j, ratio, traj = engine.evaluate(params, arrays, r * direction, None, config)
+                    j, ratio, traj = engine.evaluate(params, arrays, r * direction, r * v_direction, config)
                     candidates.append((j if np.isfinite(j) else np.inf, index, seed, log_scale, params, ratio, traj,
                                        history))
             j, _, seed, log_scale, params, ratio, traj, history = min(candidates, key=lambda c: c[0])
@@ -160,12 +204,15 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
             if plan.substep_check > 1 and cert is not None:
                 # the same controller integrated with plan.substep_check steps per sample (q still held): J should
                 # not move if the trained performance is that of the continuous-time controller
-                fine = closed_loop.rollout_jit(params, arrays, r * direction, np.zeros(n), n_steps=config.horizon,
-                                               substeps=plan.substep_check)
+                fine = closed_loop.rollout_jit(params, arrays, r * direction, r * v_direction,
+                                               n_steps=config.horizon, substeps=plan.substep_check)
                 extra[f'J_controller_substeps_{plan.substep_check}'] = float(objective.cost(fine))
             path = out_dir / 'params' / f'{kind}_r{_r_name(r)}.yaml'
-            controller_file.save_controller(path, params, plant=chain.with_initial_state(r * direction), metadata={
-                'trained_by': 'ninode experiment paper', 'r': float(r), 'seed': int(seed), 'steps': config.steps,
+            plant = chain.with_initial_state(r * direction, r * v_direction)
+            trained_by = ('ninode experiment paper' if plant_name == PAPER_PLANT_NAME else
+                          f'ninode experiment plant --plant {plant_name}')
+            controller_file.save_controller(path, params, plant=plant, metadata={
+                'trained_by': trained_by, 'r': float(r), 'seed': int(seed), 'steps': config.steps,
                 'learning_rate': config.learning_rate, 'horizon': config.horizon, 'J': float(j),
                 'q_final_ratio': float(ratio), 'best_step': int(history['best_step']),
                 **({} if not uses_log_scale else {'initial_log_scale': float(
@@ -182,7 +229,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
                                                                     f'controllers x {config.steps} steps)')
 
     timings['total_seconds'] = time.perf_counter() - started
-    write_outputs(out_dir, rows, timings, plan, chain, trajectories)
+    write_outputs(out_dir, rows, timings, plan, chain, trajectories, direction)
     return rows
 
 
@@ -194,7 +241,19 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     r_values = sorted({row['r'] for row in rows})
     names = [k for k in TRAINED_KINDS if any(row['controller'] == k for row in rows)] + list(REFERENCE_ROWS)
     by = {(row['r'], row['controller']): row for row in rows}
-    lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
+    plant = timings.get('plant', PAPER_PLANT_NAME)
+    h_ms = 1000.0 * timings.get('timestep', 0.002)
+    horizon = timings.get('horizon', plan.horizon)
+    seconds = horizon * h_ms / 1000.0
+    if plant == PAPER_PLANT_NAME:
+        lines = ['# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, x = (q, qdot))', '']
+        if horizon != 5000:
+            lines[0] = lines[0].replace('5000 steps', f'{horizon} steps')
+    else:
+        lines = [f'# NINODE experiment on {plant} (n = {timings.get("n")}, h = {h_ms:g} ms, {horizon} steps, Q = I, '
+                 'R = 0.1 I, x = (q, qdot))', '',
+                 f'Plant: {plant}. Initial states: q0 = r ({", ".join(f"{x:g}" for x in timings["initial_positions"])})'
+                 f', qdot0 = r ({", ".join(f"{x:g}" for x in timings["initial_velocities"])}).', '']
     if plan.stiffness_scaled:
         lines += ['NINODE: the stiffness-scaled variant (docs/model.md §5): C2 = K_c^{1/2} C_bar2 with K_c = K, '
                   'the plant\'s stiffness matrix; certified by mu_hi < sqrt(eta_S) gamma, '
@@ -209,7 +268,8 @@ def results_markdown(rows, timings, plan: Plan) -> str:
         bound = lower_bound(rows, r)
         lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["J"] / bound:.4g}' if (r, k) in by else '-'
                                                  for k in names) + ' |')
-    lines += ['', '## |q(10 s)| / |q0|', '', '| r | ' + ' | '.join(names) + ' |', '|---' * (len(names) + 1) + '|']
+    lines += ['', f'## |q({seconds:g} s)| / |q0|', '', '| r | ' + ' | '.join(names) + ' |',
+              '|---' * (len(names) + 1) + '|']
     for r in r_values:
         lines.append(f'| {r:g} | ' + ' | '.join(f'{by[(r, k)]["q_final_ratio"]:.3g}' if (r, k) in by else '-'
                                                  for k in names) + ' |')
@@ -218,15 +278,31 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     lines += ['', '## Certificates (margin = 1 - mu_hi / (sqrt(eta) gamma) > 0'
               + (', with eta_S for the NINODE)' if plan.stiffness_scaled else ')'), '']
     if plan.substep_check > 1:
-        lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per 2 ms sample '
-                  '(q held): a check that the trained performance is that of the continuous-time controller, not a '
-                  'step-size artefact.', '']
+        lines += [f'J(substeps) = J with the controller integrated in {plan.substep_check} steps per {h_ms:g} ms '
+                  'sample (q held): a check that the trained performance is that of the continuous-time controller, '
+                  'not a step-size artefact.', '']
     lines += ['| r | controller | certified | margin | J | J(substeps) | params file |',
               '|---|---|---|---|---|---|---|']
     for row in sorted(certified, key=lambda row: (row['controller'], row['r'])):
         fine = f'{row[substep_key]:.6g}' if substep_key in row else '-'
         lines.append(f'| {row["r"]:g} | {row["controller"]} | {row["certified"]} | {row["certificate_margin"]:.4g} '
                      f'| {row["J"]:.6g} | {fine} | {row["params_file"]} |')
+    lines += ['', '## Rows', '', '| controller | measures | certified |', '|---|---|---|']
+    for name in names:
+        if name in CERTIFIED_KINDS:
+            status = 'yes: certificate checked after training (above)'
+        elif name in ('open_loop_optimum', 'zero'):
+            status = '- (no feedback)'
+        else:
+            status = 'no (uncertified)'
+        lines.append(f'| {name} | {ROW_FEEDBACK.get(name, "?")} | {status} |')
+    lqg_rows = [row for row in rows if row['controller'] == 'lqg_output_feedback']
+    if lqg_rows:
+        row = lqg_rows[0]
+        lines += ['', f'lqg_output_feedback: the LQR gain on a steady-state Kalman filter of the linearised plant '
+                  f'(W = {row["process_noise"]:g} I on qdot, V = {row["measurement_noise"]:g} I on q; estimate '
+                  f'x_hat_0 = 0): spectral radius of A (I - L C) {row["observer_spectral_radius"]:.4g}, of A - B K '
+                  f'{row["spectral_radius"]:.4g}.']
     lines += ['', '## Run', '']
     for kind in plan.kinds:
         if f'{kind}_train_seconds' in timings:
@@ -243,15 +319,16 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories) -> None:
-
+def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories, direction=None) -> None:
+    """results.json, timings.json, results.md and the two figures; direction: the q0 of r = 1 (default (1, .., n))."""
     (out_dir / 'results.json').write_text(json.dumps(rows, indent=1) + '\n')
     (out_dir / 'timings.json').write_text(json.dumps(timings, indent=1) + '\n')
     (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan))
-    q0 = plan.trajectory_r * np.arange(1.0, chain.n + 1.0)
+    direction = engine.paper_direction(chain.n) if direction is None else np.asarray(direction, float)
+    q0 = plan.trajectory_r * direction
     shown = {k: trajectories[k] for k in ('lstm', 'ninode') if k in trajectories}
     if shown:
         plots.plot_trajectories(out_dir / 'trajectories.png', chain.timestep, q0, shown, plan.trajectory_r)
-    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows)
+    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows, extra=('lqr_full_state', 'lqg_output_feedback'))
 
 

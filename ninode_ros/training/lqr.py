@@ -1,14 +1,17 @@
 """Discrete-time full-state LQR on the linearised sampled plant: the reference a position-feedback NI controller
-is compared against (it sees q AND qdot, and is optimal for the linearised chain with the experiment's cost).
+is compared against (it sees q AND qdot, and is optimal for the linearised plant with the experiment's cost).
 
-The linearisation is that of plant_step itself (MuJoCo's semi-implicit Euler) at the origin, taken with
-jax.jacfwd, so it is exact for the linear part of the chain: x_{k+1} = A x_k + B u_k with x = (q, qdot).
+Any plant of plant_sim.dynamics (the chain's ChainArrays or an MJCF plant's MjcfArrays): the linearisation is that
+of plant_step itself (the one step every row runs: the chain's semi-implicit Euler, or MuJoCo's integrator for an
+MJCF model) at the origin, taken with jax.jacfwd, so it is exact for the linear part of the plant:
+x_{k+1} = A x_k + B u_k with x = (q, qdot). No continuous-time model is discretised anywhere.
 The experiment's cost counts x_{k+1} with u_k, stage cost (A x + B u)^T Q (A x + B u) + u^T R u, i.e. an LQR with
 state weight A^T Q A, input weight R + B^T Q B and cross term A^T Q B; solve_discrete_are solves it exactly, and
 on the linear chain the infinite-horizon cost from x_0 is x_0^T P x_0.
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -18,7 +21,7 @@ import scipy.linalg
 
 from ninode_ros.model.objective import Trajectory
 from ninode_ros.training.closed_loop import simulate
-from plant_sim.dynamics import ChainArrays, plant_step
+from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_step
 
 
 class LQRSolution(NamedTuple):
@@ -30,30 +33,67 @@ class LQRSolution(NamedTuple):
     b: np.ndarray           # (2n, n)
 
 
-def linearise(chain: ChainArrays):
-    """(A, B) of plant_step at q = v = u = 0, in x = (q, qdot): exact Jacobians of the JAX step."""
-    n = np.asarray(chain.masses).shape[0]
+def plant_dof(plant) -> int:
+    """n, the number of degrees of freedom (= inputs) of a plant_arrays pytree (ChainArrays or MjcfArrays)."""
+    if isinstance(plant, ChainArrays):
+        return int(np.shape(plant.masses)[0])
+    return int(np.shape(plant.tree.qpos_spring)[0])
 
-    def step_x(x, u):
-        q, v = plant_step(chain, x[:n], x[n:], u)
+
+KINK_OFFSET = 1e-30
+"""Where linearise evaluates each state column: at x = +-KINK_OFFSET e_i instead of exactly 0 (see linearise)."""
+
+
+def linearise(chain):
+    """(A, B) of plant_step at q = v = u = 0, in x = (q, qdot): forward-mode Jacobians (jax.jvp / jax.jacfwd) of the
+    JAX step of any plant (ChainArrays or MjcfArrays), jitted. A is (2n, 2n), B is (2n, n).
+
+    Column i of A is the mean of the directional derivatives along e_i taken at x = +d e_i and x = -d e_i with
+    d = KINK_OFFSET = 1e-30: for a smooth step this is the Jacobian at 0 to the last bit (every x-dependent term of
+    the derivative is O(d)), and at a kink that passes through the origin (an MJCF tendon spring with a zero-width
+    deadband, springlength "0 0", whose clip JAX differentiates at the tie with slope 1/4 instead of 1) it is the
+    mean of the two one-sided slopes, i.e. the exact slope for the linear tendon spring."""
+    return _linearise_jit(chain, plant_dof(chain))
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _linearise_jit(chain, n: int):
+    def step_xu(xu):
+        q, v = plant_step(chain, xu[:n], xu[n:2 * n], xu[2 * n:])
         return jnp.concatenate([q, v])
 
-    x0, u0 = jnp.zeros(2 * n), jnp.zeros(n)
-    a = np.asarray(jax.jacfwd(step_x, argnums=0)(x0, u0))
-    b = np.asarray(jax.jacfwd(step_x, argnums=1)(x0, u0))
+    # one vmapped jvp (one trace of the step): tangents e_i of x at +-d e_i, then e_j of u at the origin
+    eye = jnp.eye(3 * n)
+    points = jnp.concatenate([KINK_OFFSET * eye[:2 * n], -KINK_OFFSET * eye[:2 * n], jnp.zeros((n, 3 * n))])
+    tangents = jnp.concatenate([eye[:2 * n], eye[:2 * n], eye[2 * n:]])
+    slopes = jax.vmap(lambda point, tangent: jax.jvp(step_xu, (point,), (tangent,))[1])(points, tangents)
+    a = 0.5 * (slopes[:2 * n] + slopes[2 * n:4 * n]).T
+    b = slopes[4 * n:].T
     return a, b
 
 
-def solve_lqr(chain: ChainArrays, q_weight: float = 1.0, r_weight: float = 0.1, reading: str = 'qv') -> LQRSolution:
-    """Infinite-horizon discrete LQR for J = sum_k x_{k+1}^T Q x_{k+1} + u_k^T R u_k on the linearised chain."""
-    a, b = linearise(chain)
-    n = b.shape[1]
+def reading_transform(chain, reading: str) -> np.ndarray:
+    """T with y = T (q, qdot) the cost's reading: I for 'qv', diag(1, M) for 'qp' (diagonal masses only: the chain).
+    ValueError for 'qp' on an MJCF plant (its M(q) is neither diagonal nor constant) or an unknown reading."""
+    n = plant_dof(chain)
     if reading == 'qv':
-        t = np.eye(2 * n)
-    elif reading == 'qp':
-        t = np.diag(np.concatenate([np.ones(n), np.asarray(chain.masses, float)]))  # (q, p) = T (q, qdot)
-    else:
-        raise ValueError(f"reading must be 'qv' or 'qp', got {reading!r}")
+        return np.eye(2 * n)
+    if reading == 'qp':
+        masses = diagonal_masses(chain)
+        if masses is None:
+            raise ValueError("reading 'qp' needs a plant with constant diagonal masses (the chain); an MJCF plant's "
+                             "M(q) is not, use reading 'qv'")
+        return np.diag(np.concatenate([np.ones(n), np.asarray(masses, float)]))  # (q, p) = T (q, qdot)
+    raise ValueError(f"reading must be 'qv' or 'qp', got {reading!r}")
+
+
+def solve_lqr(chain, q_weight: float = 1.0, r_weight: float = 0.1, reading: str = 'qv') -> LQRSolution:
+    """Infinite-horizon discrete LQR for J = sum_k x_{k+1}^T Q x_{k+1} + u_k^T R u_k on the linearised plant (any
+    plant_arrays pytree; reading 'qp' only for the chain, see reading_transform). On an exactly linear plant the cost
+    of lqr_rollout from x_0 over an infinite horizon is x_0^T P x_0 (P = riccati, in the reading's coordinates)."""
+    t = reading_transform(chain, reading)
+    a, b = (np.asarray(m) for m in linearise(chain))
+    n = b.shape[1]
     # In the reading's coordinates y = T x: A_y = T A T^-1, B_y = T B; the gain is mapped back to (q, qdot).
     ay, by = t @ a @ np.linalg.inv(t), t @ b
     qm, rm = q_weight * np.eye(2 * n), r_weight * np.eye(n)
@@ -70,8 +110,9 @@ def closed_loop_matrix(solution: LQRSolution) -> np.ndarray:
     return solution.a - solution.b @ solution.gain
 
 
-def lqr_rollout(solution: LQRSolution, chain: ChainArrays, q0, v0, n_steps: int) -> Trajectory:
-    """The nonlinear chain under u_k = -K (q_k, qdot_k), through the same closed_loop.simulate as every controller."""
+def lqr_rollout(solution: LQRSolution, chain, q0, v0, n_steps: int) -> Trajectory:
+    """The nonlinear plant (any plant_arrays pytree) under u_k = -K (q_k, qdot_k), through the same
+    closed_loop.simulate as every controller."""
     gain = jnp.asarray(solution.gain)
 
     def policy(state, q, v):

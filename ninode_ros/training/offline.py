@@ -1,7 +1,9 @@
 """`ninode train --from-mcap SESSION.mcap [...]`: identify the plant from recordings, fine-tune on it, certify on it.
 
-1. Identify the chain from every recorded plant step of the sessions (`identification.identify_sessions`: exact
-   linear least squares on MuJoCo's Euler step with the forces the plant applied).
+1. Identify the plant from every recorded plant step of the sessions (`identification.identify_sessions`: exact
+   linear least squares on MuJoCo's Euler step with the forces the plant applied). A chain: masses, springs and
+   damping; an MJCF plant: the joints' stiffness and damping and the tendon springs, the rest of the recorded model
+   (geometry, inertia, gravity) known -- the identified plant is the recorded model with the identified values.
 2. Start from the controller the (first) session ran -- the parameter file its metadata names -- or a given file.
    For the certified kinds the design constant is re-targeted to the identified plant: the same weights with
    config.eta_design = eta_identified (every certified family bounds its gain by rho * eta_design, so the controller
@@ -10,7 +12,9 @@
 3. Train (`engine.train`, the training cost and optimiser) on the identified chain from the initial states found
    in the recordings (the first measurement of each session).
 4. Write the parameter file with the identified plant (`controller_file.save_controller(plant=identified)`): its
-   certificate is computed against the identified eta, and it records where it came from in its metadata.
+   certificate is computed against the identified eta, and it records where it came from in its metadata. With
+   --identified-plant OUT.yaml the identified plant is written as a plant file (`save_plant`; an MJCF plant's model
+   text next to it, OUT.xml).
 
 Recordings are data, not trusted: a session the reader cannot read, whose /joint_states stamps go backwards or
 repeat a stamp with other values (a plant reset, two plants, a forgery), or that holds a non-finite recorded value is
@@ -26,6 +30,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ninode_ros.files.controller_file import content_hash, save_controller
 from ninode_ros.model import controllers
@@ -47,8 +52,9 @@ from ninode_ros.training.identification import (
     format_identification,
     identify_sessions,
 )
-from plant_sim.chain import save_chain
+from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, save_chain
 from plant_sim.dynamics import plant_arrays, plant_stiffness
+from plant_sim.mjcf_plant import MjcfDescription
 
 
 class OfflineTrainingError(ValueError):
@@ -138,8 +144,9 @@ def fine_tune_from_sessions(sessions, config=None, start_controller=None, with_d
     except IdentificationError as e:
         raise OfflineTrainingError(f'identification from {[str(p) for p in paths]}: {e}') from None
     if controller.params.config.n != identification.chain.n:
+        parts = 'masses' if isinstance(identification.chain, ChainDescription) else 'joints'
         raise OfflineTrainingError(f'{controller.path}: controller for n = {controller.params.config.n}, the recorded '
-                                   f'plant has {identification.chain.n} masses')
+                                   f'plant has {identification.chain.n} {parts}')
     identified = plant_arrays(identification.chain)
     if config is None:
         try:
@@ -172,7 +179,33 @@ def save_result(result: FineTuneResult, out, plant_out=None) -> None:
                 'cost_after': result.cost_after}
     save_controller(out, result.params, plant=result.identification.chain, metadata=metadata)
     if plant_out is not None:
-        save_chain(result.identification.chain, plant_out)
+        save_plant(result.identification.chain, plant_out)
+
+
+def mjcf_model_path(plant_out) -> Path:
+    """Where save_plant writes an MJCF plant's model text for the plant file `plant_out`: <stem>.xml beside it."""
+    path = Path(plant_out)
+    return path.with_name(path.stem + '.xml')
+
+
+def save_plant(plant, path) -> tuple[Path, ...]:
+    """Write `plant` as a plant parameter file at `path` and return the files written: a chain with
+    plant_sim.chain.save_chain; an MJCF plant as its model text at mjcf_model_path(path) and a file naming it
+    (model.mjcf, relative) with the initial state, so plant_file.load_plant(path) gives back the same description
+    (same text, so the same content hash; the same initial state: floats are written exactly)."""
+    path = Path(path)
+    if not isinstance(plant, MjcfDescription):
+        save_chain(plant, path)
+        return (path,)
+    model_path = mjcf_model_path(path)
+    if model_path == path:
+        raise OfflineTrainingError(f'{path}: the plant file would overwrite its own model text; name it .yaml')
+    model_path.write_text(plant.mjcf_text, encoding='utf-8')
+    fields = {'mjcf': model_path.name, 'initial_positions': [float(x) for x in plant.initial_positions],
+              'initial_velocities': [float(x) for x in plant.initial_velocities]}
+    document = {PLANT_NODE_NAME: {'ros__parameters': {'model': fields}}}
+    path.write_text(yaml.safe_dump(document, sort_keys=False))
+    return model_path, path
 
 
 # ------------------------------------------------------------------------------------------------ command line
@@ -217,6 +250,7 @@ def run_from_mcap(sessions, out, config=None, start_controller=None, with_dampin
     cert = controllers.certificate(result.params, ident.eta, plant_stiffness(ident.chain))
     print(f'wrote {out}' + (f': certificate {describe(cert)}' if cert is not None else ' (no certificate: lstm)'))
     if plant_out is not None:
-        print(f'wrote {plant_out} (identified plant)')
+        model_text = f' and its model {mjcf_model_path(plant_out)}' if isinstance(ident.chain, MjcfDescription) else ''
+        print(f'wrote {plant_out} (identified plant){model_text}')
     return 0
 

@@ -22,7 +22,7 @@ import optax
 from ninode_ros.model.objective import cost
 from ninode_ros.training.closed_loop import open_loop_trajectory
 from ninode_ros.training.lqr import lqr_rollout_jit, solve_lqr
-from plant_sim.dynamics import ChainArrays
+from plant_sim.dynamics import diagonal_masses
 
 
 class OpenLoopResult(NamedTuple):
@@ -35,10 +35,11 @@ class OpenLoopResult(NamedTuple):
     seconds: float
 
 
-def optimise_forces(chain: ChainArrays, q0, v0, n_steps: int, initial_forces=None, q_weight=1.0, r_weight=0.1,
+def optimise_forces(chain, q0, v0, n_steps: int, initial_forces=None, q_weight=1.0, r_weight=0.1,
                     reading='qv', max_iterations: int = 3000, gtol: float = 1e-10) -> OpenLoopResult:
     """Minimise J over the (n_steps, n) force sequence with L-BFGS (optax.lbfgs, zoom line search, one jitted loop),
-    warm-started from the LQR's forces on the nonlinear chain (or from `initial_forces`).
+    warm-started from the LQR's forces on the nonlinear plant (or from `initial_forces`). chain: any plant_arrays
+    pytree (ChainArrays or MjcfArrays; reading 'qp' needs the chain's diagonal masses).
 
     The objective is J / J_initial (O(1) conditioning); iteration stops at max_iterations or when the scaled gradient
     norm is below gtol. Never returns a sequence worse than the warm start.
@@ -49,7 +50,7 @@ def optimise_forces(chain: ChainArrays, q0, v0, n_steps: int, initial_forces=Non
         solution = solve_lqr(chain, q_weight, r_weight, reading)
         initial_forces = lqr_rollout_jit(solution, chain, q0, v0, n_steps=n_steps).force
     initial_forces = jnp.asarray(initial_forces, float)
-    masses = jnp.asarray(chain.masses)
+    masses = diagonal_masses(chain)     # None for an MJCF plant (reading 'qp' is refused there by solve_lqr/cost)
 
     def total(forces):
         return cost(open_loop_trajectory(chain, q0, v0, forces), masses, q_weight, r_weight, reading)

@@ -10,7 +10,7 @@ centre of mass of body b. The guarantees, for EVERY q (not for sampled q):
     lambda_min(Hess V(q)) >= eta = lambda_min(K_s) - b   (eta_bound)
 
 so with eta > 0 (check_certifiable), V >= eta |q|^2 / 2 and |grad V|^2 / 2 >= eta V. The derivation is in
-docs/mjcf_plants.md. The eigenvalue and norm computations are floating point: `eta_bound` subtracts a rounding
+docs/model.md §1.5. The eigenvalue and norm computations are floating point: `eta_bound` subtracts a rounding
 margin ROUNDING_RTOL * n * (||K_s||_2 + b) to keep the bound on the safe side.
 """
 from __future__ import annotations

@@ -155,7 +155,8 @@ def recorded(tmp_path_factory):
     paths = {'controllers': {seed: folder / f'ninode_seed{seed}.yaml' for seed in (0, 1)},
              'lockstep': folder / 'lockstep.mcap', 'realtime': folder / 'realtime.mcap', 'folder': folder}
     for seed, controller in paths['controllers'].items():
-        assert cli.main(['init', '--plant', str(PLANT), '--out', str(controller), '--seed', str(seed)]) == 0
+        assert cli.main(['init', '--plant', str(PLANT), '--out', str(controller), '--seed', str(seed),
+                         '--paper-variant']) == 0
     record_session(folder, 'lockstep', paths['controllers'][0], 'lockstep', 2.0)
     record_session(folder, 'realtime', paths['controllers'][0], 'realtime', 2.0)
     return paths

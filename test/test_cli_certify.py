@@ -20,7 +20,8 @@ def soft_plant(tmp_path, plant_params):
 
 def test_init_then_certify_holds(tmp_path, plant_params, capsys):
     out = tmp_path / 'c.yaml'
-    assert main(['init', '--plant', str(plant_params), '--out', str(out), '--seed', '3', '--m', '8']) == 0
+    assert main(['init', '--plant', str(plant_params), '--out', str(out), '--seed', '3', '--m', '8',
+                 '--paper-variant']) == 0
     assert 'margin = 0.100000' in capsys.readouterr().out
     assert main(['certify', str(out), '--plant', str(plant_params)]) == 0
     printed = capsys.readouterr().out
@@ -40,7 +41,7 @@ def test_init_baselines_certify(tmp_path, plant_params, kind, capsys):
 
 def test_certify_against_a_softer_plant_fails(tmp_path, plant_params, soft_plant, capsys):
     out = tmp_path / 'c.yaml'
-    assert main(['init', '--plant', str(plant_params), '--out', str(out)]) == 0
+    assert main(['init', '--plant', str(plant_params), '--out', str(out), '--paper-variant']) == 0
     assert main(['certify', str(out), '--plant', str(soft_plant)]) == 1
     captured = capsys.readouterr()
     assert 'eta    = 1.303868' in captured.out and 'certificate fails' in captured.out
@@ -68,7 +69,7 @@ def test_malformed_files_exit_2(tmp_path, plant_params, capsys):
 
 def test_certify_as_a_subprocess(tmp_path, plant_params, soft_plant):
     out = tmp_path / 'c.yaml'
-    assert main(['init', '--plant', str(plant_params), '--out', str(out)]) == 0
+    assert main(['init', '--plant', str(plant_params), '--out', str(out), '--paper-variant']) == 0
     command = [sys.executable, '-m', 'ninode_ros.cli', 'certify', str(out), '--plant']
     ok = subprocess.run(command + [str(plant_params)], capture_output=True, text=True, timeout=120)
     assert ok.returncode == 0 and 'margin = ' in ok.stdout, ok.stderr

@@ -231,3 +231,16 @@ def test_offline_retarget_keeps_the_design_stiffness_and_certifies_on_the_identi
     assert cert.holds and cert.margin == pytest.approx(1 - params.config.rho, abs=1e-12)
     with pytest.raises(CertificateError, match='stiffness matrix'):
         retarget(params, eta_id)
+
+
+def test_init_makes_the_stiffness_scaled_ninode_by_default_and_the_papers_on_request(tmp_path, capsys):
+    plant = tmp_path / 'plant.yaml'
+    save_chain(CHAIN, plant)
+    default, paper = tmp_path / 'default.yaml', tmp_path / 'paper.yaml'
+    assert main(['init', '--plant', str(plant), '--out', str(default)]) == 0
+    assert main(['init', '--plant', str(plant), '--out', str(paper), '--paper-variant']) == 0
+    assert controller_file.load_controller(default, plant=CHAIN)[0].config.stiffness_scaled
+    assert not controller_file.load_controller(paper, plant=CHAIN)[0].config.stiffness_scaled
+    capsys.readouterr()
+    assert main(['init', '--plant', str(plant), '--out', str(paper), '--kind', 'ppf', '--paper-variant']) == 2
+    assert '--paper-variant is for --kind ninode, not ppf' in capsys.readouterr().err

@@ -1,9 +1,11 @@
-"""`ninode init --plant PLANT.yaml --out CONTROLLER.yaml [--kind K] [--seed N] [--m M] [--stiffness-scaled]`: write a
-randomly initialised controller, certified for the plant (margin 1 - rho for the certified kinds)."""
+"""`ninode init --plant PLANT.yaml --out CONTROLLER.yaml [--kind K] [--seed N] [--m M] [--paper-variant]`: write a
+randomly initialised controller, certified for the plant (margin 1 - rho for the certified kinds). A NINODE is the
+stiffness-scaled variant (docs/model.md §5) unless --paper-variant asks for the paper's."""
 from __future__ import annotations
 
 import sys
 
+from ninode_ros.cli.variant import add_variant_arguments, stiffness_scaled
 from ninode_ros.files.controller_file import ControllerFileError, save_controller
 from ninode_ros.model.certificate import certificate
 from ninode_ros.model.controllers import init_controller
@@ -24,9 +26,7 @@ def add_arguments(parser) -> None:
     parser.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     parser.add_argument('--m', type=int, default=None,
                         help='controller state size m >= n (ninode, linear_ni; default 6)')
-    parser.add_argument('--stiffness-scaled', action='store_true',
-                        help='ninode: the stiffness-scaled variant (docs/model.md §5; design_stiffness = the '
-                        'plant\'s K)')
+    add_variant_arguments(parser)
 
 
 def run(args) -> int:
@@ -44,10 +44,12 @@ def run(args) -> int:
                   file=sys.stderr)
             return 2
         config['m'] = args.m
-    if args.stiffness_scaled:
-        if args.kind != 'ninode':
-            print(f'ninode init: --stiffness-scaled is for --kind ninode, not {args.kind}', file=sys.stderr)
-            return 2
+    try:
+        scaled = stiffness_scaled(args, args.kind)
+    except ValueError as e:
+        print(f'ninode init: {e}', file=sys.stderr)
+        return 2
+    if scaled:
         config.update(STIFFNESS_SCALED)
     eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     try:

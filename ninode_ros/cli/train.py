@@ -8,8 +8,8 @@ plant file's initial state when --r is not given. CONFIG.yaml may hold `controll
 merged over the defaults of engine.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
 engine.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
 weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
---stiffness-scaled (ninode only) trains the stiffness-scaled variant (docs/model.md §5): controller config
-`design_stiffness: plant`, the plant's stiffness matrix as the design stiffness.
+A NINODE is the stiffness-scaled variant (docs/model.md §5: controller config `design_stiffness: plant`, the plant's
+certified K as the design stiffness) unless --paper-variant asks for the paper's.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ninode_ros.cli.variant import add_variant_arguments, stiffness_scaled
 from ninode_ros.files import controller_file
 from ninode_ros.model import controllers, ninode
 from ninode_ros.model.certificate import describe
@@ -44,9 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--lr', type=float, default=None, help='peak learning rate (overrides the config)')
     parser.add_argument('--horizon', type=int, default=None, help='rollout length in steps (default 5000 = 10 s)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the initial weights')
-    parser.add_argument('--stiffness-scaled', action='store_true',
-                        help='ninode: the stiffness-scaled variant (docs/model.md §5), certified against the plant\'s '
-                        'stiffness matrix (design_stiffness: plant)')
+    add_variant_arguments(parser)
     parser.add_argument('--out', required=True, help='output controller parameter file')
     parser.add_argument('--checkpoint-dir', default=None, help='where to write checkpoint.npz (and resume from)')
     parser.add_argument('--resume', action='store_true', help='continue from the checkpoint in --checkpoint-dir')
@@ -87,10 +86,12 @@ def run(args) -> int:
 
     chain = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
-    if args.stiffness_scaled:
-        if args.kind != 'ninode':
-            print('ninode train: --stiffness-scaled is for --kind ninode', file=sys.stderr)
-            return 2
+    try:
+        scaled = stiffness_scaled(args, args.kind)
+    except ValueError as e:
+        print(f'ninode train: {e}', file=sys.stderr)
+        return 2
+    if scaled:
         controller_overrides = {**controller_overrides, **ninode.STIFFNESS_SCALED}
     controller_config = engine.controller_config(args.kind, chain.n, controller_overrides)
     train_values = {**engine.train_config_values(args.kind), **training_overrides}

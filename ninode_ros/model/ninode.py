@@ -14,11 +14,12 @@ Guarantees for every weight value: G(0) = 0 and C2(0) = 0 exactly, J2 skew, R2 >
 mu_hi = s mu_hi0 are certified bounds, so mu_hi / (sqrt(eta) gamma) = rho sqrt(eta_design / eta), which is < 1 on every
 plant with eta >= rho^2 eta_design (Theorem 2: the closed loop is globally asymptotically stable).
 
-Stiffness-scaled variant (docs/model.md §5, not in the paper; off by default): with a design stiffness K_c (config
-`design_stiffness`, n x n, symmetric positive definite) the output is C2(x2) = K_c^{1/2} [first n rows of
-s (B_C - B_C(0))](x2), and the certificate compares against eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) of the plant's
-stiffness matrix K (V >= q^T K q / 2, q^T grad V >= q^T K q) in place of eta: mu_hi < sqrt(eta_S) gamma. With K_c = K
-(eta_S = 1) the force bound grows in the stiff directions instead of being capped everywhere by the softest mode.
+Stiffness-scaled variant (docs/model.md §5, not in the paper; what `ninode init`/`train` make by default): with a
+design stiffness K_c (config `design_stiffness`, n x n, symmetric positive definite) the output is
+C2(x2) = K_c^{1/2} [first n rows of s (B_C - B_C(0))](x2), and the certificate compares against
+eta_S = lambda_min(K_c^{-1/2} K K_c^{-1/2}) of the plant's stiffness matrix K (V >= q^T K q / 2,
+q^T grad V >= q^T K q) in place of eta: mu_hi < sqrt(eta_S) gamma. With K_c = K (eta_S = 1) the force bound grows
+in the stiff directions instead of being capped everywhere by the softest mode.
 """
 from __future__ import annotations
 

@@ -23,6 +23,7 @@ contype/conaffinity bits. (Parent-child filtering and `exclude` are not relied o
 from __future__ import annotations
 
 import os
+import re
 
 import mujoco
 import numpy as np
@@ -39,8 +40,10 @@ ALLOWED_INTEGRATORS = {int(mujoco.mjtIntegrator.mjINT_EULER): 'Euler', int(mujoc
 ALLOWED_ENABLE_FLAGS = int(mujoco.mjtEnableBit.mjENBL_ENERGY) | int(mujoco.mjtEnableBit.mjENBL_FWDINV)
 # Disable flags that would switch off a part of the dynamics the certificate reads from the model.
 REFUSED_DISABLE_FLAGS = {'mjDSBL_SPRING': 'springs', 'mjDSBL_ACTUATION': 'actuation'}
-# Text that would make the plant depend on files other than its own text (compared lower-cased).
-EXTERNAL_REFERENCES = ('<include', 'file=')
+# Text that would make the plant depend on files other than its own text: an <include> element or any attribute
+# named `file` (XML allows blanks around '='), searched case-insensitively in the whole text.
+EXTERNAL_REFERENCES = {'<include': re.compile(r'<\s*include', re.IGNORECASE),
+                       'file=': re.compile(r'\bfile\s*=', re.IGNORECASE)}
 EQUILIBRIUM_RTOL = 1e-9      # |grad V(0)| allowed, relative to 1 + the scale of gravity's generalised forces
 
 
@@ -80,9 +83,8 @@ def compile_mjcf_text(text: str, source: str = 'MJCF model') -> mujoco.MjModel:
         raise MjcfClassError(f'{source}: more than {MAX_MJCF_BYTES} bytes of MJCF')
     if '\0' in text:
         raise MjcfClassError(f'{source}: contains a NUL character')
-    lowered = text.lower()
-    for reference in EXTERNAL_REFERENCES:
-        if reference in lowered:
+    for reference, pattern in EXTERNAL_REFERENCES.items():
+        if pattern.search(text):
             raise MjcfClassError(f'{source}: {reference!r}: a plant model must be one self-contained MJCF file '
                                  '(no includes, meshes, height fields, textures or skins)')
     try:
@@ -90,6 +92,10 @@ def compile_mjcf_text(text: str, source: str = 'MJCF model') -> mujoco.MjModel:
     except ValueError as error:
         raise MjcfClassError(f'MuJoCo cannot compile {source}: {clip(str(error), MESSAGE_CHARS, one_line=True)}') \
             from None
+    assets = {'meshes': model.nmesh, 'height fields': model.nhfield, 'textures': model.ntex, 'skins': model.nskin}
+    loaded = [f'{count} {name}' for name, count in assets.items() if count]
+    if loaded:
+        raise MjcfClassError(f'{source}: the model loads {", ".join(loaded)}: a plant model must be self-contained')
     check_class(model)
     return model
 

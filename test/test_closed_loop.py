@@ -121,6 +121,17 @@ def test_linearisation_is_semi_implicit_euler():
     np.testing.assert_allclose(b, np.vstack([h * h * m_inv, h * m_inv]), atol=1e-15)
 
 
+def test_linearisation_is_the_jacobian_of_plant_step_at_the_origin():
+    # lqr.linearise evaluates A's columns at +-1e-30 e_i (robust to a kink at the origin, see its docstring): on the
+    # smooth chain that is jax.jacfwd at exactly 0, to the last bit, so the LQR's numbers are those of the Jacobian
+    def step_x(x, u):
+        return jnp.concatenate(plant_step(ARRAYS, x[:3], x[3:], u))
+
+    a, b = lqr.linearise(ARRAYS)
+    np.testing.assert_array_equal(a, jax.jacfwd(step_x, argnums=0)(jnp.zeros(6), jnp.zeros(3)))
+    np.testing.assert_array_equal(b, jax.jacfwd(step_x, argnums=1)(jnp.zeros(6), jnp.zeros(3)))
+
+
 @pytest.mark.parametrize('reading', ['qv', 'qp'])
 def test_lqr_stabilises_and_its_cost_is_the_riccati_value_on_the_linear_chain(reading):
     solution = lqr.solve_lqr(ARRAYS, reading=reading)

@@ -71,6 +71,9 @@ def test_bad_plant_files_are_refused_naming_the_problem(tmp_path, body, words):
 @pytest.mark.parametrize('insert, words', [
     ('<include file="other.xml"/>', "'<include'"),
     ('<asset><mesh name="m" file="m.stl"/></asset>', "'file='"),
+    ('<asset><mesh name="m" file\n = "m.stl"/></asset>', "'file='"),
+    ('<asset><texture name="t" FILE="t.png"/></asset>', "'file='"),
+    ('< include file="other.xml"/>', "'<include'"),
 ])
 def test_a_model_that_depends_on_other_files_is_refused(tmp_path, insert, words):
     text = (PARAMS / 'arm_3link.xml').read_text().replace('<worldbody>', insert + '\n  <worldbody>', 1)

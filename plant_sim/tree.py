@@ -356,7 +356,11 @@ def tendon_lengths(tree: TreeArrays, q):
 def tendon_spring_stretch(tree: TreeArrays, q):
     """How far each tendon is beyond its deadband [lower, upper] of springlength (0 inside it), signed."""
     length = tendon_lengths(tree, q)
-    return length - jnp.clip(length, tree.tendon_lengthspring[:, 0], tree.tendon_lengthspring[:, 1])
+    # max(x - upper, 0) + min(x - lower, 0), not x - clip(x, lower, upper): the same values, and at a zero-width
+    # deadband (lower == upper, a linear spring) the derivative at the rest length is 1 (JAX splits a tie evenly:
+    # 1/2 + 1/2), where clip's is 1/4 -- a wrong Jacobian exactly at q = 0 for the linearisation.
+    lower, upper = tree.tendon_lengthspring[:, 0], tree.tendon_lengthspring[:, 1]
+    return jnp.maximum(length - upper, 0.0) + jnp.minimum(length - lower, 0.0)
 
 
 def passive_force(tree: TreeArrays, q, v):

@@ -1,4 +1,5 @@
-"""`ninode experiment paper --quick`: every row, the claims it must support, and its files."""
+"""`ninode experiment paper --quick` and `ninode experiment plant --plant FILE`: every row, the claims it must
+support, and its files."""
 import json
 
 import numpy as np
@@ -10,11 +11,14 @@ from ninode_ros.model import objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import closed_loop, experiment
 from plant_sim.dynamics import plant_arrays, plant_eta
+from plant_sim.plant_file import load_plant
 
-from support import CHAIN
+from support import CHAIN, PARAMS
 
 pytestmark = pytest.mark.slow      # the quick experiment trains every controller: ~60 s
-NAMES = ('ninode', 'linear_ni', 'ppf', 'lstm', 'lqr_full_state', 'open_loop_optimum', 'zero')
+NAMES = ('ninode', 'linear_ni', 'ppf', 'lstm', 'lqr_full_state', 'lqg_output_feedback', 'open_loop_optimum', 'zero')
+ARM_FILE = PARAMS / 'plant_arm_3link.yaml'
+ARM_R = (1.0,)
 
 
 @pytest.fixture(scope='module')
@@ -67,15 +71,76 @@ def test_open_loop_optimum_is_below_every_controller(quick_run):
         for name in NAMES:
             assert bound <= by(rows, name, r)['J'], name
         # and every controller does better than none at all
-        for name in ('ninode', 'linear_ni', 'ppf', 'lqr_full_state'):
+        for name in ('ninode', 'linear_ni', 'ppf', 'lqr_full_state', 'lqg_output_feedback'):
             assert by(rows, name, r)['J'] < by(rows, 'zero', r)['J'], name
 
 
 def test_outputs_are_written(quick_run):
     out, rows = quick_run
     text = (out / 'results.md').read_text()
-    assert '| r | ninode | linear_ni | ppf | lstm | lqr_full_state | open_loop_optimum | zero |' in text
+    assert text.startswith('# NINODE paper experiment (3-mass chain, h = 2 ms, 5000 steps, Q = I, R = 0.1 I, '
+                           'x = (q, qdot))\n')
+    assert ('| r | ninode | linear_ni | ppf | lstm | lqr_full_state | lqg_output_feedback | open_loop_optimum | zero |'
+            in text)
     assert f'{by(rows, "ninode", 1.0)["J"]:.5g}' in text
     for figure in ('trajectories.png', 'cost_vs_r.png'):
         data = (out / figure).read_bytes()
         assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 20_000
+
+
+def test_lqg_stabilises_the_chain_and_is_uncertified_in_the_table(quick_run):
+    out, rows = quick_run
+    row = by(rows, 'lqg_output_feedback', 1.0)
+    assert row['certified'] is None and row['q_final_ratio'] < 1e-3
+    assert row['observer_spectral_radius'] < row['spectral_radius'] < 1.0
+    assert row['final_estimate_error'] < 1e-6
+    assert '| lqg_output_feedback | q | no (uncertified) |' in (out / 'results.md').read_text()
+
+
+@pytest.fixture(scope='module')
+def arm_run(tmp_path_factory):
+    """The experiment on the 3-link MJCF arm under gravity, as short as it gets (one r, 2 gradient steps, 0.2 s)."""
+    out = tmp_path_factory.mktemp('experiment_arm')
+    assert cli.main(['experiment', 'plant', '--plant', str(ARM_FILE), '--out', str(out), '--quick', '--quiet',
+                     '--r', *map(str, ARM_R), '--steps', '2', '--horizon', '100', '--open-loop-iterations', '20']) == 0
+    return out, json.loads((out / 'results.json').read_text())
+
+
+def test_experiment_on_the_arm_has_every_row_and_certifies_every_certified_kind(arm_run):
+    out, rows = arm_run
+    arm = load_plant(ARM_FILE)
+    for r in ARM_R:
+        for name in NAMES:
+            row = by(rows, name, r)
+            assert np.isfinite(row['J']) and row['J'] > 0, name
+            assert (row['params_file'] is not None) == (name in experiment.TRAINED_KINDS)
+        assert by(rows, 'open_loop_optimum', r)['J'] <= by(rows, 'lqr_full_state', r)['J']
+        assert by(rows, 'lqr_full_state', r)['J'] < by(rows, 'zero', r)['J']
+        assert by(rows, 'lqg_output_feedback', r)['certified'] is None
+        for name in experiment.CERTIFIED_KINDS:
+            row = by(rows, name, r)
+            assert row['certified'] is True and row['certificate_margin'] > 0, name
+            params, metadata = controller_file.load_controller(out / row['params_file'], plant=arm)
+            assert metadata['certificate'].holds
+            # the file's controller, from r times the plant file's initial state, gives the row's J
+            q0, v0 = r * np.array(arm.initial_positions), r * np.array(arm.initial_velocities)
+            traj = closed_loop.rollout_jit(params, plant_arrays(arm), q0, v0, n_steps=100)
+            assert float(objective.cost(traj)) == pytest.approx(row['J'], rel=1e-12)
+            if name in ('ninode', 'linear_ni'):
+                assert params.config.m >= arm.n
+    text = (out / 'results.md').read_text()
+    assert text.startswith(f'# NINODE experiment on {ARM_FILE} (n = 3, h = 2 ms, 100 steps')
+    assert 'q0 = r (1.2, -0.8, 0.6)' in text and '| lqg_output_feedback | q | no (uncertified) |' in text
+    assert (out / 'cost_vs_r.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert (out / 'trajectories.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_experiment_refuses_bad_plants_with_one_line_and_exit_2(tmp_path, capsys):
+    assert cli.main(['experiment', 'plant', '--out', str(tmp_path / 'a')]) == 2
+    assert '`plant` needs --plant FILE' in capsys.readouterr().err
+    resting = tmp_path / 'resting_arm.yaml'
+    resting.write_text(f'plant:\n  ros__parameters:\n    model:\n      mjcf: {PARAMS / "arm_3link.xml"}\n')
+    assert cli.main(['experiment', 'plant', '--plant', str(resting), '--out', str(tmp_path / 'b'), '--quiet']) == 2
+    err = capsys.readouterr().err
+    assert 'initial_positions are all zero' in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / 'b').exists()

@@ -60,7 +60,7 @@ def test_lqg_observer_error_converges_to_zero_from_an_unknown_initial_state(line
     plant, arrays, solution = linear_mjcf
     q0, v0 = initial_state(plant)
     traj = lqg.lqg_rollout_jit(solution, arrays, q0, v0, n_steps=N_STEPS)
-    error = np.asarray(traj.x2) - np.concatenate([traj.q, traj.v], axis=1)    # x_{k+1} - x_hat_{k+1|k}
+    error = np.concatenate([traj.q, traj.v], axis=1) - np.asarray(traj.x2)    # x_{k+1} - x_hat_{k+1|k}
     # the plant is linear, so e_{k+1} = A (I - L C) e_k from e_0 = x_0 - 0, whatever the forces
     observer = lqg.observer_matrix(solution)
     radius = lqg.spectral_radius(observer)

@@ -17,6 +17,7 @@ from plant_sim.tree import (
     mass_matrix,
     passive_force,
     potential_energy,
+    tendon_spring_stretch,
     tree_arrays,
     tree_energy,
     tree_rollout,
@@ -357,3 +358,11 @@ def test_tendon_armature_across_kinematic_trees_is_refused():
     model = mujoco.MjModel.from_xml_string(CART_PENDULUM_RK4.replace('damping="0.2">', 'damping="0.2" armature="1">'))
     with pytest.raises(ValueError, match='more than one kinematic tree'):
         tree_arrays(model)
+
+
+def test_a_zero_width_tendon_deadband_is_a_linear_spring_to_autodiff_at_its_rest_length():
+    """springlength "0 0": the stretch is the tendon length, so its derivative at the rest length is exactly 1 (a
+    clip-based stretch gives JAX's tie slope 1/4 there: a wrong Jacobian at q = 0, the linearisation point)."""
+    tree = tree_arrays(mujoco.MjModel.from_xml_path(str(PARAMS / 'chain_3mass_linear.xml')))
+    jacobian = jax.jacfwd(lambda q: tendon_spring_stretch(tree, q))(jnp.zeros(3))
+    np.testing.assert_array_equal(np.asarray(jacobian), np.asarray(tree.tendon_coef))

@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--steps', type=int, default=None, help='override the gradient steps of every kind')
     parser.add_argument('--horizon', type=int, default=None,
                         help='steps of every rollout (training, evaluation, reference rows; default 5000)')
+    parser.add_argument('--open-loop-iterations', type=int, default=None,
+                        help='cap on the L-BFGS iterations of the open-loop optimum per r (default 3000; --quick 300)')
     parser.add_argument('--stiffness-scaled', action='store_true',
                         help='train the stiffness-scaled NINODE (docs/model.md §5) in place of the paper\'s')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
@@ -39,6 +41,10 @@ def run(args) -> int:
         return 2
     if args.horizon is not None and args.horizon < 1:
         print(f'ninode experiment: error: --horizon {args.horizon}: must be at least 1', file=sys.stderr)
+        return 2
+    if args.open_loop_iterations is not None and args.open_loop_iterations < 1:
+        print(f'ninode experiment: error: --open-loop-iterations {args.open_loop_iterations}: must be at least 1',
+              file=sys.stderr)
         return 2
     if args.steps is not None and args.steps < 0:
         print(f'ninode experiment: error: --steps {args.steps}: must be at least 0', file=sys.stderr)
@@ -58,6 +64,8 @@ def run(args) -> int:
         plan = dataclasses.replace(plan, stiffness_scaled=True)
     if args.horizon is not None:
         plan = dataclasses.replace(plan, horizon=args.horizon)
+    if args.open_loop_iterations is not None:
+        plan = dataclasses.replace(plan, open_loop_iterations=args.open_loop_iterations)
     if args.steps is not None:
         overrides = {kind: dict(dict(plan.train_overrides).get(kind, ())) for kind in TRAINED_KINDS}
         for kind in overrides:

@@ -40,19 +40,11 @@ def plant_dof(plant) -> int:
     return int(np.shape(plant.tree.qpos_spring)[0])
 
 
-KINK_OFFSET = 1e-30
-"""Where linearise evaluates each state column: at x = +-KINK_OFFSET e_i instead of exactly 0 (see linearise)."""
 
 
 def linearise(chain):
-    """(A, B) of plant_step at q = v = u = 0, in x = (q, qdot): forward-mode Jacobians (jax.jvp / jax.jacfwd) of the
-    JAX step of any plant (ChainArrays or MjcfArrays), jitted. A is (2n, 2n), B is (2n, n).
-
-    Column i of A is the mean of the directional derivatives along e_i taken at x = +d e_i and x = -d e_i with
-    d = KINK_OFFSET = 1e-30: for a smooth step this is the Jacobian at 0 to the last bit (every x-dependent term of
-    the derivative is O(d)), and at a kink that passes through the origin (an MJCF tendon spring with a zero-width
-    deadband, springlength "0 0", whose clip JAX differentiates at the tie with slope 1/4 instead of 1) it is the
-    mean of the two one-sided slopes, i.e. the exact slope for the linear tendon spring."""
+    """(A, B) of plant_step at q = v = u = 0, in x = (q, qdot): the forward-mode Jacobians (jax.jacfwd) of the JAX
+    step of any plant (ChainArrays or MjcfArrays), jitted. A is (2n, 2n), B is (2n, n)."""
     return _linearise_jit(chain, plant_dof(chain))
 
 
@@ -62,14 +54,8 @@ def _linearise_jit(chain, n: int):
         q, v = plant_step(chain, xu[:n], xu[n:2 * n], xu[2 * n:])
         return jnp.concatenate([q, v])
 
-    # one vmapped jvp (one trace of the step): tangents e_i of x at +-d e_i, then e_j of u at the origin
-    eye = jnp.eye(3 * n)
-    points = jnp.concatenate([KINK_OFFSET * eye[:2 * n], -KINK_OFFSET * eye[:2 * n], jnp.zeros((n, 3 * n))])
-    tangents = jnp.concatenate([eye[:2 * n], eye[:2 * n], eye[2 * n:]])
-    slopes = jax.vmap(lambda point, tangent: jax.jvp(step_xu, (point,), (tangent,))[1])(points, tangents)
-    a = 0.5 * (slopes[:2 * n] + slopes[2 * n:4 * n]).T
-    b = slopes[4 * n:].T
-    return a, b
+    jacobian = jax.jacfwd(step_xu)(jnp.zeros(3 * n))
+    return jacobian[:, :2 * n], jacobian[:, 2 * n:]
 
 
 def reading_transform(chain, reading: str) -> np.ndarray:

@@ -15,7 +15,7 @@ from std_srvs.srv import SetBool, Trigger
 from ninode_ros.ros.env import Participant, node_executable, stop_process
 from plant_sim.chain import load_chain
 
-from support import COMMANDS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
+from support import COMMANDS, PARAMS, QOS, LockstepAnswerer, offline, stamp_ns, start_plant
 
 
 @pytest.mark.parametrize('policy', ['hold', 'zero'])
@@ -137,9 +137,14 @@ def test_lockstep_pause_and_reset(ros_env, plant_params):
      'chain.timestep = 0.5 out of range'),
     ('plant: {ros__parameters: {chain: {masses: [0.02, 1], k_linear: [1.0, 1.0], k_cubic: [5.0, 2.0], '
      'timestep: 0.002}}}', 'Sequence should be of same type'),
-    ('other_node: {ros__parameters: {chain: {masses: [0.02]}}}', 'no chain.* parameters'),
+    ('other_node: {ros__parameters: {chain: {masses: [0.02]}}}', 'no chain.* or model.* parameters'),
+    ('plant: {ros__parameters: {model: {mjcf: missing.xml}}}', 'missing.xml: cannot read'),
+    ('plant: {ros__parameters: {chain: {masses: [0.02]}, model: {mjcf: arm.xml}}}', 'both chain.* and model.*'),
+    ('plant: {ros__parameters: {model: {mjcf: arm.xml, initial_positions: [1.0]}}}',
+     'model.initial_positions: 1 entries, the model has 3 joints'),
 ])
 def test_bad_chain_description_exits_with_a_clear_error(ros_env, tmp_path, content, message):
+    (tmp_path / 'arm.xml').write_text((PARAMS / 'arm_3link.xml').read_text())   # model.mjcf: next to the file
     path = tmp_path / 'plant.yaml'
     path.write_text(content + '\n')
     result = subprocess.run([str(node_executable('plant', env=ros_env)), '--ros-args', '--params-file', str(path)],

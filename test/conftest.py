@@ -26,6 +26,9 @@ ROS_FIXTURES = {'ros_env', 'recorded', 'report', 'perturbed_session'}
 # Tests that start no ROS process but take about a second or more (compiling JAX, training, generated hostile
 # cases): `pytest -m "not ros" --durations=0` on the 2-core machine, 2026-12-15. Parametrized tests by function.
 SLOW_TESTS = {
+    # about 1.5 s or more on 2026-12-18 (added with the MJCF plants)
+    'test/test_closed_loop.py::test_linearisation_is_the_jacobian_of_plant_step_at_the_origin',
+    'test/test_tree_dynamics.py::test_mass_matrix_of_the_3_mass_chain_equals_mj_full_m',
     # about 2 s or more on 2026-12-17, a day this machine ran ~4x slower (the quick loop then took 70 s)
     'test/test_baselines.py::test_linear_ni_is_the_papers_linear_controller',
     'test/test_certificate.py::test_ninode_designed_for_a_stiffer_plant_fails_on_a_softer_one',

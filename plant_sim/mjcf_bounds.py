@@ -134,11 +134,10 @@ def eta_bound(model: mujoco.MjModel) -> float:
 
 def check_certifiable(model: mujoco.MjModel) -> float:
     """eta_bound(model), guaranteed > 0; otherwise MjcfBoundError with lambda_min(K_s), b and eta in the message."""
-    k_s = spring_stiffness(model)
-    b = gravity_hessian_bound(model)
     eta = eta_bound(model)
     if not eta > 0:
-        lam = float(np.linalg.eigvalsh(k_s)[0])
+        b = gravity_hessian_bound(model)
+        lam = float(np.linalg.eigvalsh(spring_stiffness(model))[0])
         why = 'springs too soft for the gravity load' if b > 0 else 'some motion is not held by a spring'
         raise MjcfBoundError(f'lambda_min of the spring stiffness {lam:.6g} is not above the gravity bound {b:.6g}: '
                              f'{why}; eta bound {eta:.6g}')

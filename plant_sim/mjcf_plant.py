@@ -29,24 +29,16 @@ import mujoco
 import numpy as np
 
 from ninode_ros.text import clip
-from plant_sim.chain import PlantDescriptionError
-from plant_sim.mjcf_bounds import certified_stiffness, check_certifiable, eta_bound
+from plant_sim.chain import VALUE_RANGES, PlantDescriptionError
+from plant_sim.mjcf_bounds import certified_stiffness, check_certifiable
 from plant_sim.mjcf_class import compile_mjcf_text, read_mjcf_text
 
-MAX_STATE_MAGNITUDE = 1e6         # |q0|, |v0| entries (as for the chain's initial state)
+MAX_STATE_MAGNITUDE = VALUE_RANGES['initial_positions'][1]   # |q0|, |v0| entries, as for the chain
 MODEL_FIELDS = ('mjcf', 'initial_positions', 'initial_velocities')
 
 
 class MjcfDescriptionError(PlantDescriptionError):
     """An MJCF plant description that cannot be used; the message names the file or field and the problem."""
-
-
-def compile_plant_model(text: str, source: str = 'model') -> mujoco.MjModel:
-    """plant_sim.mjcf_class.compile_mjcf_text of `text`, with a positive certified eta (mjcf_bounds.check_certifiable):
-    the model of an MJCF plant. MjcfClassError (a PlantDescriptionError) naming `source` otherwise."""
-    model = compile_mjcf_text(text, source)
-    check_certifiable(model)
-    return model
 
 
 def _state(name: str, value, n: int) -> tuple[float, ...]:
@@ -79,7 +71,8 @@ class MjcfDescription:
     source: str = 'model'
 
     def __post_init__(self):
-        model = compile_plant_model(self.mjcf_text, self.source)
+        model = compile_mjcf_text(self.mjcf_text, self.source)
+        object.__setattr__(self, '_eta', check_certifiable(model))   # the proved eta, > 0 (MjcfBoundError if not)
         object.__setattr__(self, '_model', model)
         n = model.njnt
         object.__setattr__(self, 'initial_positions', _state('initial_positions', self.initial_positions, n))
@@ -107,10 +100,10 @@ class MjcfDescription:
         """qpos at q = 0 (the joints' springref), so qpos = spring_reference + q."""
         return np.asarray(self._model.qpos_spring, float).copy()
 
-    @functools.cached_property
+    @property
     def eta(self) -> float:
         """plant_sim.mjcf_bounds.eta_bound of the model: a proved lower bound on inf_q lambda_min(Hessian of V)."""
-        return eta_bound(self._model)
+        return self._eta
 
     @functools.cached_property
     def stiffness(self) -> np.ndarray:

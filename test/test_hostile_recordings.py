@@ -963,6 +963,38 @@ def test_verify_names_the_tick_of_a_nan_and_ignores_nothing(base, tmp_path):
             assert any('tick 120: the recomputed command' in f for f in result.failures)
 
 
+def test_a_cut_file_may_end_with_unanswered_measurements_a_closed_one_may_not(base, tmp_path):
+    """The recorder writes messages in the order it got them, so the commands answering the last measurements of the
+    last intact chunk may be lost with the cut: a cut lockstep file verifies (--allow-incomplete) with two unanswered
+    measurements at its end; the same messages in a closed file are lost messages."""
+    from ninode_ros.sessions.reader import read_session
+    from ninode_ros.sessions.record import session_record
+
+    answering = set()
+    for topic in ('/ninode_controller/commands', '/ninode_controller/state', '/ninode_controller/storage',
+                  '/ninode_controller/tick_time'):
+        answering.update(_rows(base.entries, topic)[-2:])
+    entries = [e for i, e in enumerate(base.entries) if i not in answering]
+    # the mode as a cut node recording knows it (from the controller report recorded at the start)
+    custom = dict(base.custom, **{'ninode.controller_mode': 'lockstep'})
+    closed = write_recording(tmp_path / 'closed.mcap', entries, custom)
+    data = closed.read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    at, end_of_chunks = len(MAGIC), None
+    while data[at] != 0x0F:                                                  # the records up to DataEnd
+        opcode, length = data[at], struct.unpack_from('<Q', data, at + 1)[0]
+        at += 9 + length
+        end_of_chunks = at if opcode == 0x06 else end_of_chunks
+    cut.write_bytes(data[:end_of_chunks])       # every chunk, without the closing records: a killed recorder's file
+    with pytest.warns(UserWarning, match='incomplete session file'):
+        record = session_record(read_session(cut))
+    assert not record.complete and record.lockstep_pairing() == (STEPS - 1, None)
+    assert 'messages were lost' in session_record(read_session(closed)).lockstep_pairing()[1]
+    assert run_cli('replay', str(cut), '--verify', '--allow-incomplete').returncode == 0
+    result = run_cli('replay', str(closed), '--verify')
+    assert result.returncode == 1 and 'messages were lost in the recording' in result.stdout
+
+
 def test_reader_keeps_the_session_and_counts_the_rest(base, tmp_path):
     """A foreign JointState and a command of another length are skipped and counted; everything else is read."""
     from ninode_ros.sessions.reader import read_session

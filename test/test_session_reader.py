@@ -403,3 +403,47 @@ def test_not_mcap_is_a_clear_error(tmp_path):
         latin = tmp_path / 'latin.mcap'
         latin.write_bytes('déjà vu'.encode('latin-1'))
         read_session(latin)
+
+
+def _closed_session(path, plant_params, closing_extra=None):
+    custom = ms.session_custom_data(start_ns=time.time_ns(), topics=[], plant_params_file=plant_params)
+    writer = SessionWriter(path, custom)
+    channel = writer.add_topic('/clock', 'rosgraph_msgs/msg/Clock', [])
+    for k, data in enumerate(session_messages(20)['/clock'][1]):
+        writer.write(channel, k, k, data)
+    if closing_extra:
+        writer.custom_data = {**custom, **closing_extra}
+    writer.close()
+    return path
+
+
+def test_a_flip_anywhere_in_a_closed_file_is_noted(tmp_path, plant_params):
+    """The metadata records and the summary have no CRC of their own: the data section's CRC (DataEnd) and the
+    summary's (footer) cover them, so one flipped bit in any of them is a problem of the session, never a silently
+    different session_end_ns, key or count. (A flip in the header's magic or a record frame makes it incomplete.)"""
+    path = _closed_session(tmp_path / 'base.mcap', plant_params)
+    data = path.read_bytes()
+    assert not read_session(path).problems
+    closing = data.rindex(b'serialized_metadata')
+    for name, position in (('the rosbag2 record\'s session_end_ns', data.index(b'session_end_ns', closing) + 20),
+                           ('a key of the ninode_session record', data.index(ms.KEY_PLANT_HASH.encode()) + 3),
+                           ('a key of the rosbag2 record', data.index(ms.KEY_PLANT_HASH.encode(), closing) + 3),
+                           ('a schema in the summary', struct.unpack_from('<Q', data, len(data) - 37 + 9)[0] + 20)):
+        flipped = bytearray(data)
+        flipped[position] ^= 0x01
+        damaged = tmp_path / f'flip_{position}.mcap'
+        damaged.write_bytes(bytes(flipped))
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            problems = read_session(damaged).problems
+        assert any('does not match its CRC' in p for p in problems), (name, problems)
+
+
+def test_a_key_in_only_one_metadata_record_is_noted(tmp_path, plant_params):
+    """Every custom_data key but the closing-only ones is written to both records: an extra key in the rosbag2
+    record is ignored and noted; the closing-only keys are not."""
+    path = _closed_session(tmp_path / 'extra.mcap', plant_params, {'ninode.injected': 'x'})
+    session = read_session(path)
+    assert 'ninode.injected' not in session.metadata.custom_data
+    assert any("['ninode.injected'] only in the rosbag2 record" in p for p in session.problems), session.problems
+    assert ms.KEY_END_NS in session.metadata.custom_data

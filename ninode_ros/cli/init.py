@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import sys
 
-from ninode_ros.cli.variant import add_variant_arguments, stiffness_scaled
+from ninode_ros.cli.variant import add_variant_arguments, variant_config
 from ninode_ros.files.controller_file import ControllerFileError, save_controller
 from ninode_ros.model.certificate import certificate
 from ninode_ros.model.controllers import init_controller
 from ninode_ros.model.jax_config import configure_jax
-from ninode_ros.model.ninode import STIFFNESS_SCALED
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.plant_file import load_plant
@@ -45,12 +44,10 @@ def run(args) -> int:
             return 2
         config['m'] = args.m
     try:
-        scaled = stiffness_scaled(args, args.kind)
+        config.update(variant_config(args, args.kind))
     except ValueError as e:
         print(f'ninode init: {e}', file=sys.stderr)
         return 2
-    if scaled:
-        config.update(STIFFNESS_SCALED)
     eta, stiffness = plant_eta(chain), plant_stiffness(chain)
     try:
         params = init_controller(args.kind, config, args.seed, eta, stiffness)

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ninode_ros.cli.variant import add_variant_arguments, stiffness_scaled
+from ninode_ros.cli.variant import add_variant_arguments, variant_config
 from ninode_ros.files import controller_file
-from ninode_ros.model import controllers, ninode
+from ninode_ros.model import controllers
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, offline
@@ -87,12 +87,10 @@ def run(args) -> int:
     chain = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
     try:
-        scaled = stiffness_scaled(args, args.kind)
+        controller_overrides = {**controller_overrides, **variant_config(args, args.kind)}
     except ValueError as e:
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
-    if scaled:
-        controller_overrides = {**controller_overrides, **ninode.STIFFNESS_SCALED}
     controller_config = engine.controller_config(args.kind, chain.n, controller_overrides)
     train_values = {**engine.train_config_values(args.kind), **training_overrides}
     for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ninode_ros.model.ninode import STIFFNESS_SCALED
+
 
 def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group()
@@ -14,12 +16,13 @@ def add_variant_arguments(parser: argparse.ArgumentParser) -> None:
                        help='ninode: the paper\'s NINODE, certified against eta alone (docs/model.md §3)')
 
 
-def stiffness_scaled(args, kind: str) -> bool:
-    """True for the stiffness-scaled NINODE: --kind ninode without --paper-variant. ValueError (the message names the
-    flag) for --stiffness-scaled or --paper-variant with another kind."""
+def variant_config(args, kind: str) -> dict:
+    """The controller config fields the variant sets: ninode.STIFFNESS_SCALED for --kind ninode without
+    --paper-variant, else none. ValueError (the message names the flag) for --stiffness-scaled or --paper-variant
+    with another kind."""
     if kind != 'ninode':
         for flag in ('stiffness_scaled', 'paper_variant'):
             if getattr(args, flag):
                 raise ValueError(f'--{flag.replace("_", "-")} is for --kind ninode, not {kind}')
-        return False
-    return not args.paper_variant
+        return {}
+    return {} if args.paper_variant else dict(STIFFNESS_SCALED)

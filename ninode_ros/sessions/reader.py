@@ -74,6 +74,8 @@ from plant_sim.plant_report import PlantReport, PlantReportError
 
 MAGIC = b'\x89MCAP0\r\n'
 _RECORD_HEADER = struct.Struct('<BQ')       # opcode, length
+_CRC = struct.Struct('<I')
+_FOOTER_FIELDS = struct.Struct('<QQI')     # summary_start, summary_offset_start, summary_crc
 _CHUNK_FIELDS = struct.Struct('<QQQI')      # message_start_time, message_end_time, uncompressed_size, crc
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_STATISTICS, OP_METADATA, OP_DATA_END = 0x0B, 0x0C, 0x0F
@@ -423,6 +425,22 @@ def _add_block(scan: _Scan, records: bytes, where: str) -> None:
     scan.buffer += records
 
 
+def _check_crc(f, start: int, stop: int, expected: int, what: str, scan: _Scan) -> None:
+    """Note a mismatch between bytes [start, stop) of the file and their recorded CRC-32 (0: none recorded). A closed
+    file whose metadata records or summary were damaged is caught here: neither record has a CRC of its own."""
+    if not expected or not 0 <= start <= stop:
+        return
+    f.seek(start)
+    crc, left = 0, stop - start
+    while left > 0:
+        block = f.read(min(left, 1 << 20))
+        if not block:
+            break
+        crc, left = zlib.crc32(block, crc), left - len(block)
+    if left or crc != expected:
+        scan.note(f'the {what} does not match its CRC (the file was damaged after it was closed)')
+
+
 def _walk(f, size: int, scan: _Scan) -> None:
     """Walk the top-level records after the magic until the footer, the end of the data or a damaged record."""
     pos = len(MAGIC)
@@ -454,6 +472,12 @@ def _walk(f, size: int, scan: _Scan) -> None:
             else:
                 _parse_small_record(scan, opcode, f.read(length), where, scan.schemas, scan.channels)
         scan.bytes_read = end
+        if opcode == OP_DATA_END and length >= 4:
+            _check_crc(f, 0, pos, _CRC.unpack(f.read(4))[0], 'data section', scan)
+        if opcode == OP_FOOTER and length >= 20:
+            summary_start, _, summary_crc = _FOOTER_FIELDS.unpack(f.read(20))
+            if summary_start:
+                _check_crc(f, summary_start, pos + 9 + 16, summary_crc, 'summary section', scan)
         if opcode == OP_FOOTER:
             f.seek(end)
             scan.footer = f.read(len(MAGIC)) == MAGIC
@@ -787,13 +811,17 @@ def _metadata(scan: _Scan) -> SessionMetadata:
         if rosbag2 is not None and not isinstance(rosbag2, dict):
             problems.append(f'rosbag2 serialized_metadata is a {type(rosbag2).__name__}, not a mapping; ignored')
             rosbag2 = None
-    custom = dict(scan.metadata.get(ms.SESSION_METADATA_RECORD, {}))
+    opening = scan.metadata.get(ms.SESSION_METADATA_RECORD)
+    custom = dict(opening or {})
     closing = rosbag2.get('custom_data') if rosbag2 is not None else None
     if isinstance(closing, dict):
-        differ = []
+        differ, only_closing = [], []
         for key, value in closing.items():
             if not isinstance(key, str) or not isinstance(value, str):
                 problems.append(f'rosbag2 custom_data entry {clip(key, 60)!r} is not str -> str; ignored')
+                continue
+            if opening is not None and key not in opening and key not in ms.CLOSING_ONLY_KEYS:
+                only_closing.append(key)
                 continue
             if key in custom and custom[key] != value:
                 differ.append(key)
@@ -801,6 +829,13 @@ def _metadata(scan: _Scan) -> SessionMetadata:
         if differ:
             problems.append(f'custom_data {clip(sorted(differ), 200)} differ between the {ms.SESSION_METADATA_RECORD} '
                             'record and the rosbag2 record (the rosbag2 values are used)')
+        if only_closing:
+            problems.append(f'custom_data {clip(sorted(only_closing), 200)} only in the rosbag2 record, not in the '
+                            f'{ms.SESSION_METADATA_RECORD} record written at the start; ignored')
+        only_opening = sorted(key for key in (opening or {}) if key not in closing)
+        if only_opening:
+            problems.append(f'custom_data {clip(only_opening, 200)} only in the {ms.SESSION_METADATA_RECORD} record, '
+                            'missing from the rosbag2 record written at the close')
     elif closing is not None:
         problems.append('rosbag2 custom_data is not a mapping; ignored')
     description, plant_problem = _json_value(custom, ms.KEY_PLANT_DESCRIPTION, problems)

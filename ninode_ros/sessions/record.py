@@ -181,6 +181,7 @@ class SessionRecord:
     conflicting_republished: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
     non_finite: tuple[str, ...] = ()
     chain_source: str = 'the recorded plant description'
+    complete: bool = True       # False: the file was cut (killed recorder); its last messages may be missing
 
     @property
     def transitions_valid(self) -> np.ndarray:
@@ -204,11 +205,14 @@ class SessionRecord:
 
     def lockstep_pairing(self) -> tuple[int, str | None]:
         """Lockstep: (the number of (measurement k, command k) pairs, None) when the commands answer the measurements
-        one to one -- checked bit for bit against the forces the plant reports it applied -- else (pairs, why not)."""
+        one to one -- checked bit for bit against the forces the plant reports it applied -- else (pairs, why not).
+        A complete file may end with one unanswered measurement; a cut one with several (the recorder writes the
+        messages in the order it received them, so the commands answering the last measurements of the last intact
+        chunk can be in the chunk that the cut lost)."""
         if self.mode != 'lockstep':
             return 0, f'{self.path}: a {self.mode} session has no one-to-one measurement/command pairing'
         pairs = min(len(self.forces), len(self.q))
-        if len(self.forces) > len(self.q) or len(self.q) - pairs > 1:
+        if len(self.forces) > len(self.q) or (self.complete and len(self.q) - pairs > 1):
             return pairs, (f'{self.path}: lockstep session with {len(self.q)} distinct measurements but '
                            f'{len(self.forces)} commands: messages were lost in the recording')
         applied = self.effort[1:pairs + 1]
@@ -379,7 +383,7 @@ def session_record(session) -> SessionRecord:
         wall_duration_s=float((all_log.max() - all_log.min()) * 1e-9),
         duplicate_measurements=stamps.republished, metadata=session.metadata,
         backwards_stamps=stamps.backwards, conflicting_republished=stamps.conflicting,
-        non_finite=tuple(non_finite), chain_source=chain_source)
+        non_finite=tuple(non_finite), chain_source=chain_source, complete=session.recovery.complete)
 
 
 # ------------------------------------------------------------------------------------------------ the controller

@@ -266,6 +266,9 @@ KEY_CONTROLLER_REPORT = 'ninode.controller_report'            # the report's JSO
 KEY_CONTROLLER_MODE = 'ninode.controller_mode'                # 'realtime' | 'lockstep'
 KEY_CONTROLLER_H = 'ninode.controller_h'                      # the controller step h in s, repr(float)
 KEY_CONTROLLER_Z = 'ninode.controller_z'                      # JSON list of the constant extra input (when z_dim > 0)
+# The keys only the closing rosbag2 record may hold; every other key is in both records, with the same value.
+CLOSING_ONLY_KEYS = frozenset({KEY_END_NS, KEY_CONTROLLER_REPORT, KEY_CONTROLLER_MODE, KEY_CONTROLLER_H,
+                               KEY_CONTROLLER_Z})
 
 
 class SessionDescriptionError(ValueError):

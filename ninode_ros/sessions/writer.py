@@ -39,7 +39,8 @@ class SessionWriter:
         except OSError as e:
             raise SessionWriteError(f'output {self.path}: cannot create ({e.strerror})') from None
         self.custom_data = dict(custom_data)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                             enable_data_crcs=True)     # DataEnd's CRC covers the metadata records too
         self._writer.start(profile=ms.PROFILE, library=LIBRARY)
         self._writer.add_metadata(ms.SESSION_METADATA_RECORD, self.custom_data)
         self._schemas: dict[str, int] = {}

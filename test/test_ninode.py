@@ -38,8 +38,11 @@ def structure_at(params, x2, z):
     return jax.vmap(lambda x, z: ninode.structure_matrices(params.config, params.explicit, x, z))(x2, z)
 
 
-def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs():
-    params = random_prepared(0, 1.0, z_dim=2)
+@pytest.mark.parametrize('jr_rank', [0, 1, 3])
+def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs(jr_rank):
+    """Full rank (the paper's) and the low-rank factors alike; R2 = L L^T + eps I has rank jr_rank + eps I."""
+    params = random_prepared(0, 1.0, z_dim=2, jr_rank=jr_rank)
+    assert params.config.jr_config().out_dim == (36 if jr_rank == 0 else 18 * jr_rank)
     j2, r2 = (np.asarray(a) for a in structure_at(params, random_points(1, 200, 6, 3.0), random_points(2, 200, 2, 3.0)))
     assert np.all(j2 + j2.transpose(0, 2, 1) == 0.0)
     assert np.all(r2 == r2.transpose(0, 2, 1))
@@ -132,8 +135,9 @@ def phi_change_and_dissipation(params, x2, q, h):
     return phi(x2_next) - phi(x2), h * g @ r2 @ g
 
 
-def test_discrete_gradient_step_decreases_phi_exactly():
-    params = random_prepared(20, 0.3, **DG)
+@pytest.mark.parametrize('jr_rank', [0, 2])
+def test_discrete_gradient_step_decreases_phi_exactly(jr_rank):
+    params = random_prepared(20, 0.3, jr_rank=jr_rank, **DG)
     for seed, h in ((0, 0.002), (1, 0.002), (2, 0.005)):
         change, dissipation = phi_change_and_dissipation(params, random_points(30 + seed, 1, 6)[0],
                                                          random_points(40 + seed, 1, 3)[0], h)
@@ -266,6 +270,9 @@ def test_bad_configs_and_shapes_are_refused_naming_the_problem():
         controllers.init_controller('ninode', {'n': 3, 'integrator': 'euler'}, 0, ETA)
     with pytest.raises(ValueError, match="missing field\\(s\\) \\['n'\\]"):
         controllers.init_controller('ninode', {}, 0, ETA)
+    for rank in (-1, 7):
+        with pytest.raises(ValueError, match=f'jr_rank = {rank} must be 0 \\(full\\) or in 1..m = 6'):
+            controllers.init_controller('ninode', {'n': 3, 'jr_rank': rank}, 0, ETA)
     with pytest.raises(ValueError, match='unknown controller kind'):
         controllers.init_controller('pid', {'n': 3}, 0, ETA)
     params = random_prepared(0)

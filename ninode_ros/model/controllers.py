@@ -79,17 +79,18 @@ def _family(kind: str):
 
 
 def _optional_field(field) -> bool:
-    """A field whose default is the empty list: left out of files and hashes while empty (ROS parameter files cannot
-    hold empty arrays, and files written before the field existed keep their hash)."""
-    return field.default == ()
+    """A field left out of files and hashes while it holds its default: one whose default is the empty list (ROS
+    parameter files cannot hold empty arrays) or one marked `omitted_at_default` in its metadata -- so that files
+    written before the field existed keep their hash."""
+    return field.default == () or bool(field.metadata.get('omitted_at_default'))
 
 
 def config_dict(config) -> dict:
-    """A config as a plain dict (tuples as lists), the layout of the parameter file's `config` namespace; a field
-    whose default is empty and that is empty (the NINODE's design_stiffness) is left out."""
+    """A config as a plain dict (tuples as lists), the layout of the parameter file's `config` namespace; an optional
+    field at its default (the NINODE's empty design_stiffness, jr_rank 0) is left out."""
     return {f.name: (list(v) if isinstance(v, tuple) else v)
             for f in dataclasses.fields(config) for v in [getattr(config, f.name)]
-            if not (_optional_field(f) and v == ())}
+            if not (_optional_field(f) and v == f.default)}
 
 
 def _convert(kind: str, name: str, value, annotation, strict: bool):
@@ -138,6 +139,8 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffne
     values = dict(values)
     if not strict and 'm' in hints and 'm' not in values and isinstance(values.get('n'), int):
         values['m'] = max(6, 2 * values['n'])     # the paper's m = 2n = 6 for n = 3; C2 needs m >= n
+    if not strict and 'jr_rank' in hints and 'jr_rank' not in values and isinstance(values.get('m'), int):
+        values['jr_rank'] = ninode.default_jr_rank(values['m'])
     if not strict and 'eta_design' in hints:
         if 'eta_design' in values:
             raise ValueError(f'{kind} config: eta_design comes from the eta argument of init_controller, '

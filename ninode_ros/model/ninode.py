@@ -69,6 +69,8 @@ class NinodeConfig:
     gamma0, tau_g: B_G bounds (gamma0, tau_g gamma0); tau_c: B_C bounds (mu_hi0 / tau_c, mu_hi0); jr_hidden: the J/R
     MLP's hidden widths; eps: R2 floor; j_bound, r_bound: bounds on the entries of U and L; z_dim: extra input size;
     integrator: 'rk4' or 'discrete_gradient'; dg_iterations: fixed-point sweeps of the discrete-gradient step.
+    jr_rank: 0 for the paper's J/R MLP (m^2 outputs); r in 1..m for factors of rank r (3 m r outputs, for large m:
+    see structure_matrices).
     design_stiffness: K_c row-major (n * n values) for the stiffness-scaled variant (docs/model.md §5), empty for the
     paper's version; with it, eta_design is the design value of eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (1 when K_c is
     the plant's K).
@@ -92,6 +94,7 @@ class NinodeConfig:
     integrator: str = 'rk4'
     dg_iterations: int = 12
     design_stiffness: tuple[float, ...] = ()
+    jr_rank: int = dataclasses.field(default=0, metadata={'omitted_at_default': True})
 
     def __post_init__(self):
         if self.n < 1:
@@ -112,6 +115,8 @@ class NinodeConfig:
                 raise ValueError(f'ninode config: {name} = {value} must be > 1 (ratio of upper to lower bound)')
         if self.z_dim < 0:
             raise ValueError(f'ninode config: z_dim = {self.z_dim} must be >= 0')
+        if not 0 <= self.jr_rank <= self.m:
+            raise ValueError(f'ninode config: jr_rank = {self.jr_rank} must be 0 (full) or in 1..m = {self.m}')
         if self.dg_iterations < 1:
             raise ValueError(f'ninode config: dg_iterations = {self.dg_iterations} must be >= 1')
         check_integrator(self.integrator, 'ninode')
@@ -143,9 +148,10 @@ class NinodeConfig:
         return BiLipConfig(self.m, self.widths, self.depth, self.mu_hi0 / self.tau_c, self.mu_hi0, self.activation)
 
     def jr_config(self) -> MLPConfig:
-        """One MLP for both, m^2 outputs as an m x m matrix: its strictly upper part gives U (J2 = U - U^T), the rest
-        L (R2 = L L^T + eps I)."""
-        return MLPConfig(self.m + self.z_dim, self.jr_hidden, self.m * self.m, 'tanh')
+        """One MLP for both: m^2 outputs as an m x m matrix, whose strictly upper part gives U (J2 = U - U^T) and the
+        rest L (R2 = L L^T + eps I); with jr_rank = r, 3 m r outputs as three m x r factors A, B, L."""
+        outputs = self.m * self.m if self.jr_rank == 0 else 3 * self.m * self.jr_rank
+        return MLPConfig(self.m + self.z_dim, self.jr_hidden, outputs, 'tanh')
 
     @property
     def state_dim(self) -> int:
@@ -216,15 +222,35 @@ def potential(config: NinodeConfig, explicit: dict, x2, q):
     return storage(config, explicit, x2) - q @ output(config, explicit, x2)
 
 
+def default_jr_rank(m: int) -> int:
+    """The jr_rank `ninode init` gives a controller of state size m: full (0, the paper's) up to m = 16, rank 4
+    above, where m^2 outputs would dominate the weights (m = 200: 1.3 M of them) and the parameter file."""
+    return 0 if m <= 16 else 4
+
+
 def structure_matrices(config: NinodeConfig, explicit: dict, x2, z=None):
-    """(J2, R2) at (x2, z): J2 = -J2^T, R2 = R2^T >= eps I, entries bounded by j_bound and m r_bound^2 + eps."""
+    """(J2, R2) at (x2, z): J2 = -J2^T, R2 = R2^T >= eps I, entries bounded by j_bound and k r_bound^2 + eps (k = m,
+    or jr_rank). Full rank (jr_rank 0): U, L from the m x m output. Rank r: J2 = A B^T - B A^T with the entries of A
+    and B bounded by sqrt(j_bound / 2r), R2 = L L^T + eps I with L m x r -- the same structure at 3 m r outputs."""
     z = extra_input(z, config.z_dim, 'ninode')
-    m = config.m
+    m, rank = config.m, config.jr_rank
     features = x2 if z is None else jnp.concatenate([x2, z])
-    raw = mlp.apply(config.jr_config(), explicit['jr'], features).reshape(m, m)
-    upper = jnp.triu(config.j_bound * jnp.tanh(raw), 1)   # the m(m-1)/2 entries above the diagonal
-    lower = jnp.tril(config.r_bound * jnp.tanh(raw))       # the m(m+1)/2 entries on and below it
-    return upper - upper.T, lower @ lower.T + config.eps * jnp.eye(m)
+    raw = jnp.tanh(mlp.apply(config.jr_config(), explicit['jr'], features))
+    if rank == 0:
+        raw = raw.reshape(m, m)
+        upper = jnp.triu(config.j_bound * raw, 1)   # the m(m-1)/2 entries above the diagonal
+        lower = jnp.tril(config.r_bound * raw)      # the m(m+1)/2 entries on and below it
+        return upper - upper.T, lower @ lower.T + config.eps * jnp.eye(m)
+    factor = math.sqrt(config.j_bound / (2 * rank))
+    a, b, lower = factor * raw[:m * rank], factor * raw[m * rank:2 * m * rank], config.r_bound * raw[2 * m * rank:]
+    product = a.reshape(m, rank) @ b.reshape(m, rank).T
+    rows, columns = np.triu_indices(m, 1)
+    # The entries above the diagonal once, scattered with both signs: XLA fuses A B^T - B A^T into multiply-adds that
+    # round differently on the two sides of the diagonal, and J2 would be skew only to rounding.
+    above = product[rows, columns] - product[columns, rows]
+    j2 = jnp.zeros((m, m)).at[rows, columns].set(above).at[columns, rows].set(-above)
+    lower = lower.reshape(m, rank)
+    return j2, lower @ lower.T + config.eps * jnp.eye(m)
 
 
 def vector_field(config: NinodeConfig, explicit: dict, x2, q, z=None):

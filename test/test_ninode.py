@@ -50,6 +50,20 @@ def test_structure_matrices_are_skew_and_dissipative_at_random_states_and_inputs
     assert np.abs(j2).max() <= params.config.j_bound   # bounded outputs
 
 
+@pytest.mark.parametrize('jr_rank', [0, 2])
+def test_the_vector_fields_product_is_the_structure_matrices_and_dissipates(jr_rank):
+    """structure_times (what the vector field uses; O(m k) for rank k) is [J2 - R2] v to rounding, and
+    v^T [J2 - R2] v <= -eps |v|^2 for it too."""
+    params = random_prepared(4, 1.0, jr_rank=jr_rank)
+    x2s, vs = random_points(5, 50, 6, 3.0), random_points(6, 50, 6, 3.0)
+    product = jax.jit(jax.vmap(lambda x, v: ninode.structure_times(params.config, params.explicit, x, v)))(x2s, vs)
+    j2, r2 = structure_at(params, x2s, jnp.zeros((50, 0)))
+    expected = np.einsum('bij,bj->bi', np.asarray(j2) - np.asarray(r2), np.asarray(vs))
+    np.testing.assert_allclose(np.asarray(product), expected, rtol=0, atol=1e-14 * np.abs(expected).max())
+    dissipation = np.einsum('bi,bi->b', np.asarray(vs), np.asarray(product))
+    assert np.all(dissipation <= -params.config.eps * np.sum(np.asarray(vs) ** 2, axis=1) * (1 - 1e-12))
+
+
 def test_storage_output_and_field_vanish_exactly_at_the_origin():
     raw = random_ninode(3, 1.0, activation='softplus')   # softplus(0) != 0 and random biases: B(0) != 0
     params = PREPARE(raw)

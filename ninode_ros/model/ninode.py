@@ -228,35 +228,56 @@ def default_jr_rank(m: int) -> int:
     return 0 if m <= 16 else 4
 
 
-def structure_matrices(config: NinodeConfig, explicit: dict, x2, z=None):
-    """(J2, R2) at (x2, z): J2 = -J2^T, R2 = R2^T >= eps I, entries bounded by j_bound and k r_bound^2 + eps (k = m,
-    or jr_rank). Full rank (jr_rank 0): U, L from the m x m output. Rank r: J2 = A B^T - B A^T with the entries of A
-    and B bounded by sqrt(j_bound / 2r), R2 = L L^T + eps I with L m x r -- the same structure at 3 m r outputs."""
+def _jr_outputs(config: NinodeConfig, explicit: dict, x2, z):
+    """tanh of the J/R MLP's outputs at (x2, z): m^2 of them, or 3 m k for jr_rank k."""
     z = extra_input(z, config.z_dim, 'ninode')
-    m, rank = config.m, config.jr_rank
     features = x2 if z is None else jnp.concatenate([x2, z])
-    raw = jnp.tanh(mlp.apply(config.jr_config(), explicit['jr'], features))
-    if rank == 0:
+    return jnp.tanh(mlp.apply(config.jr_config(), explicit['jr'], features))
+
+
+def _low_rank_factors(config: NinodeConfig, raw):
+    """(A, B, L), each m x k, from the 3 m k outputs of a jr_rank = k MLP: J2 = A B^T - B A^T, R2 = L L^T + eps I."""
+    m, rank = config.m, config.jr_rank
+    factor = math.sqrt(config.j_bound / (2 * rank))
+    a, b, lower = raw.reshape(3, m, rank)
+    return factor * a, factor * b, config.r_bound * lower
+
+
+def structure_matrices(config: NinodeConfig, explicit: dict, x2, z=None):
+    """(J2, R2) at (x2, z): J2 = -J2^T exactly, R2 = R2^T >= eps I, entries bounded by j_bound and k r_bound^2 + eps
+    (k = m, or jr_rank). Full rank (jr_rank 0): U, L from the m x m output. Rank k: J2 = A B^T - B A^T with the
+    entries of A and B bounded by sqrt(j_bound / 2k), R2 = L L^T + eps I with L m x k (docs/model.md §3.8)."""
+    m = config.m
+    raw = _jr_outputs(config, explicit, x2, z)
+    if config.jr_rank == 0:
         raw = raw.reshape(m, m)
         upper = jnp.triu(config.j_bound * raw, 1)   # the m(m-1)/2 entries above the diagonal
         lower = jnp.tril(config.r_bound * raw)      # the m(m+1)/2 entries on and below it
         return upper - upper.T, lower @ lower.T + config.eps * jnp.eye(m)
-    factor = math.sqrt(config.j_bound / (2 * rank))
-    a, b, lower = factor * raw[:m * rank], factor * raw[m * rank:2 * m * rank], config.r_bound * raw[2 * m * rank:]
-    product = a.reshape(m, rank) @ b.reshape(m, rank).T
+    a, b, lower = _low_rank_factors(config, raw)
+    product = a @ b.T
     rows, columns = np.triu_indices(m, 1)
     # The entries above the diagonal once, scattered with both signs: XLA fuses A B^T - B A^T into multiply-adds that
     # round differently on the two sides of the diagonal, and J2 would be skew only to rounding.
     above = product[rows, columns] - product[columns, rows]
     j2 = jnp.zeros((m, m)).at[rows, columns].set(above).at[columns, rows].set(-above)
-    lower = lower.reshape(m, rank)
     return j2, lower @ lower.T + config.eps * jnp.eye(m)
+
+
+def structure_times(config: NinodeConfig, explicit: dict, x2, vector, z=None):
+    """[J2 - R2](x2, z) @ vector, what the vector field needs. For jr_rank k it never forms J2 or R2: A (B^T v) -
+    B (A^T v) - L (L^T v) - eps v costs O(m k), not O(m^2); equal to structure_matrices' product to rounding, and
+    v^T [J2 - R2] v <= -eps |v|^2 holds as for the matrices (its J2 part is (A^T v).(B^T v) - (B^T v).(A^T v))."""
+    if config.jr_rank == 0:
+        j2, r2 = structure_matrices(config, explicit, x2, z)
+        return (j2 - r2) @ vector
+    a, b, lower = _low_rank_factors(config, _jr_outputs(config, explicit, x2, z))
+    return a @ (b.T @ vector) - b @ (a.T @ vector) - lower @ (lower.T @ vector) - config.eps * vector
 
 
 def vector_field(config: NinodeConfig, explicit: dict, x2, q, z=None):
     """x2' = [J2 - R2](x2, z) grad_x2 Phi(x2, q) (continuous time)."""
-    j2, r2 = structure_matrices(config, explicit, x2, z)
-    return (j2 - r2) @ jax.grad(potential, argnums=2)(config, explicit, x2, q)
+    return structure_times(config, explicit, x2, jax.grad(potential, argnums=2)(config, explicit, x2, q), z)
 
 
 def step(config: NinodeConfig, explicit: dict, x2, q, z, h):

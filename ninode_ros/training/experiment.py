@@ -13,7 +13,8 @@ v0 = r * its initial_velocities (the paper's chain has (1, 2, 3) and 0), h = its
 * lqr_full_state: discrete LQR on the linearised plant (lqr.linearise: the Jacobians of plant_step at the origin;
   sees q and qdot), run on the nonlinear plant; uncertified;
 * lqg_output_feedback: the same LQR gain on a steady-state Kalman filter's estimate from the measured q only (the
-  NINODE's information; the observer starts from x_hat = 0, lqg.py), run on the nonlinear plant; uncertified;
+  NINODE's information; the observer starts from x_hat = 0, its measurement noise tuned per r over decades,
+  lqg.tuned_lqg), run on the nonlinear plant; uncertified;
 * open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
 * zero: no control.
 
@@ -141,9 +142,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
 
     # references: zero control, LQR, LQG, open-loop optimum
     solution = lqr.solve_lqr(arrays)
-    lqg_solution = lqg.design_lqg(arrays, lqr_solution=solution)
     lqr_radius = lqg.spectral_radius(lqr.closed_loop_matrix(solution))
-    observer_radius = lqg.spectral_radius(lqg.observer_matrix(lqg_solution))
     timings['open_loop_seconds'] = 0.0
     horizon = plan.horizon
     for r in plan.r_values:
@@ -153,10 +152,12 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         lqr_traj = lqr.lqr_rollout_jit(solution, arrays, q0, v0, n_steps=horizon)
         add_row(r, 'lqr_full_state', objective.cost(lqr_traj), objective.q_final_ratio(lqr_traj, q0),
                 spectral_radius=lqr_radius)
+        lqg_solution, _ = lqg.tuned_lqg(arrays, q0, v0, horizon, lqr_solution=solution)
         lqg_traj = lqg.lqg_rollout_jit(lqg_solution, arrays, q0, v0, n_steps=horizon)
         estimate_error = np.asarray(lqg_traj.x2[-1]) - np.concatenate([lqg_traj.q[-1], lqg_traj.v[-1]])
         add_row(r, 'lqg_output_feedback', objective.cost(lqg_traj), objective.q_final_ratio(lqg_traj, q0),
-                certified=None, spectral_radius=lqr_radius, observer_spectral_radius=observer_radius,
+                certified=None, spectral_radius=lqr_radius,
+                observer_spectral_radius=lqg.spectral_radius(lqg.observer_matrix(lqg_solution)),
                 final_estimate_error=float(np.linalg.norm(estimate_error)),
                 process_noise=float(lqg_solution.process_noise[n, n]),
                 measurement_noise=float(lqg_solution.measurement_noise[0, 0]))

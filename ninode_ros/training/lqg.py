@@ -9,7 +9,8 @@ y_k = C x_k = q_k:
   L = Pi C^T (C Pi C^T + V)^-1.
 
 Defaults: W = process_noise * diag(0 on q, I on qdot) (the unknown forces act on the velocities), V =
-measurement_noise * I on q, process_noise = 1, measurement_noise = 1e-4. On the paper chain (and the 3-link arm)
+measurement_noise * I on q, process_noise = 1, measurement_noise = 1e-4. The experiment tunes V per initial state
+over decades 1e-6 ... 1e4 (`tuned_lqg`), as an engineer would tune the filter. On the paper chain (and the 3-link arm)
 this observer's error contracts by ~0.74 (0.78) per 2 ms step while the LQR loop contracts by 0.997 (0.994): the
 observer is ~100 (~40) times faster than the closed loop it serves, without being dead-beat.
 
@@ -118,3 +119,26 @@ def lqg_rollout(solution: LQGSolution, arrays, q0, v0, n_steps: int) -> Trajecto
 
 
 lqg_rollout_jit = jax.jit(lqg_rollout, static_argnames=('n_steps',))
+
+# The measurement noise levels an experiment tries (decades 1e-6 ... 1e4, the default among them).
+MEASUREMENT_NOISE_GRID = tuple(10.0 ** k for k in range(-6, 5))
+
+
+def tuned_lqg(arrays, q0, v0, n_steps: int, lqr_solution: lqr.LQRSolution | None = None,
+              grid=MEASUREMENT_NOISE_GRID, cost=None) -> tuple[LQGSolution, float]:
+    """(design, J): of the designs for each measurement noise V of `grid` (process noise the default), the one whose
+    rollout from (q0, v0) over n_steps has the lowest finite J -- the observer tuned for that initial state, as the
+    trained controllers are trained for theirs. From x_hat = 0 a fast observer (small V) peaks: its first velocity
+    estimates are the jump of the position estimate over one step. cost: Trajectory -> J (objective.cost's default)."""
+    from ninode_ros.model import objective
+    cost = objective.cost if cost is None else cost
+    solution = lqr.solve_lqr(arrays) if lqr_solution is None else lqr_solution
+    best = None
+    for measurement_noise in grid:
+        design = design_lqg(arrays, measurement_noise=measurement_noise, lqr_solution=solution)
+        value = float(cost(lqg_rollout_jit(design, arrays, q0, v0, n_steps=n_steps)))
+        if np.isfinite(value) and (best is None or value < best[1]):
+            best = (design, value)
+    if best is None:
+        raise ValueError('LQG: every measurement noise of the grid gives a non-finite cost from this initial state')
+    return best

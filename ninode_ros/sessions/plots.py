@@ -22,8 +22,10 @@ STYLES = {'ninode': dict(color='C3', marker='o'), 'linear_ni': dict(color='C0', 
           'lqr_full_state': dict(color='0.5', marker='+', linestyle=':')}
 
 
-def plot_trajectories(path, h: float, q0, trajectories: dict, r: float, first_seconds: float = 4.0) -> None:
-    """trajectories: {label: q array (N, n) of positions after each step}; q0 is prepended (t = 0)."""
+def plot_trajectories(path, h: float, q0, trajectories: dict, r: float, first_seconds: float = 4.0,
+                      unit: str = 'm') -> None:
+    """trajectories: {label: q array (N, n) of positions after each step}; q0 is prepended (t = 0); unit: of the
+    positions on the axes ('m' for the chain; an MJCF plant's joints may be hinges, in rad)."""
     names = list(trajectories)
     fig, axes = plt.subplots(len(names), 2, figsize=(11, 3.2 * len(names)), squeeze=False)
     for row, name in enumerate(names):
@@ -36,13 +38,13 @@ def plot_trajectories(path, h: float, q0, trajectories: dict, r: float, first_se
         ax.axhline(0.0, color='0.6', linewidth=0.8)
         ax.set_title(f'{LABELS.get(name, name)}: positions (r = {r:g})')
         ax.set_xlabel('t [s]')
-        ax.set_ylabel('q [m]')
+        ax.set_ylabel(f'q [{unit}]')
         ax.legend(loc='upper right')
         ax = axes[row, 1]
         ax.semilogy(t, np.maximum(np.linalg.norm(q, axis=1), 1e-300), color=STYLES.get(name, {}).get('color'))
         ax.set_title(f'{LABELS.get(name, name)}: |q| (log scale)')
         ax.set_xlabel('t [s]')
-        ax.set_ylabel('|q| [m]')
+        ax.set_ylabel(f'|q| [{unit}]')
         ax.grid(True, which='both', alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -50,8 +52,9 @@ def plot_trajectories(path, h: float, q0, trajectories: dict, r: float, first_se
 
 
 def plot_cost_vs_r(path, rows: list[dict], controllers=('ninode', 'linear_ni', 'ppf', 'lstm', 'open_loop_optimum'),
-                   extra=('lqr_full_state',)) -> None:
-    """Final J against r (log-log) for each controller, and J / J(open-loop optimum) against r."""
+                   extra=('lqr_full_state',), direction=(1.0, 2.0, 3.0)) -> None:
+    """Final J against r (log-log) for each controller, and J / J(open-loop optimum) against r; direction: the q0 of
+    r = 1 (the axis label says q0 = r direction, shortened past six entries)."""
     def series(name):
         chosen = sorted((row['r'], row['J']) for row in rows if row['controller'] == name)
         return np.array([c[0] for c in chosen]), np.array([c[1] for c in chosen])
@@ -68,7 +71,8 @@ def plot_cost_vs_r(path, rows: list[dict], controllers=('ninode', 'linear_ni', '
             ratio = np.array([jj / bound_j[np.flatnonzero(bound_r == rr)[0]] for rr, jj in zip(r, j)
                               if rr in bound_r])
             ax_ratio.loglog([rr for rr in r if rr in bound_r], ratio, label=LABELS.get(name, name), **style)
-    ax_j.set_xlabel('r (q0 = r (1, 2, 3))')
+    shown = ', '.join(f'{float(x):g}' for x in list(direction)[:6]) + (', ...' if len(direction) > 6 else '')
+    ax_j.set_xlabel(f'r (q0 = r ({shown}))')
     ax_j.set_ylabel('final J')
     ax_j.set_title('final cost after training')
     ax_j.grid(True, which='both', alpha=0.3)

@@ -41,7 +41,7 @@ from ninode_ros.model import controllers, objective
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
 from ninode_ros.training import closed_loop, engine, lqg, lqr, open_loop
-from plant_sim.chain import PlantDescriptionError, paper_chain
+from plant_sim.chain import ChainDescription, PlantDescriptionError, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
@@ -328,8 +328,10 @@ def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories,
     direction = engine.paper_direction(chain.n) if direction is None else np.asarray(direction, float)
     q0 = plan.trajectory_r * direction
     shown = {k: trajectories[k] for k in ('lstm', 'ninode') if k in trajectories}
+    unit = 'm' if isinstance(chain, ChainDescription) else 'm or rad'     # an MJCF plant's joints: slide or hinge
     if shown:
-        plots.plot_trajectories(out_dir / 'trajectories.png', chain.timestep, q0, shown, plan.trajectory_r)
-    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows, extra=('lqr_full_state', 'lqg_output_feedback'))
+        plots.plot_trajectories(out_dir / 'trajectories.png', chain.timestep, q0, shown, plan.trajectory_r, unit=unit)
+    plots.plot_cost_vs_r(out_dir / 'cost_vs_r.png', rows, extra=('lqr_full_state', 'lqg_output_feedback'),
+                         direction=direction)
 
 

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from ninode_ros.model import objective
 from ninode_ros.model.objective import Trajectory
 from ninode_ros.training import lqr
 from ninode_ros.training.closed_loop import simulate
@@ -130,7 +131,6 @@ def tuned_lqg(arrays, q0, v0, n_steps: int, lqr_solution: lqr.LQRSolution | None
     rollout from (q0, v0) over n_steps has the lowest finite J -- the observer tuned for that initial state, as the
     trained controllers are trained for theirs. From x_hat = 0 a fast observer (small V) peaks: its first velocity
     estimates are the jump of the position estimate over one step. cost: Trajectory -> J (objective.cost's default)."""
-    from ninode_ros.model import objective
     cost = objective.cost if cost is None else cost
     solution = lqr.solve_lqr(arrays) if lqr_solution is None else lqr_solution
     best = None

@@ -6,7 +6,8 @@
    wall time from unpausing the plant until it exits.
 2. controller tick compute time p50/p99: measured inside the node around the compiled step (the controller's exit
    summary), from the lockstep run.
-3. realtime on-time rate at 500 Hz and 1 kHz (plant timestep = controller period, real_time_factor 1) for --seconds
+3. the recorder's CPU per step in a realtime session at the plant's rate (plant + controller + recorder);
+4. realtime on-time rate at 500 Hz and 1 kHz (plant timestep = controller period, real_time_factor 1) for --seconds
    each, at normal priority and, where allowed, with the plant and the controller under `chrt -f 50`. Release j of
    the controller's steady-clock timer is on time if a tick starts and publishes its command before release j+1
    (a release without a tick is late).
@@ -122,6 +123,10 @@ def main() -> int:
         rate, _, cpu = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id,
                            record=True)
         print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s; {cpu_text(cpu)}')
+        steps = round(args.seconds / h)
+        _, s, cpu = run('rt_rec', folder, args.plant, controller, 'realtime', steps, h, domain_id, record=True)
+        print(f'realtime {1 / h:4.0f} Hz + recorder:    on time {100 * s["on_time_fraction"]:7.3f} %; '
+              f'{cpu_text(cpu)}   [target recorder <= 150 us]')
         for hz, target in ((500, '>= 99 %'), (1000, '>= 99.9 % with chrt')):
             timestep = 1.0 / hz
             plant_file = args.plant if abs(timestep - h) < 1e-12 else plant_with_timestep(folder, args.plant, timestep)

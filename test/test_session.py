@@ -77,27 +77,33 @@ def test_lockstep_session_reproduces_the_offline_rollout(ros_env, tmp_path, plan
     assert j_session == pytest.approx(j_offline, rel=1e-6)
 
 
-def rms_decay(q, steps_per_window):
-    """RMS |q| over the last window relative to the first (a phase-independent measure of convergence)."""
+def rms_decay(q, steps, window):
+    """RMS |q| over the last `window` steps relative to the first `window` (a phase-independent measure of
+    convergence); q[i] is the state at step steps[i] (increasing, gaps allowed)."""
     norms = np.linalg.norm(q, axis=1)
     rms = lambda x: float(np.sqrt(np.mean(x ** 2)))   # noqa: E731
-    return rms(norms[-steps_per_window:]) / rms(norms[:steps_per_window])
+    return rms(norms[steps > steps[-1] - window]) / rms(norms[steps < steps[0] + window])
 
 
 def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params, converging_controller):
     """10 s at 500 Hz, controller on its own steady-clock timer: |q| falls by the offline factor within 10 %.
-    On a slow, loaded day the recording can end early (4034-4979 of 5001 states on 2026-12-17: the recorder is
-    stopped before it drained its queue -- a recorder-speed problem, issue 15), so the decay is compared over the
-    states recorded, from the start, against the offline rollout over as many steps."""
+    The decay is compared at the steps recorded: on a slow, loaded machine the recorder can fall behind the 500 Hz
+    of its six topics and its queues overflow (3229 of 5001 states recorded in the CI run of 2026-12-18; the
+    recorder's speed is issue 15, its completeness at a rate it keeps up with is test_recorder's), so the test takes
+    each recorded state at its step (stamp / timestep) against the offline rollout's state at that step."""
     n_steps = 5000
     session, stdout = run_session(ros_env, tmp_path, plant_params, converging_controller, 'realtime')
     traj = offline(plant_params, converging_controller, n_steps)
+    offline_q = np.vstack([load_chain(plant_params).initial_positions, np.asarray(traj.q)])   # row k = step k
     js = session.joint_states
-    assert n_steps + 1 >= len(js) >= (n_steps + 1) // 2, stdout
-    assert np.all(np.diff(js.stamp_ns) == 2_000_000), 'the recorded states are not one prefix of the run'
-    predicted = rms_decay(np.asarray(traj.q)[:len(js) - 1], 500)
-    measured = rms_decay(js.positions[1:], 500)
-    print(f'RMS |q| last/first second: realtime session {measured:.4f}, offline {predicted:.4f}; {stdout}')
+    steps = js.stamp_ns // 2_000_000
+    assert np.all(js.stamp_ns % 2_000_000 == 0) and np.all(np.diff(steps) > 0), 'stamps are not distinct steps'
+    assert steps[0] == 0 and steps[-1] <= n_steps, stdout
+    assert len(js) >= (n_steps + 1) // 2, stdout
+    predicted = rms_decay(offline_q[steps], steps, 500)
+    measured = rms_decay(js.positions, steps, 500)
+    print(f'RMS |q| last/first second: realtime session {measured:.4f}, offline {predicted:.4f} '
+          f'({len(js)} of {steps[-1] + 1} states recorded); {stdout}')
     assert predicted < 0.5                        # the controller does bring the chain towards rest
     assert abs(measured - predicted) <= 0.1 * predicted
 

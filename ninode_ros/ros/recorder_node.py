@@ -29,6 +29,13 @@ record `ninode_session` holding the session description (custom_data) is written
 keeps it; on close the `rosbag2` record (BagMetadata v9 with the same custom_data) and the summary (statistics,
 indexes) follow.
 
+Taking messages: the executor never dispatches the recorder's subscriptions one message at a time (TakenInBatches);
+a steady-clock timer takes everything pending every DRAIN_PERIOD s (and before each flush and at close), one C call
+per message, and the subscriptions have no QoS event handlers (an event handler's status condition wakes the
+executor for every message that is not taken at once: measured, it kept the recorder's thread 100 % busy at 500 Hz).
+The recorder's CPU per session step fell from ~1 900 us to ~400 us (benchmarks/bench_nodes.py, docs/performance.md).
+log_time is the middleware's receive time, so a message that waits for the next take keeps its time.
+
 Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
 paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that
 finishes the chunk, writes it and its message indexes and flushes the stream -- and the file is fsync'ed. After
@@ -62,10 +69,13 @@ import sys
 import time
 from pathlib import Path
 
+from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 from rclpy.task import Future
 
 from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, RECORDER_NODE, TOPIC_TYPES
@@ -85,6 +95,7 @@ DEFAULT_FLUSH_PERIOD = 0.5
 MAX_FLUSH_PERIOD = 1.0
 DEFAULT_QUEUE_DEPTH = 1000
 DISCOVERY_PERIOD = 0.1
+DRAIN_PERIOD = 0.02               # s between batched takes of every subscription's pending messages
 RETIRE_PERIOD = 2.0               # s an old subscription stays after a resubscription (its pending messages)
 OVERLAP_MEMORY = 2 * RETIRE_PERIOD   # s the messages written during an overlap are remembered (duplicates)
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
@@ -133,6 +144,25 @@ def message_class(type_name: str):
         raise RecorderError(f'message type {type_name} is not installed ({e})') from None
 
 
+class TakenInBatches(CallbackGroup):
+    """The recorder's subscriptions: the executor never waits on or takes from them (Recorder.drain takes their
+    pending messages in batches, from a timer); their QoS event handlers run as in a reentrant group.
+
+    Why: a SingleThreadedExecutor spends ~100 us of Python per message it dispatches (it rebuilds its wait set every
+    time), six messages per session step -- more than the plant and the controller together, and on a loaded
+    machine more than the recorder gets: its subscription queues overflowed and messages were lost. One timer tick
+    every DRAIN_PERIOD takes everything pending with one C call per message."""
+
+    def can_execute(self, entity) -> bool:
+        return not isinstance(entity, Subscription)
+
+    def beginning_execution(self, entity) -> bool:
+        return self.can_execute(entity)
+
+    def ending_execution(self, entity) -> None:
+        pass
+
+
 class Recorder(Node):
 
     def __init__(self):
@@ -174,14 +204,17 @@ class Recorder(Node):
             raise RecorderError(str(e)) from None
         self.session = SessionWriter(output or self._free_default_output(), custom_data)
         self.subscribed: dict[str, tuple] = {}      # name -> (subscription, channel id, subscribed QoS)
+        self.channel_of: dict[object, int] = {}     # subscription (current or retiring) -> its channel id
         self.session_filters: dict[int, object] = {}   # channel id -> of_session(bytes) (session_id set only)
         self.foreign: dict[int, int] = {}           # channel id -> messages of other sessions dropped
         self.retiring: list[tuple[float, object]] = []   # (steady time to destroy at, old subscription)
         self.overlaps: dict[int, tuple] = {}        # channel id -> (steady end, keys written) while two
                                                     # subscriptions of the channel may deliver one message
         self._warned_types: set[tuple[str, str]] = set()
+        self.taken_in_batches = TakenInBatches()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(flush_period, self.session.flush, clock=steady)
+        self.create_timer(DRAIN_PERIOD, self.drain, clock=steady)
+        self.create_timer(flush_period, self.flush, clock=steady)
         self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
         self.get_logger().info(f'recording {sorted(self.wanted)} to {self.session.path}')
         self.discover()
@@ -235,10 +268,32 @@ class Recorder(Node):
                     self._subscribe(name, type_name, channel_id, qos)
         self._retire(time.monotonic())
 
+    def drain(self) -> None:
+        """Take and record every message pending on every subscription (current and retiring), oldest subscription
+        first, each one's messages in the order they arrived."""
+        for subscription in [s for _, s in self.retiring] + [s for s, _, _ in self.subscribed.values()]:
+            channel_id = self.channel_of[subscription]
+            with subscription.handle:
+                while True:
+                    taken = subscription.handle.take_message(subscription.msg_type, True)
+                    if taken is None:
+                        break
+                    self.on_message(channel_id, *taken)
+
+    def flush(self) -> None:
+        """Record what is pending, then end the chunk in progress and fsync (SessionWriter.flush)."""
+        self.drain()
+        self.session.flush()
+
     def _retire(self, now: float) -> None:
-        """Destroy the old subscriptions whose RETIRE_PERIOD is over; forget overlaps older than OVERLAP_MEMORY."""
+        """Destroy the old subscriptions whose RETIRE_PERIOD is over (their pending messages recorded first); forget
+        overlaps older than OVERLAP_MEMORY."""
+        if self.retiring and self.retiring[0][0] <= now:
+            self.drain()
         while self.retiring and self.retiring[0][0] <= now:
-            self.destroy_subscription(self.retiring.pop(0)[1])
+            subscription = self.retiring.pop(0)[1]
+            del self.channel_of[subscription]
+            self.destroy_subscription(subscription)
         for channel_id in [c for c, (end, _) in self.overlaps.items() if end <= now]:
             del self.overlaps[channel_id]
 
@@ -253,8 +308,11 @@ class Recorder(Node):
 
     def _subscribe(self, name: str, type_name: str, channel_id: int, qos: QoSProfile) -> None:
         subscription = self.create_subscription(message_class(type_name), name,
-                                                functools.partial(self.on_message, channel_id), qos, raw=True)
+                                                functools.partial(self.on_message, channel_id), qos, raw=True,
+                                                callback_group=self.taken_in_batches,
+                                                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self.subscribed[name] = (subscription, channel_id, qos)
+        self.channel_of[subscription] = channel_id
         self.get_logger().info(f'{name} ({type_name}): subscribed {qos.reliability.short_key}, '
                                f'{qos.durability.short_key}')
 
@@ -294,6 +352,8 @@ class Recorder(Node):
         return out
 
     def close(self) -> None:
+        if self.context.ok():
+            self.drain()
         counts = {t.name: self.session.message_count(cid) for cid, t in self.session.topics.items()}
         foreign = {self.session.topics[cid].name: n for cid, n in self.foreign.items()}
         self.session.add_closing_custom_data(self.controller_custom_data())

@@ -29,12 +29,12 @@ record `ninode_session` holding the session description (custom_data) is written
 keeps it; on close the `rosbag2` record (BagMetadata v9 with the same custom_data) and the summary (statistics,
 indexes) follow.
 
-Taking messages: the executor never dispatches the recorder's subscriptions one message at a time (TakenInBatches);
-a steady-clock timer takes everything pending every DRAIN_PERIOD s (and before each flush and at close), one C call
-per message, and the subscriptions have no QoS event handlers (an event handler's status condition wakes the
-executor for every message that is not taken at once: measured, it kept the recorder's thread 100 % busy at 500 Hz).
-The recorder's CPU per session step fell from ~1 900 us to ~400 us (benchmarks/bench_nodes.py, docs/performance.md).
-log_time is the middleware's receive time, so a message that waits for the next take keeps its time.
+Taking messages: the executor never dispatches the recorder's subscriptions one message at a time (TakenInBatches)
+and they have no QoS event handlers (an event handler's status condition wakes the executor for every message not
+taken at once: measured, it kept the recorder's thread 100 % busy at 500 Hz). A steady-clock timer takes everything
+pending every DRAIN_PERIOD s (and before each flush and at close), one C call per message, in arrival order per topic.
+log_time is the middleware's receive time, so a message that waits for the next take keeps its time. The recorder's
+CPU per session step: docs/performance.md (a taking thread of its own instead of the timer measured no cheaper).
 
 Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
 paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that

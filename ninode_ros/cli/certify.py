@@ -1,7 +1,9 @@
-"""`ninode certify CONTROLLER.yaml --plant PLANT.yaml`: print the controller's certificate against the plant.
+"""`ninode certify CONTROLLER.yaml --plant PLANT.yaml | --family FAMILY.yaml`: print the controller's certificate
+against the plant, or against every member of a plant family (plant_sim.family: the certificate against the family's
+softest member, whose stiffness matrix is the Loewner minimum of the family's, holds for every member).
 
-Exit status: 0 when the certificate holds; 1 when it does not (or the controller family has none); 2 when a file is
-unreadable or malformed.
+Exit status: 0 when the certificate holds (for every member of the family); 1 when it does not (or the controller
+family has none); 2 when a file is unreadable or malformed.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from ninode_ros.model.certificate import certificate, describe
 from ninode_ros.model.jax_config import configure_jax
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.family import load_family, softest_member
 from plant_sim.plant_file import load_plant
 
 EXIT_HOLDS, EXIT_FAILS, EXIT_BAD_FILE = 0, 1, 2
@@ -19,14 +22,18 @@ EXIT_HOLDS, EXIT_FAILS, EXIT_BAD_FILE = 0, 1, 2
 
 def add_arguments(parser) -> None:
     parser.add_argument('controller', help='controller parameter file (ninode init / ninode train output)')
-    parser.add_argument('--plant', required=True, help='plant parameter file (node plant, namespace chain)')
+    plant = parser.add_mutually_exclusive_group(required=True)
+    plant.add_argument('--plant', help='plant parameter file (node plant: chain.* or model.*)')
+    plant.add_argument('--family', help='plant family file (node plant_family: a nominal plant and ranges); the '
+                       'certificate must hold for every member')
 
 
 def run(args) -> int:
     configure_jax()
 
     try:
-        chain = load_plant(args.plant)
+        family = load_family(args.family) if args.family else None
+        chain = softest_member(family) if family else load_plant(args.plant)
         params, metadata = load_controller(args.controller)
     except (PlantDescriptionError, ControllerFileError) as e:
         print(f'ninode certify: {e}', file=sys.stderr)
@@ -38,22 +45,30 @@ def run(args) -> int:
     eta = plant_eta(chain)
     cert = certificate(params, eta, plant_stiffness(chain))
     print(f'controller: {args.controller} (kind {params.kind}, content hash {metadata["content_hash"][:16]})')
-    same_plant = metadata['plant_hash'] == chain.content_hash()
-    print(f'plant:      {args.plant} (content hash {chain.content_hash()[:16]}; '
-          f'{"the" if same_plant else "not the"} plant the controller was saved with)')
+    if family is None:
+        same_plant = metadata['plant_hash'] == chain.content_hash()
+        print(f'plant:      {args.plant} (content hash {chain.content_hash()[:16]}; '
+              f'{"the" if same_plant else "not the"} plant the controller was saved with)')
+    else:
+        k_low, k_high = family.scale['k_linear']
+        print(f'family:     {args.family} (nominal plant {family.plant_file}; k_linear x [{k_low:g}, {k_high:g}]; '
+              'checked against its softest member, k_linear x '
+              f'{k_low:g}: every member\'s eta and eta_S are at least that member\'s)')
     if cert is None:
         print(f'eta = {eta:.6f}')
         print(f'no certificate: a {params.kind} controller has no stability guarantee')
         return EXIT_FAILS
     name = cert.constant
     if name != 'eta':
-        print(f'eta    = {eta:.6f}   (the plant\'s; this stiffness-scaled NINODE is checked against {name})')
+        whose = 'family' if family else 'plant'
+        print(f'eta    = {eta:.6f}   (the {whose}\'s; this stiffness-scaled NINODE is checked against {name})')
     print(f'{name:<6} = {cert.eta:.6f}')
     print(f'gamma  = {cert.gamma:.6f}')
     print(f'mu_hi  = {cert.mu_hi:.6f}')
     print(f'margin = {cert.margin:.6f}   (1 - mu_hi / (sqrt({name}) gamma))')
     if cert.holds:
-        print('certificate holds: the closed loop is globally asymptotically stable')
+        print('certificate holds: the closed loop is globally asymptotically stable'
+              + (' for every member of the family' if family else ''))
         return EXIT_HOLDS
     print(f'certificate FAILS: mu_hi >= sqrt({name}) gamma ({describe(cert)})', file=sys.stderr)
     print('certificate fails')

@@ -26,6 +26,12 @@ ROS_FIXTURES = {'ros_env', 'recorded', 'report', 'perturbed_session'}
 # Tests that start no ROS process but take about a second or more (compiling JAX, training, generated hostile
 # cases): `pytest -m "not ros" --durations=0` on the 2-core machine, 2026-12-15. Parametrized tests by function.
 SLOW_TESTS = {
+    # 6-15 s on 2026-12-18 (plant families: a vmapped closed loop per test)
+    'test/test_robustness.py::test_each_members_values_are_the_rollout_of_that_member',
+    'test/test_robustness.py::test_members_outside_the_certificate_are_reported_apart',
+    'test/test_robustness.py::test_a_controller_for_another_plant_size_is_refused',
+    'test/test_plant_family.py::test_certify_family_refuses_a_controller_the_softest_member_breaks',
+    'test/test_plant_family.py::test_a_controller_certified_for_the_family_keeps_w_non_increasing_on_100_members',
     # about 1.5 s or more on 2026-12-18 (added with the MJCF plants)
     'test/test_closed_loop.py::test_linearisation_is_the_jacobian_of_plant_step_at_the_origin',
     'test/test_tree_dynamics.py::test_mass_matrix_of_the_3_mass_chain_equals_mj_full_m',

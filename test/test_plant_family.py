@@ -1,14 +1,16 @@
 """Plant families (plant_sim.family): the family's certificate constants are exact minima over its members, and
 `ninode certify --family` holds only when the certificate holds for every member."""
+import jax
 import numpy as np
 import pytest
 
 from ninode_ros.cli import main
-from ninode_ros.model import ninode
-from plant_sim.dynamics import plant_eta, plant_stiffness
+from ninode_ros.model import certified_loop, controllers, ninode
+from ninode_ros.training.robustness import stacked_chains
+from plant_sim.dynamics import ChainArrays, plant_eta, plant_stiffness
 from plant_sim.family import FamilyError, load_family, sample_members, softest_member
 
-from support import REPO
+from support import DG, REPO, SMALL
 
 
 def family_file(tmp_path, body: str, name: str = 'family.yaml'):
@@ -110,3 +112,23 @@ def test_malformed_family_files_are_refused_with_one_line(tmp_path, body, messag
     assert main(['certify', str(controller), '--family', str(path)]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_controller_certified_for_the_family_keeps_w_non_increasing_on_100_members(tmp_path):
+    """The theorem for every member at once: a discrete-gradient NINODE certified against eta_family, on 100 random
+    members of a family with masses, springs and cubic springs spread (the exactly dissipative loop of
+    docs/model.md §7.5, vmapped over the members): W never rises beyond solver tolerance and falls for each."""
+    path = family_file(tmp_path, f'{nominal_plant_line()}\nseed: 11\nscale:\n  masses: [0.5, 2.0]\n'
+                                 '  k_linear: [0.8, 2.0]\n  k_cubic: [0.0, 3.0]')
+    family = load_family(path)
+    eta_family = plant_eta(softest_member(family))
+    params = controllers.init_controller('ninode', {'n': 3, **SMALL, **DG}, 2, eta_family)
+    assert controllers.certificate(params, eta_family).holds
+    chains = stacked_chains(sample_members(family, 100))
+    q0, v0 = jax.numpy.array([1.0, 2.0, 3.0]), jax.numpy.zeros(3)
+    run = jax.jit(jax.vmap(lambda chain: certified_loop.dissipative_rollout(params, chain, q0, v0, 1500, 0.002),
+                           in_axes=(ChainArrays(0, 0, 0, 0, None),)))
+    w = np.asarray(run(chains)[3])
+    assert w.shape == (100, 1501)
+    assert np.all(np.diff(w, axis=1).max(axis=1) <= 1e-9 * w[:, 0])
+    assert np.all(w[:, -1] < w[:, 0])      # an untrained controller dissipates slowly, but it does

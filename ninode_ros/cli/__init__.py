@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     'session': ('ninode_ros.cli.session', 'run plant, controller and recorder as ROS 2 processes'),
     'replay': ('ninode_ros.cli.replay', 'replay a recorded session, or verify its commands offline'),
     'analyze': ('ninode_ros.cli.analyze', 'report and plots for recorded sessions'),
+    'robustness': ('ninode_ros.cli.robustness', 'controllers on sampled members of a plant family'),
     'demo': ('ninode_ros.cli.demo', 'the package demo (make demo)'),
 }
 

@@ -4,8 +4,11 @@
   4 s; right, |q(t)| on a log scale over the whole horizon.
 * `plot_cost_vs_r`: the final J of each trained controller and the open-loop lower bound against r, log-log (the
   paper's Fig. 4), and J / J_lower_bound against r.
+* `plot_robustness`: `ninode robustness`'s distributions over a family's members.
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import matplotlib
 
@@ -89,4 +92,28 @@ def plot_cost_vs_r(path, rows: list[dict], controllers=('ninode', 'linear_ni', '
         ax.minorticks_off()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_robustness(path, results: dict) -> None:
+    """Histograms of J, |q(T)|/|q0| and the convergence rate over a family's members, one colour per controller
+    (results: name -> training.robustness.family_metrics dict)."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    panels = (('J', 'J', True), ('q_ratio', '|q(T)| / |q0|', True), ('rate', 'convergence rate (1/s)', False))
+    for ax, (key, label, log) in zip(axes, panels):
+        for name, r in results.items():
+            values = np.asarray(r[key], float)
+            values = values[np.isfinite(values) & ((values > 0) if log else True)]
+            if values.size == 0:
+                continue
+            bins = (np.geomspace(values.min(), values.max() * 1.0001 + 1e-300, 30) if log and values.min() > 0
+                    else 30)
+            ax.hist(values, bins=bins, histtype='step', label=Path(str(name)).stem)
+        if log:
+            ax.set_xscale('log')
+        ax.set_xlabel(label)
+        ax.set_ylabel('members')
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,5 +1,6 @@
 """Training by gradient descent through a differentiable closed loop, baselines, the paper's experiment, offline
-training and plant identification from recordings. Uses model/, files/ and sessions/ (recordings); no ROS."""
+training, plant identification from recordings, and controllers on a plant family's members (robustness). Uses
+model/, files/ and sessions/ (recordings); no ROS."""
 from ninode_ros._lazy import lazy_exports
 
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
@@ -9,4 +10,5 @@ __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     'fine_tune_from_sessions': 'offline', 'OfflineTrainingError': 'offline',
     'identify_sessions': 'identification', 'identify_chain': 'identification',
     'IdentificationError': 'identification',
+    'family_metrics': 'robustness',
 })

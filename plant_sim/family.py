@@ -141,9 +141,10 @@ def softest_member(family: PlantFamily) -> ChainDescription:
     return family.member(factors)
 
 
-def sample_members(family: PlantFamily, count: int, seed: int | None = None) -> list[ChainDescription]:
+def sample_members(family: PlantFamily, count: int, seed=None) -> list[ChainDescription]:
     """`count` members drawn independently: each entry of each scaled field = nominal x U[low, high], from
-    numpy's Generator(seed) (the family's seed when None). Same seed, same members."""
+    numpy's Generator(seed) (the family's seed when None; a tuple of integers, e.g. (family seed, training step),
+    seeds one stream per tuple). Same seed, same members."""
     if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count <= MAX_SAMPLES:
         raise FamilyError(f'samples = {clip(repr(count), 40)}: expected an integer in [0, {MAX_SAMPLES}]')
     rng = np.random.default_rng(family.seed if seed is None else seed)

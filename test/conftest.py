@@ -32,6 +32,8 @@ SLOW_TESTS = {
     'test/test_robustness.py::test_a_controller_for_another_plant_size_is_refused',
     'test/test_plant_family.py::test_certify_family_refuses_a_controller_the_softest_member_breaks',
     'test/test_plant_family.py::test_a_controller_certified_for_the_family_keeps_w_non_increasing_on_100_members',
+    'test/test_family_training.py::test_the_batch_loss_is_the_risk_of_the_members_own_losses',
+    'test/test_family_training.py::test_train_family_writes_a_controller_certified_for_every_member',
     # about 1.5 s or more on 2026-12-18 (added with the MJCF plants)
     'test/test_closed_loop.py::test_linearisation_is_the_jacobian_of_plant_step_at_the_origin',
     'test/test_tree_dynamics.py::test_mass_matrix_of_the_3_mass_chain_equals_mj_full_m',

@@ -10,6 +10,12 @@ engine.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output 
 weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
 A NINODE is the stiffness-scaled variant (docs/model.md §5: controller config `design_stiffness: plant`, the plant's
 certified K as the design stiffness) unless --paper-variant asks for the paper's.
+
+--family FAMILY.yaml in place of --plant trains for a plant family (plant_sim.family; engine.FamilyTraining): every
+step on a fresh batch of --family-batch members drawn from the family's seed and the step, the cost their mean
+(--family-cvar a: the mean of the worst fraction a), the controller designed for and certified against the family's
+softest member (so for every member), the initial state the nominal plant's. The file records the certificate
+against that member; J is reported on the nominal plant.
 """
 from __future__ import annotations
 
@@ -27,14 +33,24 @@ from ninode_ros.model import controllers
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, offline
+from ninode_ros.training.robustness import stacked_chains
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
+from plant_sim.family import load_family, sample_members, softest_member
 from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
 from plant_sim.plant_file import load_plant
+
+MAX_FAMILY_BATCH = 4096
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--plant', help='plant parameter file (node plant, namespace chain); required unless '
                         '--from-mcap')
+    parser.add_argument('--family', help='plant family file (plant_sim.family) in place of --plant: train for every '
+                        'member')
+    parser.add_argument('--family-batch', type=int, default=8, help='members per training step (default 8)')
+    parser.add_argument('--family-cvar', type=float, default=0.0,
+                        help='0: the mean cost over the batch (default); a in (0, 1): the mean of its worst fraction')
     parser.add_argument('--kind', choices=['ninode', 'linear_ni', 'ppf', 'lstm'], help='required unless --from-mcap')
     parser.add_argument('--init', type=Path, default=None,
                         help='with --from-mcap: the controller to start from (default: the one the first session ran)')
@@ -79,13 +95,26 @@ def run(args) -> int:
     configure_jax()
     if args.from_mcap:
         return run_from_recordings(args)
-    if args.plant is None or args.kind is None:
-        print('ninode train: --plant and --kind are required (or train from recordings with --from-mcap)',
-              file=sys.stderr)
+    if (args.plant is None) == (args.family is None) or args.kind is None:
+        print('ninode train: --kind and one of --plant or --family are required (or train from recordings with '
+              '--from-mcap)', file=sys.stderr)
         return 2
-
-    chain = load_plant(args.plant)
+    if not 1 <= args.family_batch <= MAX_FAMILY_BATCH:
+        print(f'ninode train: --family-batch {args.family_batch}: expected 1 to {MAX_FAMILY_BATCH}', file=sys.stderr)
+        return 2
+    family = None
+    if args.family:
+        try:
+            family = load_family(args.family)
+        except PlantDescriptionError as e:
+            print(f'ninode train: {e}', file=sys.stderr)
+            return 2
+        chain, certified_plant = family.nominal, softest_member(family)
+    else:
+        chain = certified_plant = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
+    if family is not None:
+        training_overrides = {**training_overrides, 'member_cvar': args.family_cvar}
     try:
         controller_overrides = {**controller_overrides, **variant_config(args, args.kind)}
     except ValueError as e:
@@ -96,7 +125,11 @@ def run(args) -> int:
     for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):
         if value is not None:
             train_values[name] = value
-    config = engine.TrainConfig.from_dict(train_values)
+    try:
+        config = engine.TrainConfig.from_dict(train_values)
+    except ValueError as e:
+        print(f'ninode train: {e}', file=sys.stderr)
+        return 2
 
     if args.r is None:
         q0s = np.array([chain.initial_positions])
@@ -105,12 +138,15 @@ def run(args) -> int:
         q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
     arrays = plant_arrays(chain)
-    params = engine.initial_controller(args.kind, controller_config, args.seed, plant_eta(chain),
-                                         stiffness=plant_stiffness(chain))
+    params = engine.initial_controller(args.kind, controller_config, args.seed, plant_eta(certified_plant),
+                                         stiffness=plant_stiffness(certified_plant))
+    family_training = None if family is None else engine.FamilyTraining(
+        batch_at_step=lambda step: stacked_chains(sample_members(family, args.family_batch, seed=(family.seed, step))),
+        softest=plant_arrays(certified_plant))
     start = time.perf_counter()
     params, history = engine.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
                                      resume=args.resume, progress=not args.quiet,
-                                     description=f'train {args.kind}')
+                                     description=f'train {args.kind}', family=family_training)
     seconds = time.perf_counter() - start
     results = [engine.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(q0s, v0s)]
     metadata = {'trained_by': 'ninode train', 'seed': args.seed, 'steps': config.steps,
@@ -121,8 +157,11 @@ def run(args) -> int:
                 'J': [j for j, _, _ in results], 'q_final_ratio': [ratio for _, ratio, _ in results]}
     if args.r is not None:
         metadata['r'] = [float(r) for r in args.r]
-    controller_file.save_controller(args.out, params, plant=chain, metadata=metadata)
-    cert = controllers.certificate(params, plant_eta(chain), plant_stiffness(chain))
+    if family is not None:
+        metadata.update({'family': str(args.family), 'family_batch': args.family_batch,
+                         'family_cvar': args.family_cvar, 'certified_against': 'softest member of the family'})
+    controller_file.save_controller(args.out, params, plant=certified_plant, metadata=metadata)
+    cert = controllers.certificate(params, plant_eta(certified_plant), plant_stiffness(certified_plant))
     for q0, (j, ratio, _) in zip(q0s, results):
         print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
     print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')

@@ -16,10 +16,16 @@ in the weights and every iterate is certified; `train` re-checks the certificate
 optimiser state and clipping) in one vmapped computation: on a CPU the per-step work of one small controller is
 overhead-bound, so P of them cost far less than P times one. `train` is the population of one.
 
-Reproducibility: the computation is deterministic (no sampling), so a run is fixed by the initial params (seeded),
-the initial states and the TrainConfig. Checkpoints (npz: params, optimiser state, best params, step, history) are
-written every `checkpoint_every` steps and at the end; resuming from one gives the same result as an uninterrupted
-run (test_training checks it bit for bit).
+Training for a plant family (`FamilyTraining`, `ninode train --family`): each step rolls every initial state out on
+a fresh batch of members (FamilyTraining.batch_at_step(step), a ChainArrays with a leading member axis, vmapped), and
+the loss is the mean over members of the member's mean normalised cost -- or, with TrainConfig.member_cvar = a in
+(0, 1), the mean over the worst fraction a of the batch (a CVaR). The normalisers are the nominal plant's. Every
+iterate is certified against the family's softest member, which certifies it for every member (plant_sim.family).
+
+Reproducibility: the computation is deterministic (a family's batches are drawn from its seed and the step number),
+so a run is fixed by the initial params (seeded), the initial states and the TrainConfig. Checkpoints (npz: params,
+optimiser state, best params, step, history) are written every `checkpoint_every` steps and at the end; resuming from
+one gives the same result as an uninterrupted run (test_training checks it bit for bit).
 """
 from __future__ import annotations
 
@@ -52,7 +58,8 @@ class TrainConfig:
     = 10 s at h = 2 ms); normaliser: 'open_loop' | 'r2' | 'none'; q_weight, r_weight, reading: the cost
     (objective.cost);
     remat_block: rematerialise the rollout in blocks of this many steps (0: store everything); checkpoint_every:
-    gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given)."""
+    gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given); member_cvar: with a
+    plant family, 0 = the mean cost over the batch of members, a in (0, 1) = the mean over its worst fraction a."""
 
     steps: int = 500
     learning_rate: float = 1e-2
@@ -66,6 +73,7 @@ class TrainConfig:
     reading: str = 'qv'
     remat_block: int = 0
     checkpoint_every: int = 0
+    member_cvar: float = 0.0
 
     def __post_init__(self):
         if self.steps < 0 or self.horizon < 1 or self.warmup_steps < 0:
@@ -74,6 +82,9 @@ class TrainConfig:
             raise ValueError('train config: learning_rate, clip_norm > 0 and 0 < end_lr_fraction <= 1 required')
         if self.normaliser not in NORMALISERS:
             raise ValueError(f'train config: normaliser = {self.normaliser!r}; allowed {list(NORMALISERS)}')
+        if not 0.0 <= self.member_cvar < 1.0:
+            raise ValueError(f'train config: member_cvar = {self.member_cvar!r}; needs 0 <= member_cvar < 1 (0: the '
+                             'mean over the members)')
         if self.reading not in objective.READINGS:
             raise ValueError(f'train config: reading = {self.reading!r}; allowed {list(objective.READINGS)}')
 
@@ -184,15 +195,42 @@ def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray
                                        config.reading) for q0, v0 in zip(q0s, v0s)])
 
 
+MEMBER_AXES = ChainArrays(0, 0, 0, 0, None)     # vmap axes of a batch of family members (one timestep)
+
+
+class FamilyTraining(NamedTuple):
+    """Training for a plant family: batch_at_step(k) -> the members of step k (ChainArrays with a leading member
+    axis, the same count every step); softest: the family's softest member (ChainArrays), what every iterate is
+    certified against."""
+
+    batch_at_step: object
+    softest: ChainArrays
+
+
 def rollout_costs(params, chain: ChainArrays, q0s, v0s, config: TrainConfig):
-    """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost."""
+    """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost; for a batch
+    of members (chain fields with a leading member axis) shape (members, B)."""
+    if isinstance(chain, ChainArrays) and np.ndim(chain.masses) == 2:    # a batch of family members
+        return jax.vmap(lambda member: rollout_costs(params, member, q0s, v0s, config), in_axes=(MEMBER_AXES,))(chain)
     traj = jax.vmap(lambda q0, v0: closed_loop.rollout(params, chain, q0, v0, config.horizon,
                                                        checkpoint_every=config.remat_block))(q0s, v0s)
     return objective.cost(traj, diagonal_masses(chain), config.q_weight, config.r_weight, config.reading)
 
 
+def member_risk(member_losses, cvar: float):
+    """The mean of member_losses (cvar = 0), or the mean of its worst ceil(cvar * count) entries (a CVaR)."""
+    if cvar == 0.0:
+        return jnp.mean(member_losses)
+    worst = max(1, int(np.ceil(cvar * member_losses.shape[0])))
+    return jnp.mean(jnp.sort(member_losses)[-worst:])
+
+
 def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
+    """(loss, J per initial state). For a batch of members: loss = member_risk of each member's mean normalised cost,
+    J = the mean over the members."""
     costs = rollout_costs(params, chain, q0s, v0s, config)
+    if costs.ndim == 2:
+        return member_risk(jnp.mean(costs / norms, axis=1), config.member_cvar), jnp.mean(costs, axis=0)
     return jnp.mean(costs / norms), costs
 
 
@@ -301,8 +339,12 @@ def _load_checkpoint(path: Path, template):
 
 def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
                      checkpoint_dir=None, resume: bool = False, progress: bool = True, description: str = 'train',
-                     stop_at: int | None = None):
+                     stop_at: int | None = None, family: FamilyTraining | None = None):
     """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
+
+    family: train on its members instead of `chain` (module docstring); `chain` is then the nominal plant (the
+    normalisers), the final evaluation runs on family.batch_at_step(config.steps) and the certificate check against
+    family.softest.
 
     stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
     interruption would; a later call with resume=True and the same arguments continues to config.steps.
@@ -343,7 +385,8 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
                initial=start_step, total=config.steps)
     for step in bar:
         scales = np.asarray(state.step_scale)
-        state, loss, costs, grad_norm, finite = population_step(state, chain, q0s, v0s, norms, config)
+        plants = chain if family is None else family.batch_at_step(step)
+        state, loss, costs, grad_norm, finite = population_step(state, plants, q0s, v0s, norms, config)
         loss, costs, grad_norm, finite = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm), np.asarray(finite)
         elapsed = seconds_before + time.perf_counter() - started
         for i, history in enumerate(histories):
@@ -363,14 +406,15 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
         _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
 
     # The last iterate has not been evaluated yet: one more evaluation decides between it and the best so far.
-    final_loss, final_costs = population_loss(state.params, chain, q0s, v0s, norms, config)
+    plants = chain if family is None else family.batch_at_step(config.steps)
+    final_loss, final_costs = population_loss(state.params, plants, q0s, v0s, norms, config)
     better = jnp.isfinite(final_loss) & (final_loss < state.best_loss)
     best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
                                state.best_params, state.params)
     best_loss = jnp.where(better, final_loss, state.best_loss)
 
     members = unstack(best_params, size)
-    check_certificates(members, chain)
+    check_certificates(members, chain if family is None else family.softest)
     for i, history in enumerate(histories):
         losses = np.asarray(history['loss'] + [float(final_loss[i])])
         finite = np.where(np.isfinite(losses), losses, np.inf)
@@ -392,11 +436,12 @@ def check_certificates(members, chain: ChainArrays) -> None:
 
 
 def train(params, chain: ChainArrays, initial_states, config: TrainConfig = TrainConfig(), checkpoint_dir=None,
-          resume: bool = False, progress: bool = True, description: str = 'train', stop_at: int | None = None):
+          resume: bool = False, progress: bool = True, description: str = 'train', stop_at: int | None = None,
+          family: FamilyTraining | None = None):
     """Train one controller on the mean normalised cost over `initial_states`; returns (best params, history).
     initial_states: q0s (B, n) (v0 = 0) or a pair (q0s, v0s). See train_population for the rest."""
     members, histories = train_population([params], chain, [initial_states], config, checkpoint_dir, resume,
-                                          progress, description, stop_at)
+                                          progress, description, stop_at, family)
     return members[0], histories[0]
 
 

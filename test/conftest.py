@@ -1,5 +1,8 @@
 """Shared test set-up: the fixtures several test modules use (their helpers are in support.py, which also configures
 JAX for float64), an isolated ROS 2 environment for every process a test starts, and the ros/slow markers."""
+import gc
+
+import jax
 import pytest
 
 from ninode_ros import cli
@@ -9,6 +12,17 @@ from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_eta, plant_stiffness
 
 from support import PLANT, VENV, generated_controller, held_ros_env, record_session
+
+
+@pytest.fixture(scope='module', autouse=True)
+def compiled_code_freed_after_each_module():
+    """Drop JAX's compiled executables when a test module ends. `make test` runs the whole suite in one process, and
+    every compiled function keeps its code mapped (about three memory maps each, measured). The CI run of
+    2026-12-18 aborted inside an XLA compilation in the last module (SIGABRT, no message) after ~900 tests.
+    Later modules recompile what they use."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture

@@ -13,8 +13,11 @@ export PYTHONUNBUFFERED := 1
 demo: $(VENV)/.installed
 	$(VENV)/bin/ninode demo
 
+# Two pytest processes, the tests that start no ROS process and those that do (markers in test/conftest.py): one
+# process for the whole suite accumulated JAX's compiled code until XLA aborted in the last module (2026-12-18).
 test: $(VENV)/.installed
-	$(PY) -m pytest -q test
+	$(PY) -m pytest -q -m "not ros" test
+	$(PY) -m pytest -q -m ros test
 
 # The edit loop: everything that starts no ROS process and takes under ~10 s (markers in test/conftest.py).
 test-quick: $(VENV)/.installed

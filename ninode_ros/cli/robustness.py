@@ -68,10 +68,11 @@ def run(args) -> int:
         return fail(str(e))
     report = robustness_report(args, family, results, n_steps)
     args.out.mkdir(parents=True, exist_ok=True)
+    markdown = report_markdown(report)
     (args.out / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
-    (args.out / 'report.md').write_text(report_markdown(report))
-    plot_robustness(args.out / 'robustness.png', {name: r for name, r in results.items()})
-    print(report_markdown(report), end='')
+    (args.out / 'report.md').write_text(markdown)
+    plot_robustness(args.out / 'robustness.png', results)
+    print(markdown, end='')
     print(f'wrote {args.out / "report.md"}, report.json, robustness.png')
     return EXIT_WRITTEN
 

@@ -146,12 +146,12 @@ def message_class(type_name: str):
 
 class TakenInBatches(CallbackGroup):
     """The recorder's subscriptions: the executor never waits on or takes from them (Recorder.drain takes their
-    pending messages in batches, from a timer); their QoS event handlers run as in a reentrant group.
+    pending messages in batches, from a timer). Anything else put in the group would run as in a reentrant one.
 
-    Why: a SingleThreadedExecutor spends ~100 us of Python per message it dispatches (it rebuilds its wait set every
-    time), six messages per session step -- more than the plant and the controller together, and on a loaded
-    machine more than the recorder gets: its subscription queues overflowed and messages were lost. One timer tick
-    every DRAIN_PERIOD takes everything pending with one C call per message."""
+    Why (measured, docs/performance.md): with rclpy's default QoS event handlers a subscription's status condition
+    woke the SingleThreadedExecutor for every message, and a wake costs 600-700 us of CPU on this VM: the recorder's
+    thread was 100 % busy at 500 Hz, its queues overflowed and messages were lost. The subscriptions now have no event
+    handlers, and one timer tick every DRAIN_PERIOD takes everything pending with one C call per message."""
 
     def can_execute(self, entity) -> bool:
         return not isinstance(entity, Subscription)

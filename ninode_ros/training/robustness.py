@@ -85,10 +85,10 @@ def family_metrics(params, members, q0, v0, n_steps: int) -> dict:
         out = _batch_metrics(params, stacked_chains(padded), q0, v0, n_steps, window)
         parts.append([np.asarray(x)[:len(batch)] for x in out])
     j, ratio, rate, rise = (np.concatenate([p[k] for p in parts]) for k in range(4))
-    certificates = [certificate_module.certificate(params, plant_eta(m), plant_stiffness(m)) for m in members]
+    etas = np.array([plant_eta(m) for m in members])
+    certificates = [certificate_module.certificate(params, eta, plant_stiffness(m)) for eta, m in zip(etas, members)]
     return {'J': j, 'q_ratio': ratio, 'rate': rate, 'w_rise': rise,
-            'certified': np.array([c is not None and c.holds for c in certificates]),
-            'eta': np.array([plant_eta(m) for m in members])}
+            'certified': np.array([c is not None and c.holds for c in certificates]), 'eta': etas}
 
 
 def summary(values, mask=None, larger_is_worse: bool = True) -> dict:

@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from plant_sim.chain import ChainDescription
+from plant_sim.imperfections import hidden_mode_step, hidden_pull
 
 
 def _xp(*arrays):
@@ -157,4 +158,27 @@ def plant_rollout(chain: ChainArrays, q0, v0, forces):
         return (q, v), (q, v)
 
     _, (qs, vs) = jax.lax.scan(body, (q0, v0), forces)
+    return qs, vs
+
+
+def hidden_mode_rollout(chain: ChainArrays, mode, q0, v0, forces):
+    """`plant_rollout` with a hidden mode (plant_sim.imperfections.HiddenMode, or None: plain plant_rollout) pulling
+    on its joint: the true states of a plant with imperfections under the forces its actuators applied, from its
+    initial state. The equations and their order are those of the plant node and closed_loop.imperfect_rollout."""
+    import jax  # lazy: as plant_rollout
+    import jax.numpy as jnp  # lazy: as plant_rollout
+
+    if mode is None:
+        return plant_rollout(chain, q0, v0, forces)
+    j = mode.joint
+
+    def body(carry, force):
+        q, v, s, s_dot = carry
+        pull = hidden_pull(mode.stiffness, mode.damping, s, s_dot, q[j], v[j])
+        s, s_dot = hidden_mode_step(mode.mass, pull, s, s_dot, chain.timestep)
+        q, v = plant_step(chain, q, v, force.at[j].add(pull))
+        return (q, v, s, s_dot), (q, v)
+
+    q0, v0 = jnp.asarray(q0, float), jnp.asarray(v0, float)
+    _, (qs, vs) = jax.lax.scan(body, (q0, v0, q0[j], v0[j]), jnp.asarray(forces, float))
     return qs, vs

@@ -102,14 +102,20 @@ class MujocoPlant:
     def time(self) -> float:
         return float(self.data.time)
 
-    def step(self, force) -> tuple[MujocoWarning, ...]:
-        """One timestep with `force` (n finite numbers, else ValueError); returns the warnings MuJoCo raised in it."""
+    def step(self, force, extra_force=None) -> tuple[MujocoWarning, ...]:
+        """One timestep with `force` (n finite numbers, else ValueError) on the actuators, plus `extra_force` (n
+        numbers, optional) as a generalised force on the joints (a hidden mode's pull: plant_sim.imperfections);
+        returns the warnings MuJoCo raised in it."""
         force = np.asarray(force, float)
         if force.shape != (self.chain.n,) or not np.all(np.isfinite(force)):
             raise ValueError(f'force must be {self.chain.n} finite numbers, got {force!r}')
         self.data.ctrl[:] = force
         if self._is_chain:
             self.data.qfrc_applied[:] = spring_force(self._k_linear, self._k_cubic, self.data.qpos)
+            if extra_force is not None:
+                self.data.qfrc_applied += extra_force
+        elif extra_force is not None:
+            self.data.qfrc_applied[:] = extra_force
         mujoco.mj_step(self.model, self.data)
         counts = self.data.warning.number
         if not counts.any():      # the common case: no warning, nothing allocated

@@ -6,7 +6,8 @@
 The file is read as rcl reads it for the plant node (plant_sim.parameter_file), so `ninode certify`, the controller
 node, `ninode session` and the plant node see one plant. A file with both `chain.*` and `model.*`, or neither, is
 refused. `load_plant` is the one entry point; `plant_from_dict` rebuilds a description from a plant report or a
-recording (the MJCF text inline).
+recording (the MJCF text inline). `load_imperfections` reads the file's optional `imperfections.*` (what the plant
+node adds to the model: plant_sim.imperfections).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from plant_sim.chain import (
     PlantDescriptionError,
     chain_from_dict,
 )
+from plant_sim.imperfections import PREFIX, Imperfections, imperfections_from_parameters
 from plant_sim.mjcf_plant import MjcfDescription, mjcf_from_dict, mjcf_from_parameters
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 
@@ -50,6 +52,19 @@ def load_plant(path, node_name: str = PLANT_NODE_NAME, namespace: str = '/') -> 
     except ParameterFileError as e:
         raise PlantDescriptionError(str(e)) from None
     return plant_from_parameters(params, Path(path).parent, str(path))
+
+
+def load_imperfections(path, plant: PlantDescription, node_name: str = PLANT_NODE_NAME,
+                       namespace: str = '/') -> Imperfections:
+    """The imperfections (plant_sim.imperfections) that the plant node `namespace/node_name` adds to `plant` when
+    started with this parameter file: its `imperfections.*` values, validated (ImperfectionError naming the
+    parameter); none when the file sets none."""
+    try:
+        flat = read_parameters(path, fully_qualified(node_name, namespace), MAX_PLANT_FILE_BYTES)
+    except ParameterFileError as e:
+        raise PlantDescriptionError(str(e)) from None
+    values = {name[len(PREFIX):]: value for name, value in flat.items() if name.startswith(PREFIX)}
+    return imperfections_from_parameters(values, plant.joint_names, plant.timestep)
 
 
 def plant_from_dict(doc) -> PlantDescription:

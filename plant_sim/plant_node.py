@@ -42,6 +42,17 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
                         committed controllers command at most ~35 N from q0 = 4 (1, 2, 3) m). A value above
                         MuJoCo's own bound MJ_MAXVAL = 1e10 N, inf included, means that bound (MuJoCo ignores
                         larger controls); negative or NaN is refused. The report carries the limit applied.
+  imperfections.seed, imperfections.noise_std, imperfections.resolution, imperfections.delay_steps,
+  imperfections.force_saturation, imperfections.hidden_mode.joint, imperfections.hidden_mode.mass,
+  imperfections.hidden_mode.stiffness, imperfections.hidden_mode.damping
+                        off by default (plant_sim.imperfections has the equations): the noise's seed, noise_std (m,
+                        one number or one per joint), resolution (encoder step), delay_steps (whole samples),
+                        force_saturation (N, one number or one per joint; commands within force_limit are clipped
+                        to it), a hidden mode (a mass-spring-damper on that joint, unseen by the controller).
+                        /joint_states then carries what the sensors read: position = the quantised noisy
+                        position and velocity = the velocity, both delay_steps samples old;
+                        effort = the force the actuator delivered (saturated). The plant report carries them, so
+                        every recording says what ran. A malformed value ends the process with exit code 2.
 
 Topics: publishes `/joint_states` (sensor_msgs/JointState: mass_1..mass_n, position, velocity, effort = the force
 applied during the step that ended in this state, header.stamp = sim time, header.frame_id = session_id) and
@@ -129,6 +140,7 @@ from ninode_ros.ros.env import (
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
+from plant_sim import imperfections as imp
 from plant_sim.chain import PLANT_NODE_NAME, ChainDescription, PlantDescriptionError
 from plant_sim.mjcf_bounds import gravity_hessian_bound, spring_stiffness
 from plant_sim.mujoco_plant import MJ_MAXVAL, MujocoPlant
@@ -172,7 +184,7 @@ PLANT_PARAMETERS = tuple(
     ParameterSpec('qos_depth', 1000, 'history depth of the publishers and the command subscription'),
     ParameterSpec('session_id', '', 'session of this plant (header.frame_id, command label); at most 256 characters'),
     ParameterSpec('force_limit', 0.0, 'largest accepted |force| per joint, N (0 = derived from the chain)'),
-)
+) + tuple(ParameterSpec(imp.PREFIX + name, None, imp.DESCRIPTIONS[name], dynamic_typing=True) for name in imp.FIELDS)
 USE_SIM_TIME_DESCRIPTION = 'read-only and ignored: the plant keeps sim time itself and publishes /clock'
 
 
@@ -288,6 +300,10 @@ class PlantNode(Node):
         if len(self.session_id) > MAX_SESSION_ID_LENGTH:
             raise PlantConfigError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
         self.force_limit = effective_force_limit(force_limit, self.chain)
+        self.imperfections = imp.imperfections_from_parameters(
+            {name: (value if isinstance(value, (bool, int, float, str)) else list(value))
+             for name in imp.FIELDS if (value := p[imp.PREFIX + name]) is not None},
+            self.chain.joint_names, self.chain.timestep)
         limits = [x for x in (max_steps, round(duration / self.chain.timestep)) if x > 0]
         self.step_limit = min(limits) if limits else None
 
@@ -297,6 +313,10 @@ class PlantNode(Node):
         self.plant = MujocoPlant(self.chain)
         self.n = self.chain.n
         self.zero_force = np.zeros(self.n)
+        # imperfections (plant_sim.imperfections; none by default): what the sensors report lags the true state
+        self.saturation = self.imperfections.saturation_array(self.n)
+        self.next_noise = imp.noise_rows(self.imperfections, self.n)
+        self.start_measuring()
         self.command = self.zero_force       # the force applied at the next step
         self.applied = self.zero_force       # the force applied during the step that ended in the current state
         self.steps_taken = 0                 # all steps, across resets (what max_steps/duration count)
@@ -334,7 +354,7 @@ class PlantNode(Node):
         qos = QoSProfile(depth=qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         report_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.report = PlantReport(self.chain, self.session_id, self.force_limit)
+        self.report = PlantReport(self.chain, self.session_id, self.force_limit, self.imperfections)
         self.report_pub = self.create_publisher(String, PLANT_REPORT_TOPIC, report_qos)
         self.report_pub.publish(String(data=self.report.to_json()))
         self.joint_state_pub = self.create_publisher(JointState, JOINT_STATES_TOPIC, qos)
@@ -369,7 +389,9 @@ class PlantNode(Node):
             + (f', stops after {self.step_limit} steps' if self.step_limit else '')
             + (f', command topic {command_topic}' if command_topic != DEFAULT_COMMAND_TOPIC else '')
             + (f', session {self.session_id!r}' if self.session_id else '')
-            + f', force_limit {self.force_limit:.6g} N; plant report published on {PLANT_REPORT_TOPIC}'
+            + f', force_limit {self.force_limit:.6g} N'
+            + (f', imperfections: {self.imperfections.describe()}' if self.imperfections.active else '')
+            + f'; plant report published on {PLANT_REPORT_TOPIC}'
             + (f'; no step before the controller reports ready on {CONTROLLER_REPORT_TOPIC}'
                if self.wait_for_controller else ''))
         if not start_paused:
@@ -391,13 +413,56 @@ class PlantNode(Node):
         self.next_warning[kind] = now + WARN_PERIOD
         return True
 
+    # -- measuring (plant_sim.imperfections) --------------------------------------------------------------------
+    def start_measuring(self) -> None:
+        """The sensors and the hidden mode at the plant's (initial) state: the delay line full of its reading, the
+        hidden mass at rest on its joint."""
+        reading = self.read_sensors()
+        self.readings = [reading] * (self.imperfections.delay_steps + 1)
+        mode = self.imperfections.hidden_mode
+        if mode is not None:
+            self.hidden_s, self.hidden_s_dot = float(self.plant.q[mode.joint]), float(self.plant.data.qvel[mode.joint])
+
+    def read_sensors(self) -> tuple[list, list]:
+        """The reading of the current state: (quantised noisy positions, velocities); the true state without
+        imperfections. Draws one noise row."""
+        q, v = self.plant.q, self.plant.data.qvel
+        if not self.imperfections.active:
+            return q.tolist(), v.tolist()
+        positions = imp.quantised(q + self.next_noise(), self.imperfections.resolution)
+        return positions.tolist(), v.tolist()
+
+    def measure(self) -> None:
+        """After a step: the new reading enters the delay line; the oldest leaves it."""
+        self.readings.append(self.read_sensors())
+        del self.readings[0]
+
+    def step_plant(self, force):
+        """One MuJoCo step with the actuator's force (saturated) and the hidden mode's pull; returns (applied force,
+        MuJoCo's warnings)."""
+        if not self.imperfections.active:
+            return force, self.plant.step(force)
+        applied = imp.saturated(force, self.saturation)
+        mode = self.imperfections.hidden_mode
+        if mode is None:
+            return applied, self.plant.step(applied)
+        j = mode.joint
+        pull = imp.hidden_pull(mode.stiffness, mode.damping, self.hidden_s, self.hidden_s_dot,
+                               float(self.plant.q[j]), float(self.plant.data.qvel[j]))
+        extra = np.zeros(self.n)
+        extra[j] = pull
+        warnings = self.plant.step(applied, extra)
+        self.hidden_s, self.hidden_s_dot = imp.hidden_mode_step(mode.mass, pull, self.hidden_s, self.hidden_s_dot,
+                                                                self.chain.timestep)
+        return applied, warnings
+
     # -- stepping --------------------------------------------------------------------------------------------------
     def publish_state(self) -> None:
+        """Publish the current measurement (the true state when there are no imperfections) and the clock."""
         stamp = Duration(nanoseconds=round(self.sim_time_ticks * self.chain.timestep * 1e9)).to_msg()
         js = self.joint_state
         js.header.stamp.sec, js.header.stamp.nanosec = stamp.sec, stamp.nanosec
-        js.position = self.plant.q.tolist()
-        js.velocity = self.plant.data.qvel.tolist()
+        js.position, js.velocity = self.readings[0]
         js.effort = self.applied.tolist()
         self.joint_state_pub.publish(js)
         self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = stamp.sec, stamp.nanosec
@@ -407,12 +472,13 @@ class PlantNode(Node):
     def advance(self, force) -> None:
         """One step with `force` (already validated), then publish the new state; finish at the step limit or when
         MuJoCo reset the state during the step (then nothing is published)."""
-        warnings = self.plant.step(force)
+        applied, warnings = self.step_plant(force)
         if warnings and self.on_mujoco_warnings(warnings, force):
             return
-        self.applied = force
+        self.applied = applied
         self.steps_taken += 1
         self.sim_time_ticks += 1
+        self.measure()
         self.publish_state()
         if self.step_limit is not None and self.steps_taken >= self.step_limit:
             self.finish()
@@ -606,6 +672,7 @@ class PlantNode(Node):
             response.success, response.message = False, 'finished (step limit reached)'
             return response
         self.plant.reset()
+        self.start_measuring()
         self.command = self.zero_force
         self.applied = self.zero_force
         self.sim_time_ticks += 1
@@ -669,7 +736,8 @@ class PlantNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node('plant', PlantNode, args, start_errors=(PlantDescriptionError, PlantConfigError))
+    return run_node('plant', PlantNode, args, start_errors=(PlantDescriptionError, PlantConfigError,
+                                                                  imp.ImperfectionError))
 
 
 if __name__ == '__main__':

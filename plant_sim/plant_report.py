@@ -21,6 +21,7 @@ import numpy as np
 from ninode_ros.text import clip, refuse_constant
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
+from plant_sim.imperfections import NONE, ImperfectionError, Imperfections, imperfections_from_dict
 from plant_sim.plant_file import PlantDescription, plant_from_dict
 
 PLANT_REPORT_TYPE = 'std_msgs/msg/String'
@@ -40,6 +41,7 @@ class PlantReport:
     chain: PlantDescription        # a ChainDescription or an MjcfDescription
     session_id: str = ''
     force_limit: float = math.inf
+    imperfections: Imperfections = NONE   # what the node adds to the model (sensor, actuator, hidden mode)
 
     @property
     def content_hash(self) -> str:
@@ -57,7 +59,8 @@ class PlantReport:
         return {'format': REPORT_FORMAT, 'session_id': self.session_id, 'content_hash': self.content_hash,
                 'n': self.chain.n, 'eta': self.eta, 'stiffness': [float(v) for v in self.stiffness.ravel()],
                 'force_limit': self.force_limit if math.isfinite(self.force_limit) else None,
-                'description': self.chain.to_dict()}
+                'description': self.chain.to_dict(),
+                'imperfections': self.imperfections.to_dict() if self.imperfections.active else None}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True, allow_nan=False)
@@ -102,7 +105,11 @@ class PlantReport:
             chain = plant_from_dict(doc.get('description'))
         except PlantDescriptionError as e:
             raise PlantReportError(f'plant report: description: {e}') from None
-        report = cls(chain=chain, session_id=session_id, force_limit=float(limit))
+        try:
+            imperfections = imperfections_from_dict(doc.get('imperfections'), chain.joint_names, chain.timestep)
+        except ImperfectionError as e:
+            raise PlantReportError(f'plant report: {e}') from None
+        report = cls(chain=chain, session_id=session_id, force_limit=float(limit), imperfections=imperfections)
         if doc.get('content_hash') != report.content_hash:
             raise PlantReportError(f'plant report: content_hash {clip(repr(doc.get("content_hash")), 60)} does not '
                                    f'match its description ({report.content_hash[:12]})')

@@ -18,8 +18,7 @@ from plant_sim.plant_report import PlantReport
 from support import PLANT
 
 PARAMS = Path(__file__).resolve().parent.parent / 'params'
-MJCF_PLANTS = sorted(PARAMS.glob('plant_*.yaml'))
-MJCF_PLANTS = [p for p in MJCF_PLANTS if p.name != 'plant_3mass.yaml']
+MJCF_PLANTS = [p for p in sorted(PARAMS.glob('plant_*.yaml')) if 'model:' in p.read_text()]
 
 
 def write_plant(tmp_path, body: str, name='plant.yaml') -> Path:

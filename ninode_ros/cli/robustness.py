@@ -1,6 +1,13 @@
 """`ninode robustness --controller C [--controller C2 ...] --family F.yaml [--samples N] --out DIR`: every controller
 on the same sampled members of a plant family (training.robustness), side by side.
 
+`ninode robustness --controller C [...] --plant P.yaml --out DIR`: every controller on one plant with one imperfection
+at a time (training.robustness.imperfection_sweep: sensor noise, quantisation, delay, saturation, a hidden mode --
+the plant file's own hidden mode if it has one, else DEFAULT_HIDDEN_MODE on the last joint -- and all the plant
+file's imperfections at once). Writes DIR/report.json
+(every row), DIR/report.md (J and |q(T)|/|q0| per setting and controller, and what the theorem covers) and
+DIR/imperfections.png (J against each imperfection's size).
+
 Writes DIR/report.json (per controller: the summaries of J, |q(T)|/|q0|, the convergence rate and the largest W rise,
 over the members inside the controller's certificate and over those outside it, and every member's values),
 DIR/report.md (the tables) and DIR/robustness.png (the distributions). Members are drawn from the family's seed, so
@@ -11,6 +18,7 @@ Exit status: 0 when written; 2 for a file that cannot be read or arguments out o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -19,11 +27,20 @@ import numpy as np
 
 from ninode_ros.files.controller_file import ControllerFileError, load_controller
 from ninode_ros.model.jax_config import configure_jax
-from ninode_ros.sessions.plots import plot_robustness
-from ninode_ros.training.robustness import family_metrics, summary
-from plant_sim.chain import PlantDescriptionError
+from ninode_ros.sessions.plots import plot_imperfections, plot_robustness
+from ninode_ros.training.robustness import (
+    DEFAULT_HIDDEN_MODE,
+    NOISE_SEEDS,
+    THEOREM_COVERS,
+    family_metrics,
+    imperfection_sweep,
+    summary,
+)
+from plant_sim.chain import ChainDescription, PlantDescriptionError
 from plant_sim.dynamics import plant_eta
 from plant_sim.family import MAX_SAMPLES, load_family, sample_members, softest_member
+from plant_sim.imperfections import HiddenMode, ImperfectionError, check_hidden_mode_step
+from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_WRITTEN, EXIT_BAD_INPUT = 0, 2
 MAX_DURATION_S = 600.0
@@ -34,10 +51,14 @@ METRICS = (('J', 'J', True), ('q_ratio', r'\|q(T)\| / \|q0\|', True), ('rate', '
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--controller', type=Path, action='append', required=True,
                         help='controller file (repeat to compare several on the same members)')
-    parser.add_argument('--family', type=Path, required=True, help='plant family file (plant_sim.family)')
+    plants = parser.add_mutually_exclusive_group(required=True)
+    plants.add_argument('--family', type=Path, help='plant family file (plant_sim.family)')
+    plants.add_argument('--plant', type=Path, help='plant file: sweep sensor noise, quantisation, delay, saturation '
+                        'and a hidden mode on it (plant_sim.imperfections)')
     parser.add_argument('--samples', type=int, default=1000, help='members drawn from the family (default 1000)')
     parser.add_argument('--duration', type=float, default=10.0, help='closed-loop seconds per member (default 10)')
-    parser.add_argument('--out', type=Path, required=True, help='folder for report.md, report.json, robustness.png')
+    parser.add_argument('--out', type=Path, required=True,
+                        help='folder for report.md, report.json and robustness.png (imperfections.png with --plant)')
 
 
 def fail(message: str) -> int:
@@ -51,6 +72,8 @@ def run(args) -> int:
         return fail(f'--samples {args.samples}: expected 1 to {MAX_SAMPLES}')
     if not (np.isfinite(args.duration) and 0.0 < args.duration <= MAX_DURATION_S):
         return fail(f'--duration {args.duration}: expected a number of seconds in (0, {MAX_DURATION_S:g}]')
+    if args.plant is not None:
+        return run_imperfections(args)
     try:
         family = load_family(args.family)
         controllers = [(path, load_controller(path)[0]) for path in args.controller]
@@ -67,14 +90,76 @@ def run(args) -> int:
     except ValueError as e:
         return fail(str(e))
     report = robustness_report(args, family, results, n_steps)
-    args.out.mkdir(parents=True, exist_ok=True)
-    markdown = report_markdown(report)
-    (args.out / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
-    (args.out / 'report.md').write_text(markdown)
-    plot_robustness(args.out / 'robustness.png', results)
+    return write_report(args.out, report, report_markdown(report), 'robustness.png',
+                        lambda path: plot_robustness(path, results))
+
+
+def write_report(out: Path, report: dict, markdown: str, figure: str, plot) -> int:
+    """DIR/report.json, DIR/report.md and DIR/<figure> (drawn by plot(path)); the markdown also printed."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
+    (out / 'report.md').write_text(markdown)
+    plot(out / figure)
     print(markdown, end='')
-    print(f'wrote {args.out / "report.md"}, report.json, robustness.png')
+    print(f'wrote {out / "report.md"}, report.json, {figure}')
     return EXIT_WRITTEN
+
+
+def run_imperfections(args) -> int:
+    """--plant: the imperfection sweep of every controller on the plant, written to args.out."""
+    try:
+        plant = load_plant(args.plant)
+        if not isinstance(plant, ChainDescription):
+            return fail(f'{args.plant}: the imperfection sweep runs on chains; MJCF plants get imperfections in the '
+                        'plant node only')
+        own = load_imperfections(args.plant, plant)
+        controllers = [(path, load_controller(path, plant)[0]) for path in args.controller]
+    except (PlantDescriptionError, ControllerFileError, ImperfectionError) as e:
+        return fail(str(e))
+    for path, params in controllers:
+        if params.config.n != plant.n:
+            return fail(f'{path}: a controller for n = {params.config.n} masses, the plant has {plant.n}')
+    mode = own.hidden_mode if own.hidden_mode is not None else HiddenMode(joint=plant.n - 1, **DEFAULT_HIDDEN_MODE)
+    try:
+        check_hidden_mode_step(mode, plant.timestep)
+    except ImperfectionError as e:
+        return fail(str(e))
+    n_steps = round(args.duration / plant.timestep)
+    results = {str(path): imperfection_sweep(params, plant, n_steps, mode, own) for path, params in controllers}
+    report = {'plant': str(args.plant), 'plant_imperfections': own.to_dict(), 'duration_s': args.duration,
+              'n_steps': n_steps,
+              'initial_positions': list(plant.initial_positions), 'hidden_mode': dataclasses.asdict(mode),
+              'noise_seeds': NOISE_SEEDS, 'theorem_covers': THEOREM_COVERS, 'controllers': results}
+    return write_report(args.out, report, imperfections_markdown(report), 'imperfections.png',
+                        lambda path: plot_imperfections(path, results))
+
+
+def imperfections_markdown(report: dict) -> str:
+    names = list(report['controllers'])
+    mode = report['hidden_mode']
+    lines = [f'# Imperfections on {report["plant"]}', '',
+             f'{report["duration_s"]:g} s from q0 = {report["initial_positions"]}; one imperfection at a time '
+             f'(plant_sim.imperfections, the plant node\'s equations). Each cell: J (true states, delivered forces) '
+             f'and |q(T)|/|q0|; noise: the median J and the worst |q(T)|/|q0| of {report["noise_seeds"]} seeds. '
+             f'Hidden mode: {mode["mass"]:g} kg on joint {mode["joint"] + 1}, k = {mode["stiffness"]:g}, '
+             f'c = {mode["damping"]:g}. "all": every imperfection of the plant file at once '
+             f'({report["plant_imperfections"]}). '
+             '"diverged": a non-finite state.', '',
+             '| imperfection | value | ' + ' | '.join(Path(n).stem for n in names) + ' |',
+             '|---|---|' + '---|' * len(names)]
+    for i, first in enumerate(report['controllers'][names[0]]):
+        cells = []
+        for name in names:
+            r = report['controllers'][name][i]
+            cells.append(f'{r["J"]:.4g} ({r["q_ratio"]:.2g})' if r['finite'] else 'diverged')
+        value = f'{first["value"]:g}'
+        value = f'k = {value}' if first['imperfection'] == 'hidden_mode' else value
+        lines.append(f'| {first["imperfection"]} | {value} | ' + ' | '.join(cells) + ' |')
+    lines += ['', 'Saturation values are fractions of each controller\'s own peak |force| per joint in the '
+              'imperfection-free loop.', '', '## What the stability theorem covers', '',
+              '| imperfection | covered |', '|---|---|']
+    lines += [f'| {k} | {v} |' for k, v in report['theorem_covers'].items()]
+    return '\n'.join(lines) + '\n'
 
 
 def robustness_report(args, family, results: dict, n_steps: int) -> dict:

@@ -113,7 +113,33 @@ def plot_robustness(path, results: dict) -> None:
             ax.set_xscale('log')
         ax.set_xlabel(label)
         ax.set_ylabel('members')
+    _save_panels(fig, axes, path)
+
+
+def _save_panels(fig, axes, path) -> None:
+    """A row of panels with the controllers' legend in the first, written to path."""
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_imperfections(path, results: dict) -> None:
+    """J against the size of each imperfection (noise std, resolution, delay, saturation fraction), one line per
+    controller, the imperfection-free J dashed (results: name -> training.robustness.imperfection_sweep rows)."""
+    kinds = (('noise_std', 'sensor noise std (m)', True), ('resolution', 'encoder resolution (m)', True),
+             ('delay_steps', 'delay (samples)', False), ('saturation', 'saturation / nominal peak force', True))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    for ax, (kind, label, log_x) in zip(axes, kinds):
+        for i, (name, rows) in enumerate(results.items()):
+            chosen = [r for r in rows if r['imperfection'] == kind and r['finite']]
+            colour = f'C{i}'
+            ax.plot([r['value'] for r in chosen], [r['J'] for r in chosen], 'o-', color=colour,
+                    label=Path(str(name)).stem)
+            ax.axhline(next(r['J'] for r in rows if r['imperfection'] == 'none'), color=colour, ls=':', lw=0.8)
+        if log_x:
+            ax.set_xscale('log')
+        ax.set_yscale('log')
+        ax.set_xlabel(label)
+        ax.set_ylabel('J')
+    _save_panels(fig, axes, path)

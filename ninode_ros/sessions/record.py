@@ -43,7 +43,8 @@ from ninode_ros.sessions.reader import (
 )
 from ninode_ros.text import clip
 from plant_sim.chain import PlantDescriptionError
-from plant_sim.dynamics import plant_arrays, plant_eta, plant_step, plant_stiffness
+from plant_sim.dynamics import hidden_mode_rollout, plant_arrays, plant_eta, plant_step, plant_stiffness
+from plant_sim.imperfections import NONE, noise_sequence, quantised, saturated
 
 MAX_CONTROLLER_STEP = 1.0      # s; a recorded controller step beyond it is malformed metadata
 Q_WEIGHT = 1.0                 # the session cost J's weights (objective.cost's defaults)
@@ -182,6 +183,7 @@ class SessionRecord:
     non_finite: tuple[str, ...] = ()
     chain_source: str = 'the recorded plant description'
     complete: bool = True       # False: the file was cut (killed recorder); its last messages may be missing
+    imperfections: object = NONE   # what the plant added to its model (its report's plant_sim.imperfections)
 
     @property
     def transitions_valid(self) -> np.ndarray:
@@ -216,7 +218,8 @@ class SessionRecord:
             return pairs, (f'{self.path}: lockstep session with {len(self.q)} distinct measurements but '
                            f'{len(self.forces)} commands: messages were lost in the recording')
         applied = self.effort[1:pairs + 1]
-        mismatch = np.flatnonzero(np.any(_bits(applied) != _bits(self.forces[:len(applied)]), axis=1))
+        delivered = delivered_forces(self.forces[:len(applied)], self.imperfections)
+        mismatch = np.flatnonzero(np.any(_bits(applied) != _bits(delivered), axis=1))
         if mismatch.size:
             return pairs, (f'{self.path}: command {int(mismatch[0])} is not the force the plant applied in the '
                            'following step: the recording lost or reordered messages')
@@ -233,13 +236,30 @@ class SessionRecord:
 PLANT_STEP_TOLERANCE = 1e-9    # relative; MuJoCo's step and plant_dynamics.plant_step agree to ~1e-15 per step
 
 
-def plant_step_problem(record: SessionRecord, chain) -> str | None:
+def delivered_forces(commands, imperfections):
+    """The forces the plant's actuators deliver for these commands: saturated where the plant saturates
+    (plant_sim.imperfections), else the commands themselves."""
+    if not imperfections.force_saturation:
+        return commands
+    return saturated(np.asarray(commands, float), imperfections.saturation_array(np.shape(commands)[-1]))
+
+
+def plant_step_problem(record: SessionRecord, chain, imperfections=None) -> str | None:
     """Why the recorded states do not follow `chain`'s own step (plant_sim.dynamics.plant_step, MuJoCo's Euler) under
     the forces the plant reports applying -- state k+1 = plant_step(state k, effort of state k+1) for every pair of
     consecutive plant steps with finite values -- or None when they do (to PLANT_STEP_TOLERANCE, relative). A
-    trajectory that fails it was not produced by that plant: fabricated, edited, or simulated on another plant."""
+    trajectory that fails it was not produced by that plant: fabricated, edited, or simulated on another plant.
+
+    A plant with imperfections (its report's; plant_sim.imperfections) records readings, not states: then the run is
+    rebuilt -- the true states from the initial state under the recorded efforts with the hidden mode, the readings
+    from them with the seeded noise, quantisation and delay -- and compared with the recorded ones over the
+    consecutive steps from sim time 0. After a gap or a reset the hidden state cannot be rebuilt: measurements after
+    one are a problem too (unverifiable, so never passed as verified). `imperfections` None: the record's."""
     if chain.n != record.q.shape[1] or len(record.q) < 2:
         return None if len(record.q) < 2 else f'the plant has {chain.n} masses, the states {record.q.shape[1]}'
+    imperfections = record.imperfections if imperfections is None else imperfections
+    if imperfections.active:
+        return _imperfect_plant_problem(record, chain, imperfections)
     with np.errstate(all='ignore'):
         q, v = (np.asarray(a) for a in plant_step(plant_arrays(chain), record.q[:-1], record.v[:-1],
                                                    record.effort[1:]))
@@ -253,6 +273,41 @@ def plant_step_problem(record: SessionRecord, chain) -> str | None:
     return (f'{bad.size} recorded plant steps do not follow the dynamics of the plant {chain.content_hash()[:12]} '
             f'(first: measurement {int(bad[0]) + 1}, relative deviation {float(error[bad[0]]):.3e} > '
             f'{PLANT_STEP_TOLERANCE:g}): the states were not produced by it')
+
+
+def _imperfect_plant_problem(record: SessionRecord, chain, imperfections) -> str | None:
+    h_ns = chain.timestep * 1e9
+    steps = np.asarray(record.stamp_ns, float) / h_ns
+    run = np.flatnonzero(np.abs(steps - np.arange(len(steps))) > 1e-3)     # where stamp k is no longer k h
+    count = int(run[0]) if run.size else len(steps)
+    finite = np.all(np.isfinite(record.effort[1:count]), axis=1)
+    if not finite.all():
+        count = int(np.flatnonzero(~finite)[0]) + 1
+    unchecked = (f'; {len(steps) - count} measurements from measurement {count} on cannot be checked (a gap, a reset '
+                 'or a non-finite force before them: the hidden state of a plant with imperfections cannot be rebuilt '
+                 'across it)') if count < len(steps) else ''
+    if count < 2:
+        return unchecked[2:] or None
+    with np.errstate(all='ignore'):
+        qs, vs = hidden_mode_rollout(plant_arrays(chain), imperfections.hidden_mode, chain.initial_positions,
+                                     chain.initial_velocities, record.effort[1:count])
+        q_true = np.vstack([chain.initial_positions, np.asarray(qs)])
+        v_true = np.vstack([chain.initial_velocities, np.asarray(vs)])
+        readings = quantised(q_true + noise_sequence(imperfections, chain.n, count), imperfections.resolution)
+        d = imperfections.delay_steps
+        late = np.maximum(np.arange(count) - d, 0)
+        expected_q, expected_v = readings[late], v_true[late]
+        error = np.maximum(np.max(np.abs(expected_q - record.q[:count]) / np.maximum(1.0, np.abs(record.q[:count])),
+                                  axis=1),
+                           np.max(np.abs(expected_v - record.v[:count]) / np.maximum(1.0, np.abs(record.v[:count])),
+                                  axis=1))
+    bad = np.flatnonzero(~(error <= PLANT_STEP_TOLERANCE))
+    if not bad.size:
+        return unchecked[2:] or None
+    return (f'{bad.size} of the first {count} recorded measurements do not follow the plant '
+            f'{chain.content_hash()[:12]} with its imperfections ({imperfections.describe()}; first: measurement '
+            f'{int(bad[0])}, relative deviation {float(error[bad[0]]):.3e} > {PLANT_STEP_TOLERANCE:g}): the states '
+            'were not produced by it' + unchecked)
 
 
 def recorded_controller_settings(session) -> dict[str, str]:
@@ -279,15 +334,15 @@ def recorded_controller_settings(session) -> dict[str, str]:
     return out
 
 
-def _controller_settings(path, custom: dict, chain, commands: int, measurements: int, effort, forces):
+def _controller_settings(path, custom: dict, chain, commands: int, measurements: int, effort, delivered):
     """(mode, h, z) from the session's custom_data (AnalysisError naming a malformed value), mode inferred when
     not recorded: lockstep when there is one command per distinct measurement and state k+1 was produced by
-    command k exactly."""
+    command k exactly (`delivered`: the commands as the actuators deliver them, delivered_forces)."""
     mode = custom.get(KEY_CONTROLLER_MODE)
     if mode is None:
         pairs = min(commands, measurements - 1)
         lockstep = commands in (measurements - 1, measurements) and pairs > 0 and \
-            bool(np.all(_bits(effort[1:pairs + 1]) == _bits(forces[:pairs])))
+            bool(np.all(_bits(effort[1:pairs + 1]) == _bits(delivered[:pairs])))
         mode = 'lockstep' if lockstep else 'realtime'
     elif mode not in ('lockstep', 'realtime'):
         raise AnalysisError(f'{path}: {KEY_CONTROLLER_MODE} = {clip(mode, 40)!r}: expected lockstep or realtime')
@@ -356,7 +411,10 @@ def session_record(session) -> SessionRecord:
     if forces.shape[1] != chain.n:
         raise AnalysisError(f'{path}: commands have {forces.shape[1]} entries for a {chain.n}-mass plant')
     custom = dict(recorded_controller_settings(session), **session.metadata.custom_data)
-    mode, h, z = _controller_settings(path, custom, chain, len(forces), len(first), effort, forces)
+    imperfections = (session.plant_report.imperfections if session.plant_report is not None
+                     and session.plant_report.content_hash == chain.content_hash() else NONE)
+    mode, h, z = _controller_settings(path, custom, chain, len(forces), len(first), effort,
+                                      delivered_forces(forces, imperfections))
     diag = {name: session.topics.get(name) for name in (CONTROLLER_STATE_TOPIC, CONTROLLER_STORAGE_TOPIC,
                                                          CONTROLLER_TICK_TIME_TOPIC)}
     state = diag[CONTROLLER_STATE_TOPIC]
@@ -383,7 +441,8 @@ def session_record(session) -> SessionRecord:
         wall_duration_s=float((all_log.max() - all_log.min()) * 1e-9),
         duplicate_measurements=stamps.republished, metadata=session.metadata,
         backwards_stamps=stamps.backwards, conflicting_republished=stamps.conflicting,
-        non_finite=tuple(non_finite), chain_source=chain_source, complete=session.recovery.complete)
+        non_finite=tuple(non_finite), chain_source=chain_source, complete=session.recovery.complete,
+        imperfections=imperfections)
 
 
 # ------------------------------------------------------------------------------------------------ the controller

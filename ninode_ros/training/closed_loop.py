@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from ninode_ros.model import controllers
 from ninode_ros.model.objective import Trajectory
+from plant_sim import imperfections as imp
 from plant_sim.dynamics import ChainArrays, plant_step
 
 
@@ -120,3 +121,56 @@ def open_loop_trajectory(chain: ChainArrays, q0, v0, forces) -> Trajectory:
 
     _, (qs, vs) = jax.lax.scan(body, (jnp.asarray(q0, float), jnp.asarray(v0, float)), forces)
     return Trajectory(qs, vs, forces, jnp.zeros(forces.shape[:-1] + (0,)))
+
+
+def imperfect_rollout(params, chain: ChainArrays, imperfections, q0, v0, n_steps: int, noise=None,
+                      saturation=None, z=None) -> Trajectory:
+    """The closed loop of `rollout` on a plant with imperfections (plant_sim.imperfections: the same equations, in
+    the same order, as the plant node), from (q0, v0, x2_0 = 0): the controller sees y_k (noisy, quantised, delayed),
+    the plant gets the saturated force plus the hidden mode's pull. The Trajectory holds the TRUE states and the
+    applied (saturated) forces, so `objective.cost` of it is the J the plant really incurred.
+
+    noise: the (n_steps, n) sensor noise (default `noise_sequence(imperfections, n, n_steps)`, zeros when none);
+    saturation: the per-joint force bound (default from imperfections, inf where none). `imperfect_rollout_jit` takes
+    n_steps and imperfections static and noise and saturation traced, so a sweep over noise levels or saturation
+    bounds compiles once per (delay, resolution, hidden mode).
+    """
+    n = params.config.n
+    q0 = jnp.asarray(q0, float)
+    v0 = jnp.asarray(v0, float)
+    if noise is None:
+        noise = imp.noise_sequence(imperfections, n, n_steps)
+    noise = jnp.asarray(noise, float)
+    if noise.shape != (n_steps, n):
+        raise ValueError(f'imperfect_rollout: noise must have shape ({n_steps}, {n}), got {noise.shape}')
+    limits = jnp.asarray(imperfections.saturation_array(n) if saturation is None else saturation, float)
+    resolution = jnp.asarray(imperfections.resolution, float)
+    mode = imperfections.hidden_mode
+    delay = imperfections.delay_steps
+    policy = controller_policy(params, z, None, chain)
+
+    def reading(q, noise_k):
+        return imp.quantised(q + noise_k, resolution, jnp)
+
+    def body(carry, noise_k):
+        x2, q, v, buffer, s, s_dot = carry
+        buffer = jnp.concatenate([buffer[1:], reading(q, noise_k)[None]])
+        x2_next, command = policy(x2, buffer[0], v)
+        force = imp.saturated(command, limits, jnp)
+        total = force
+        if mode is not None:
+            pull = imp.hidden_pull(mode.stiffness, mode.damping, s, s_dot, q[mode.joint], v[mode.joint])
+            total = force.at[mode.joint].add(pull)
+            s, s_dot = imp.hidden_mode_step(mode.mass, pull, s, s_dot, chain.timestep)
+        q_next, v_next = plant_step(chain, q, v, total)
+        return (x2_next, q_next, v_next, buffer, s, s_dot), Trajectory(q_next, v_next, force, x2_next)
+
+    first = reading(q0, noise[0])
+    buffer0 = jnp.broadcast_to(first, (delay + 1, n))
+    j = mode.joint if mode is not None else 0
+    carry0 = (controllers.initial_state(params), q0, v0, buffer0, q0[j], v0[j])
+    _, traj = jax.lax.scan(body, carry0, noise)
+    return traj
+
+
+imperfect_rollout_jit = jax.jit(imperfect_rollout, static_argnames=('imperfections', 'n_steps'))

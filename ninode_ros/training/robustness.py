@@ -14,9 +14,14 @@ BATCH_MEMBERS so memory stays ~ BATCH_MEMBERS x n_steps states), and returns per
 * whether the member is inside the certificate (certificate.certificate against the member's own eta and K).
 
 `summary` reduces one metric to median, 95th percentile and worst over a subset of members.
+
+`imperfection_sweep(params, plant, n_steps, hidden_mode)` runs one plant with one imperfection at a time (sensor
+noise, quantisation, delay, saturation, a hidden mode: plant_sim.imperfections, the plant node's equations) and
+returns J and |q(T)|/|q0| per setting; THEOREM_COVERS says which of them the stability theorem covers.
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -26,7 +31,8 @@ import numpy as np
 from ninode_ros.model import certificate as certificate_module
 from ninode_ros.model import objective
 from ninode_ros.model.certified_loop import lyapunov
-from ninode_ros.training.closed_loop import rollout
+from ninode_ros.training.closed_loop import imperfect_rollout_jit, rollout
+from plant_sim import imperfections as imp
 from plant_sim.dynamics import ChainArrays, plant_arrays, plant_eta, plant_stiffness
 
 BATCH_MEMBERS = 100
@@ -103,3 +109,67 @@ def summary(values, mask=None, larger_is_worse: bool = True) -> dict:
     return {'count': int(chosen.size), 'median': float(np.median(chosen)),
             'p95': float(np.percentile(chosen, 95 if larger_is_worse else 5)),
             'worst': float(np.max(chosen) if larger_is_worse else np.min(chosen))}
+
+
+# -- imperfections of one plant (plant_sim.imperfections) --------------------------------------------------------------
+NOISE_STDS = (1e-4, 1e-3, 1e-2, 1e-1)        # m
+RESOLUTIONS = (1e-4, 1e-3, 1e-2)             # m
+DELAYS = (1, 2, 3, 4, 5)                     # samples
+SATURATION_FRACTIONS = (1.0, 0.5, 0.25, 0.1)  # of the nominal loop's peak |force| per joint
+NOISE_SEEDS = 5
+DEFAULT_HIDDEN_MODE = {'mass': 0.005, 'stiffness': 50.0, 'damping': 0.0}   # on the last joint
+# What the stability theorem says about each imperfection (docs/model.md §4.10).
+THEOREM_COVERS = {
+    'none': 'yes, for a certified controller (the LSTM has no certificate, so nothing is covered for it)',
+    'hidden_mode': 'yes: a passive mode that carries no static force leaves eta and K unchanged',
+    'noise_std': 'no: the theorem is about the noise-free loop (asymptotic stability says nothing of a noise floor)',
+    'resolution': 'no: quantisation is a bounded measurement error, like noise',
+    'delay_steps': 'no: a delayed measurement is not colocated position feedback',
+    'saturation': 'no: a saturated actuator is not the linear force input of the theorem',
+    'all': 'no, as soon as one of the uncovered imperfections is present',
+}
+
+
+def imperfection_sweep(params, plant, n_steps: int, hidden_mode, combined=None) -> list[dict]:
+    """The controller's closed loop (closed_loop.imperfect_rollout, the plant node's equations) on `plant` (a chain)
+    with one imperfection at a time: none; sensor noise NOISE_STDS (NOISE_SEEDS seeds each: J median and worst,
+    |q(T)|/|q0| worst); quantisation RESOLUTIONS; delay DELAYS; saturation at SATURATION_FRACTIONS of the nominal
+    loop's peak |force| per joint; `hidden_mode` (plant_sim.imperfections.HiddenMode); and, when given, the
+    `combined` Imperfections all at once (a plant file's: row 'all', value = its seed). One row per setting:
+    {'imperfection', 'value', 'J', 'J_worst', 'q_ratio', 'finite'}; J is the true cost (true states, delivered
+    forces)."""
+    arrays = plant_arrays(plant)
+    q0, v0 = jnp.asarray(plant.initial_positions, float), jnp.asarray(plant.initial_velocities, float)
+    n = plant.n
+
+    def runs(imperfections, noises=(None,), saturation=None):
+        trajs = [imperfect_rollout_jit(params, arrays, imperfections, q0, v0, n_steps, noise, saturation)
+                 for noise in noises]
+        js = np.array([float(objective.cost(t)) for t in trajs])
+        ratios = np.array([float(objective.q_final_ratio(t, q0)) for t in trajs])
+        return trajs[0], js, ratios
+
+    def row(name, value, js, ratios):
+        finite = bool(np.all(np.isfinite(js)) and np.all(np.isfinite(ratios)))
+        return {'imperfection': name, 'value': value, 'J': float(np.median(js)), 'J_worst': float(np.max(js)),
+                'q_ratio': float(np.max(ratios)), 'finite': finite}
+
+    nominal, js, ratios = runs(imp.NONE)
+    rows = [row('none', 0.0, js, ratios)]
+    for std in NOISE_STDS:
+        setting = imp.Imperfections(noise_std=(std,) * n)
+        noises = [imp.noise_sequence(dataclasses.replace(setting, seed=seed), n, n_steps)
+                  for seed in range(NOISE_SEEDS)]
+        rows.append(row('noise_std', std, *runs(imp.NONE, noises)[1:]))
+    for resolution in RESOLUTIONS:
+        rows.append(row('resolution', resolution, *runs(imp.Imperfections(resolution=resolution))[1:]))
+    for delay in DELAYS:
+        rows.append(row('delay_steps', delay, *runs(imp.Imperfections(delay_steps=delay))[1:]))
+    peak = np.max(np.abs(np.asarray(nominal.force)), axis=0)
+    for fraction in SATURATION_FRACTIONS:
+        limits = np.maximum(fraction * peak, 1e-12)
+        rows.append(row('saturation', fraction, *runs(imp.NONE, saturation=limits)[1:]))
+    rows.append(row('hidden_mode', hidden_mode.stiffness, *runs(imp.Imperfections(hidden_mode=hidden_mode))[1:]))
+    if combined is not None and combined.active:
+        rows.append(row('all', combined.seed, *runs(combined)[1:]))
+    return rows

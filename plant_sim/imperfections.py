@@ -87,6 +87,14 @@ class Imperfections:
         return (any(self.noise_std) or self.resolution > 0 or self.delay_steps > 0 or any(self.force_saturation)
                 or self.hidden_mode is not None)
 
+    @property
+    def hides_the_plant(self) -> bool:
+        """Whether the recorded /joint_states stop being the plant's own states under the delivered forces: sensor
+        noise, quantisation or delay (readings, not states), or a hidden mode (dynamics the model lacks). Saturation
+        alone does not: the recorded effort is the force delivered."""
+        return bool(any(self.noise_std) or self.resolution > 0 or self.delay_steps > 0
+                    or self.hidden_mode is not None)
+
     def noise_array(self, n: int) -> np.ndarray:
         return np.asarray(self.noise_std, float) if self.noise_std else np.zeros(n)
 

@@ -217,8 +217,12 @@ def test_a_lockstep_session_on_an_imperfect_plant_records_the_offline_imperfect_
     verify = subprocess.run([str(NINODE), 'replay', str(tmp_path / 'imperfect.mcap'), '--verify'], env=ros_env,
                             capture_output=True, text=True, timeout=300)
     assert verify.returncode == 0 and 'OK' in verify.stdout, verify.stdout + verify.stderr
-    j_true = float(objective.cost(traj))
-    assert np.isfinite(j_true)
+    # readings are not states: identifying the plant from them (and certifying on the result) is refused
+    refit = subprocess.run([str(NINODE), 'train', '--from-mcap', str(tmp_path / 'imperfect.mcap'), '--steps', '1',
+                            '--out', str(tmp_path / 'refit.yaml')], env=ros_env, capture_output=True, text=True,
+                           timeout=300)
+    assert refit.returncode == 2 and 'recorded on a plant with imperfections' in refit.stderr, refit.stderr
+    assert len(refit.stderr.strip().splitlines()) == 1 and not (tmp_path / 'refit.yaml').exists()
 
 
 @pytest.mark.parametrize('override, message', [

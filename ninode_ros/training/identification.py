@@ -261,10 +261,19 @@ def identify_sessions(records, *, with_damping: bool = True, reference: ChainDes
     path))`): every transition between consecutive plant steps, with the force the plant reports it applied
     (JointState.effort of the state the step ended in) -- so lockstep and realtime sessions both work.
     reference defaults to the first session's recorded plant description. All sessions must share one timestep.
-    Sessions of an MJCF plant (all of one model) are identified by `identify_mjcf` with that model as the known part."""
+    Sessions of an MJCF plant (all of one model) are identified by `identify_mjcf` with that model as the known part.
+    A session whose plant report has imperfections that hide the plant (plant_sim.imperfections.hides_the_plant) is
+    refused: its recorded states are not the plant's."""
     records = list(records)
     if not records:
         raise IdentificationError('no sessions to identify from')
+    for r in records:
+        if r.imperfections.hides_the_plant:
+            raise IdentificationError(
+                f'{r.path}: recorded on a plant with imperfections ({r.imperfections.describe()}): its states are '
+                'sensor readings or include a mode the model lacks, so a fit to them would misjudge the plant and '
+                'the certificate computed from it; identify from a recording without noise, quantisation, delay or '
+                'hidden mode')
     if isinstance(records[0].chain, MjcfDescription):
         models = {r.chain.content_hash() for r in records}
         if len(models) != 1 or not all(isinstance(r.chain, MjcfDescription) for r in records):

@@ -95,6 +95,13 @@ class Imperfections:
         return bool(any(self.noise_std) or self.resolution > 0 or self.delay_steps > 0
                     or self.hidden_mode is not None)
 
+    def outside_the_theorem(self) -> list[str]:
+        """The imperfections present that the stability theorem does not cover (docs/model.md §4.10): all but the
+        hidden mode."""
+        present = [('sensor noise', any(self.noise_std)), ('quantisation', self.resolution > 0),
+                   ('delay', self.delay_steps > 0), ('saturation', any(self.force_saturation))]
+        return [name for name, on in present if on]
+
     def noise_array(self, n: int) -> np.ndarray:
         return np.asarray(self.noise_std, float) if self.noise_std else np.zeros(n)
 
@@ -121,12 +128,13 @@ class Imperfections:
         if self.resolution:
             parts.append(f'resolution {self.resolution:.3g}')
         if self.delay_steps:
-            parts.append(f'delay {self.delay_steps} samples')
+            parts.append(f'delay {self.delay_steps} sample{"s" if self.delay_steps > 1 else ""}')
         if any(self.force_saturation):
             parts.append(f'saturation {min(x for x in self.force_saturation if x):.3g} N')
         if self.hidden_mode is not None:
             m = self.hidden_mode
-            parts.append(f'hidden mode on joint {m.joint} (m {m.mass:.3g}, k {m.stiffness:.3g}, c {m.damping:.3g})')
+            parts.append(f'hidden mode on joint {m.joint + 1} of n (m {m.mass:.3g}, k {m.stiffness:.3g}, '
+                         f'c {m.damping:.3g})')
         return ', '.join(parts)
 
 

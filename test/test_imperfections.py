@@ -104,6 +104,16 @@ def test_the_plant_report_carries_the_imperfections_and_refuses_malformed_ones()
     assert load_imperfections(PLANT, load_plant(PLANT)) == imp.NONE
 
 
+def test_certify_says_which_imperfections_of_the_plant_file_the_guarantee_covers(capsys):
+    assert main(['certify', str(PARAMS / 'ninode_scaled_3mass_r1.yaml'), '--plant', str(IMPERFECT_PLANT)]) == 0
+    out = capsys.readouterr().out
+    assert 'certificate holds' in out
+    assert ('The guarantee covers its hidden mode, not its sensor noise, quantisation, delay, saturation '
+            '(docs/model.md §4.10)') in out
+    assert main(['certify', str(PARAMS / 'ninode_scaled_3mass_r1.yaml'), '--plant', str(PLANT)]) == 0
+    assert 'imperfections' not in capsys.readouterr().out
+
+
 @pytest.fixture(scope='module')
 def certified(tmp_path_factory):
     path = generated_controller(tmp_path_factory.mktemp('controller'), 'linear_ni')

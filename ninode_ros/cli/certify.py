@@ -15,7 +15,8 @@ from ninode_ros.model.jax_config import configure_jax
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.family import load_family, softest_member
-from plant_sim.plant_file import load_plant
+from plant_sim.imperfections import NONE, ImperfectionError
+from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_HOLDS, EXIT_FAILS, EXIT_BAD_FILE = 0, 1, 2
 
@@ -34,8 +35,9 @@ def run(args) -> int:
     try:
         family = load_family(args.family) if args.family else None
         chain = softest_member(family) if family else load_plant(args.plant)
+        imperfections = NONE if family else load_imperfections(args.plant, chain)
         params, metadata = load_controller(args.controller)
-    except (PlantDescriptionError, ControllerFileError) as e:
+    except (PlantDescriptionError, ControllerFileError, ImperfectionError) as e:
         print(f'ninode certify: {e}', file=sys.stderr)
         return EXIT_BAD_FILE
     if params.config.n != chain.n:
@@ -69,6 +71,11 @@ def run(args) -> int:
     if cert.holds:
         print('certificate holds: the closed loop is globally asymptotically stable'
               + (' for every member of the family' if family else ''))
+        if imperfections.active:
+            outside = imperfections.outside_the_theorem()
+            print(f'imperfections in the plant file: {imperfections.describe()}. The guarantee covers '
+                  + ('its hidden mode' if imperfections.hidden_mode is not None else 'none of them')
+                  + (f', not its {", ".join(outside)}' if outside else '') + ' (docs/model.md §4.10)')
         return EXIT_HOLDS
     print(f'certificate FAILS: mu_hi >= sqrt({name}) gamma ({describe(cert)})', file=sys.stderr)
     print('certificate fails')

@@ -17,6 +17,7 @@ from ninode_ros.training.identification import (
 )
 from ninode_ros.training.offline import mjcf_model_path, save_plant
 from plant_sim.chain import PlantDescriptionError
+from plant_sim.imperfections import NONE
 from plant_sim.mjcf_plant import (
     CHANGEABLE_FIELDS,
     MjcfDescription,
@@ -124,7 +125,7 @@ def test_fixed_damping_masked_transitions_and_sessions():
     assert 'fixed, not fitted' in format_identification(result, arm)
     # recorded sessions (as session_record gives them): the force of step k is the effort of state k+1
     record = types.SimpleNamespace(chain=arm, q=q, v=v, effort=np.vstack([np.zeros(3), u]),
-                                   transitions_valid=np.ones(len(u), bool))
+                                   transitions_valid=np.ones(len(u), bool), imperfections=NONE)
     from_sessions = identify_sessions([record, record])
     assert from_sessions.n_transitions == 2 * len(u) and from_sessions.max_relative_error() < 1e-10
 

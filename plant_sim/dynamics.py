@@ -170,15 +170,22 @@ def hidden_mode_rollout(chain: ChainArrays, mode, q0, v0, forces):
 
     if mode is None:
         return plant_rollout(chain, q0, v0, forces)
-    j = mode.joint
 
     def body(carry, force):
-        q, v, s, s_dot = carry
-        pull = hidden_pull(mode.stiffness, mode.damping, s, s_dot, q[j], v[j])
-        s, s_dot = hidden_mode_step(mode.mass, pull, s, s_dot, chain.timestep)
-        q, v = plant_step(chain, q, v, force.at[j].add(pull))
+        q, v, s, s_dot = plant_step_with_hidden_mode(chain, mode, *carry, force)
         return (q, v, s, s_dot), (q, v)
 
     q0, v0 = jnp.asarray(q0, float), jnp.asarray(v0, float)
-    _, (qs, vs) = jax.lax.scan(body, (q0, v0, q0[j], v0[j]), jnp.asarray(forces, float))
+    _, (qs, vs) = jax.lax.scan(body, (q0, v0, q0[mode.joint], v0[mode.joint]), jnp.asarray(forces, float))
     return qs, vs
+
+
+def plant_step_with_hidden_mode(chain: ChainArrays, mode, q, v, s, s_dot, force):
+    """One plant_step under `force` (a JAX array) plus the hidden mode's pull on its joint, and the hidden mass's own
+    step, in the plant node's order: (q', v', s', sdot'). The one step of hidden_mode_rollout and
+    closed_loop.imperfect_rollout."""
+    j = mode.joint
+    pull = hidden_pull(mode.stiffness, mode.damping, s, s_dot, q[j], v[j])
+    s_next, s_dot_next = hidden_mode_step(mode.mass, pull, s, s_dot, chain.timestep)
+    q_next, v_next = plant_step(chain, q, v, force.at[j].add(pull))
+    return q_next, v_next, s_next, s_dot_next

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from ninode_ros.model import controllers
 from ninode_ros.model.objective import Trajectory
 from plant_sim import imperfections as imp
-from plant_sim.dynamics import ChainArrays, plant_step
+from plant_sim.dynamics import ChainArrays, plant_step, plant_step_with_hidden_mode
 
 
 def simulate(policy: Callable, policy_state0, chain: ChainArrays, q0, v0, n_steps: int,
@@ -157,12 +157,10 @@ def imperfect_rollout(params, chain: ChainArrays, imperfections, q0, v0, n_steps
         buffer = jnp.concatenate([buffer[1:], reading(q, noise_k)[None]])
         x2_next, command = policy(x2, buffer[0], v)
         force = imp.saturated(command, limits, jnp)
-        total = force
-        if mode is not None:
-            pull = imp.hidden_pull(mode.stiffness, mode.damping, s, s_dot, q[mode.joint], v[mode.joint])
-            total = force.at[mode.joint].add(pull)
-            s, s_dot = imp.hidden_mode_step(mode.mass, pull, s, s_dot, chain.timestep)
-        q_next, v_next = plant_step(chain, q, v, total)
+        if mode is None:
+            q_next, v_next = plant_step(chain, q, v, force)
+        else:
+            q_next, v_next, s, s_dot = plant_step_with_hidden_mode(chain, mode, q, v, s, s_dot, force)
         return (x2_next, q_next, v_next, buffer, s, s_dot), Trajectory(q_next, v_next, force, x2_next)
 
     first = reading(q0, noise[0])

@@ -25,6 +25,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/params', glob('params/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        ('share/' + package_name + '/config', glob('config/*.xml')),
     ] + LIB_WRAPPERS,
     install_requires=['setuptools'],
     zip_safe=True,

@@ -1,6 +1,7 @@
 """Benchmarks of the ROS nodes as processes (prints figures; asserts nothing).
 
     .venv/bin/python benchmarks/bench_nodes.py [--controller params/<trained>.yaml] [--steps 5000] [--seconds 10]
+                                               [--hosts-only] [--repeats 2]
 
 1. lockstep steps/s: plant + controller, and plant + controller + recorder (the `ninode session` set-up), N steps;
    wall time from unpausing the plant until it exits.
@@ -11,6 +12,9 @@
    each, at normal priority and, where allowed, with the plant and the controller under `chrt -f 50`. Release j of
    the controller's steady-clock timer is on time if a tick starts and publishes its command before release j+1
    (a release without a tick is late).
+5. the same session on one host and on three (--separate-hosts: each node in a network namespace of its own,
+   ros.virtual_hosts; root only): lockstep steps/s with the recorder and realtime 500 Hz on-time rate, the two
+   set-ups alternated --repeats times so that both see the same machine. --hosts-only runs this part alone.
 Targets (issue 5): tick p99 <= 200 us; >= 99 % on time at 500 Hz; >= 99.9 % at 1 kHz with chrt; lockstep >= 1500/s.
 Without --controller a certified NINODE (random initialisation, default config) is generated for the paper's plant.
 """
@@ -28,7 +32,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from ninode_ros.ros.env import claim_free_domain, default_domain_id, node_executable, ros_environment  # noqa: E402
-from ninode_ros.ros.session import SessionProcesses, node_commands, plant_controller_topics  # noqa: E402
+from ninode_ros.ros.session import (  # noqa: E402
+    SESSION_HOSTS,
+    SessionProcesses,
+    node_commands,
+    plant_controller_topics,
+)
+from ninode_ros.ros.virtual_hosts import VirtualHosts, unavailable_reason  # noqa: E402
 
 
 def generated_controller(folder: Path, plant_file: Path) -> Path:
@@ -60,11 +70,16 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def run(label, folder, plant_file, controller_file, mode, steps, timestep, domain_id, record=False, prefix=None):
-    """One session on ROS_DOMAIN_ID `domain_id` (held by this process); returns (steps per wall second, the
-    controller's summary dict, CPU us per step per node)."""
+def run(label, folder, plant_file, controller_file, mode, steps, timestep, domain_id, record=False, prefix=None,
+        hosts=None):
+    """One session on ROS_DOMAIN_ID `domain_id` (held by this process), on this host or each node on one of
+    `hosts` (VirtualHosts named after the nodes); returns (steps per wall second, the controller's summary dict, CPU
+    us per step per node)."""
     log_dir = folder / label
     env = ros_environment(domain_id=domain_id, log_dir=log_dir)
+    if hosts is not None:
+        env = hosts.environment(env)
+        prefix = {node: hosts.command_prefix(node) + list((prefix or {}).get(node, [])) for node in SESSION_HOSTS}
     exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
     mcap = log_dir / 'session.mcap' if record else None
     commands = node_commands(exes, plant_file, controller_file, mcap, mode, steps * timestep, rate_hz=1.0 / timestep,
@@ -101,6 +116,8 @@ def main() -> int:
     parser.add_argument('--steps', type=int, default=5000, help='lockstep steps (default 5000)')
     parser.add_argument('--seconds', type=float, default=10.0, help='realtime seconds per run (default 10)')
     parser.add_argument('--no-chrt', action='store_true')
+    parser.add_argument('--hosts-only', action='store_true', help='only part 5: one host against three')
+    parser.add_argument('--repeats', type=int, default=2, help='part 5: runs of each set-up (default 2)')
     args = parser.parse_args()
     os.environ.pop('ROS_DOMAIN_ID', None)
     chrt_ok = not args.no_chrt and subprocess.run(['chrt', '-f', '50', 'true'], capture_output=True).returncode == 0
@@ -114,6 +131,8 @@ def main() -> int:
         h = load_chain(args.plant).timestep
         print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} '
               '(figures scale with the load other processes put on the machine)')
+        if args.hosts_only:
+            return separate_hosts(folder, args, controller, h, domain_id)
         rate, summary, cpu = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id)
         print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]; '
               f'{cpu_text(cpu)}')
@@ -141,6 +160,30 @@ def main() -> int:
                       f'{1e6 * s["compute_p99_s"]:.0f} us   [target {target}]')
         if not chrt_ok:
             print('chrt -f 50 not permitted here: realtime runs at normal priority only')
+        return separate_hosts(folder, args, controller, h, domain_id)
+
+
+def separate_hosts(folder, args, controller, h, domain_id) -> int:
+    """Part 5: one host against three, alternated."""
+    reason = unavailable_reason()
+    if reason:
+        print(f'separate hosts: not measured ({reason})')
+        return 0
+    figures = {'one host': [], 'three hosts': []}
+    with VirtualHosts(SESSION_HOSTS) as hosts:
+        for repeat in range(args.repeats):
+            for setup, on in (('one host', None), ('three hosts', hosts)):
+                tag = f'{setup.replace(" ", "_")}_{repeat}'
+                lockstep, _, _ = run(f'lock_{tag}', folder, args.plant, controller, 'lockstep', args.steps, h,
+                                     domain_id, record=True, hosts=on)
+                _, s, _ = run(f'rt_{tag}', folder, args.plant, controller, 'realtime', round(args.seconds / h), h,
+                              domain_id, record=True, hosts=on)
+                figures[setup].append((lockstep, s['on_time_fraction']))
+                print(f'{setup:11s} (run {repeat + 1}): lockstep + recorder {lockstep:6.0f} steps/s; realtime '
+                      f'{1 / h:.0f} Hz + recorder on time {100 * s["on_time_fraction"]:7.3f} %', flush=True)
+    one, three = ([sum(v[i] for v in figures[k]) / len(figures[k]) for i in (0, 1)] for k in figures)
+    print(f'three hosts / one host: lockstep {three[0] / one[0]:.3f}x ({three[0]:.0f} / {one[0]:.0f} steps/s), '
+          f'realtime on time {100 * three[1]:.2f} % / {100 * one[1]:.2f} % (means of {args.repeats} runs each)')
     return 0
 
 

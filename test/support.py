@@ -300,3 +300,11 @@ def assert_matches_mcap_ros2(session, path):
             assert isinstance(s, MessageList)
             assert repr(s.messages[i]) == repr(msg)
     assert index == {topic: len(s) for topic, s in session.topics.items()}
+
+
+def rms_decay(q, steps, window):
+    """RMS |q| over the last `window` steps relative to the first `window` (a phase-independent measure of
+    convergence); q[i] is the state at step steps[i] (increasing, gaps allowed)."""
+    norms = np.linalg.norm(q, axis=1)
+    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))   # noqa: E731
+    return rms(norms[steps > steps[-1] - window]) / rms(norms[steps < steps[0] + window])

@@ -18,7 +18,7 @@ from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
 from plant_sim.dynamics import plant_arrays
 
-from support import NINODE, PARAMS, generated_controller
+from support import NINODE, PARAMS, generated_controller, rms_decay
 
 TRAINED = sorted(PARAMS.glob('*ninode*.yaml'))
 
@@ -75,14 +75,6 @@ def test_lockstep_session_reproduces_the_offline_rollout(ros_env, tmp_path, plan
     j_offline = float(objective.cost(traj))
     j_session = float(stdout.split('cost J = ')[1].split(';')[0])
     assert j_session == pytest.approx(j_offline, rel=1e-6)
-
-
-def rms_decay(q, steps, window):
-    """RMS |q| over the last `window` steps relative to the first `window` (a phase-independent measure of
-    convergence); q[i] is the state at step steps[i] (increasing, gaps allowed)."""
-    norms = np.linalg.norm(q, axis=1)
-    rms = lambda x: float(np.sqrt(np.mean(x ** 2)))   # noqa: E731
-    return rms(norms[steps > steps[-1] - window]) / rms(norms[steps < steps[0] + window])
 
 
 def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params, converging_controller):

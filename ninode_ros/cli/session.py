@@ -40,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-wait-for-controller', dest='wait_for_controller', action='store_false',
                         help='the plant steps from the unpause on (zero force until the controller\'s first command) '
                         'instead of waiting until the controller reports ready (the default)')
+    parser.add_argument('--separate-hosts', action='store_true',
+                        help='run each node on a host of its own: a network namespace on a private bridge, unicast '
+                        'discovery (ROS_STATIC_PEERS), no shared memory -- the multi-machine set-up rehearsed on '
+                        'this one (root only)')
     parser.add_argument('--startup-timeout', type=float, default=180.0, help='s to wait for the nodes to connect')
 
 

@@ -134,6 +134,35 @@ def ros_environment(base: dict | None = None, domain_id: int | None = None, log_
     return env
 
 
+ACROSS_HOSTS_PROFILE = 'config/fastdds_across_hosts.xml'     # below the package's share directory
+
+
+def across_hosts_profile(env: dict | None = None) -> Path:
+    """The installed Fast DDS profile for nodes on separate hosts (<prefix>/share/ninode_ros/config/...);
+    ExecutableNotFound when the package is not installed on `env`'s AMENT_PREFIX_PATH (default: this process's)."""
+    path = node_executable('plant', env=env).parents[2] / 'share' / PACKAGE / ACROSS_HOSTS_PROFILE
+    if not path.is_file():
+        raise ExecutableNotFound(f'{path}: the Fast DDS profile for separate hosts is not installed (run `make '
+                                 'install`)')
+    return path
+
+
+def across_hosts_environment(base: dict, peers) -> dict:
+    """`base` with the settings of a node on one of several hosts (README.md, "Across machines"): discovery range
+    SUBNET, ROS_STATIC_PEERS = `peers` (addresses; unicast discovery, so no multicast is needed), and
+    FASTRTPS_DEFAULT_PROFILES_FILE = across_hosts_profile() (non-blocking UDP sends: a host that loses its link
+    does not stall its publishers). rmw_fastrtps applies a profile's transports with the range SUBNET and not with
+    LOCALHOST (measured), hence SUBNET; the profile still opens no multicast discovery locator."""
+    peers = [str(p) for p in peers]
+    if not peers or any(not p or ';' in p or p != p.strip() for p in peers):
+        raise ValueError(f'static peers {peers}: one address or host name each, no ";" or spaces')
+    env = dict(base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    env['ROS_STATIC_PEERS'] = ';'.join(peers)
+    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(across_hosts_profile(env if env.get('AMENT_PREFIX_PATH') else None))
+    return env
+
+
 def node_executable(name: str, package: str = PACKAGE, env: dict | None = None) -> Path:
     """`<prefix>/lib/<package>/<name>` as `ros2 run <package> <name>` resolves it; ExecutableNotFound otherwise.
 
@@ -326,8 +355,10 @@ class Participant:
     """
 
     def __init__(self, name: str, env: dict):
-        # rcl reads the discovery range (and log settings) from the process environment during init
-        saved = {k: os.environ.get(k) for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_STATIC_PEERS')}
+        # rcl reads the discovery range (and log settings) from the process environment during init; Fast DDS reads
+        # its profile file at the first participant of the process only
+        saved = {k: os.environ.get(k) for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_STATIC_PEERS',
+                                                'FASTRTPS_DEFAULT_PROFILES_FILE')}
         for k in saved:
             if env.get(k):
                 os.environ[k] = env[k]

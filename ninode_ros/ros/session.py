@@ -29,6 +29,10 @@ What it does, in order:
    apart, not counted as control), late ticks and compute time (from the controller's summary line), rejected
    commands.
 
+--separate-hosts runs each node on a host of its own (ros.virtual_hosts: network namespaces on a private bridge,
+root only). The nodes get across_hosts_environment (static peers, the non-blocking Fast DDS profile); this process
+is the operator, at the bridge's address. The hosts are removed when the session ends.
+
 Exit status: 0 if every process ran and ended cleanly, 1 if one failed (its log tail is printed), 2 for bad
 arguments, 130 after Ctrl-C (children are stopped; a partial recording is still summarised).
 """
@@ -76,6 +80,7 @@ from ninode_ros.ros.env import (
     ros_environment,
     stop_process,
 )
+from ninode_ros.ros.virtual_hosts import VirtualHosts, VirtualHostsUnavailable
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import check_stamps, recorded_cost
 from ninode_ros.text import clip
@@ -91,6 +96,7 @@ TOPICS = {  # topic -> (publisher node, subscriber nodes)
     CONTROLLER_REPORT_TOPIC: (CONTROLLER_NODE, {PLANT_NODE, RECORDER_NODE}),
 }
 SETTLE_S = 0.5
+SESSION_HOSTS = ('plant', 'controller', 'recorder')    # --separate-hosts: one virtual host per node
 LOG_TAIL = 2000
 
 
@@ -169,8 +175,24 @@ def session_domain_id(requested: int | None, environ=None) -> tuple[int, str | N
 
 def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain_id: int) -> int:
     """The session proper, on a domain this process holds (see hold_domain)."""
+    if not getattr(args, 'separate_hosts', False):
+        return run_session(args, chain, name, mcap_path, log_dir, domain_id)
+    try:
+        with VirtualHosts(SESSION_HOSTS) as hosts:
+            return run_session(args, chain, name, mcap_path, log_dir, domain_id, hosts)
+    except VirtualHostsUnavailable as e:
+        print(f'ninode session: --separate-hosts: {e}', file=sys.stderr)
+        return 2
+
+
+def run_session(args, chain, name: str, mcap_path: Path, log_dir: Path, domain_id: int,
+                hosts: VirtualHosts | None = None) -> int:
+    """The session's processes on this host, or each on a host of its own (`hosts`: virtual hosts named after the
+    nodes)."""
     env = ros_environment(domain_id=domain_id, log_dir=log_dir)
     env['ROS_DOMAIN_ID'] = str(domain_id)
+    if hosts is not None:
+        env = hosts.environment(env)
     session_id = uuid.uuid4().hex[:12]
     try:
         exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
@@ -181,9 +203,12 @@ def run_on_domain(args, chain, name: str, mcap_path: Path, log_dir: Path, domain
                              rate_hz=args.rate_hz or 1.0 / chain.timestep, real_time_factor=args.real_time_factor,
                              use_sim_time=args.use_sim_time, strict=args.strict,
                              allow_uncertified=args.allow_uncertified, session_id=session_id,
-                             wait_for_controller=getattr(args, 'wait_for_controller', True))
+                             wait_for_controller=getattr(args, 'wait_for_controller', True),
+                             prefix=None if hosts is None else {node: hosts.command_prefix(node) for node in
+                                                                SESSION_HOSTS})
+    where = '' if hosts is None else ', hosts ' + ', '.join(f'{h.name} {h.address}' for h in hosts.hosts.values())
     print(f'ninode session {name}: {args.mode}, {args.duration} s, ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
-          f'session id {session_id}, logs in {log_dir}', flush=True)
+          f'session id {session_id}{where}, logs in {log_dir}', flush=True)
     session = SessionProcesses(commands, env, log_dir)
     status = 0
     wall = None

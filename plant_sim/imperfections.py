@@ -182,6 +182,21 @@ def noise_sequence(imperfections: Imperfections, n: int, samples: int) -> np.nda
     return np.array([row() for _ in range(samples)]).reshape(samples, n)
 
 
+def published_readings(imperfections: Imperfections, q_true) -> np.ndarray:
+    """The positions the plant node publishes when its true positions are q_true[k] at steps k = 0, 1, ... from its
+    start: reading k = quantised(q_true[k] + noise row k), published delay_steps samples late (the first reading
+    until the delay line has filled). Row k is what /joint_states carries at step k."""
+    q_true = np.asarray(q_true, float)
+    count, n = q_true.shape
+    readings = quantised(q_true + noise_sequence(imperfections, n, count), imperfections.resolution)
+    return readings[delayed_rows(count, imperfections.delay_steps)]
+
+
+def delayed_rows(count: int, delay_steps: int) -> np.ndarray:
+    """Row of a per-step array published at steps 0..count-1 with a delay of delay_steps samples."""
+    return np.maximum(np.arange(count) - delay_steps, 0)
+
+
 # -- validation --------------------------------------------------------------------------------------------------------
 def _number(name: str, value, low: float, high: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):

@@ -205,8 +205,7 @@ def test_a_lockstep_session_on_an_imperfect_plant_records_the_offline_imperfect_
     _, first = np.unique(js.stamp_ns, return_index=True)
     rows = np.sort(first)
     q_true = np.vstack([plant.initial_positions, np.asarray(traj.q)])
-    readings = imp.quantised(q_true + imp.noise_sequence(imperfections, 3, n_steps + 1), imperfections.resolution)
-    expected = readings[np.maximum(np.arange(n_steps + 1) - imperfections.delay_steps, 0)]
+    expected = imp.published_readings(imperfections, q_true)
     assert len(rows) == n_steps + 1
     assert np.abs(js.positions[rows] - expected).max() <= 1e-9
     assert np.abs(js.efforts[rows][1:] - np.asarray(traj.force)).max() <= 1e-9

@@ -9,8 +9,10 @@ no shared memory. Skipped, with the reason, where namespaces cannot be made (not
   measurements are stale, resumes when they return, the plant keeps its schedule (non-blocking sends), the chain
   still converges, and the recorder writes every message it received.
 """
+import os
 import re
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -131,6 +133,23 @@ def test_bad_host_names_are_refused():
     for names in ([], ['a'] * 2, ['Plant'], ['x' * 17], ['a;b'], [f'h{i}' for i in range(9)]):
         with pytest.raises(ValueError):
             VirtualHosts(names)
+
+
+def test_separate_hosts_without_network_namespaces_is_refused_in_one_line(tmp_path):
+    """Where hosts cannot be made (here: no `ip` on PATH), --separate-hosts exits 2 with one line naming why,
+    before any node starts."""
+    bin_dir = tmp_path / 'bin'
+    bin_dir.mkdir()
+    (bin_dir / 'python3').symlink_to(sys.executable)
+    env = dict(os.environ, PATH=str(bin_dir))
+    result = subprocess.run([str(NINODE), 'session', '--separate-hosts', '--plant', str(PLANT), '--controller',
+                             str(CONTROLLER), '--out', str(tmp_path / 'out'), '--name', 'none'],
+                            env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('ninode session: --separate-hosts: '), result.stderr
+    assert 'network namespaces need root' in lines[0] or "`ip` is not installed" in lines[0]
+    assert not (tmp_path / 'out' / 'none.mcap').exists()
 
 
 def session(ros_env, tmp_path, name, *extra, mode='lockstep', duration=10.0):

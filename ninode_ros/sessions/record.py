@@ -44,7 +44,7 @@ from ninode_ros.sessions.reader import (
 from ninode_ros.text import clip
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import hidden_mode_rollout, plant_arrays, plant_eta, plant_step, plant_stiffness
-from plant_sim.imperfections import NONE, noise_sequence, quantised, saturated
+from plant_sim.imperfections import NONE, delayed_rows, published_readings, saturated
 
 MAX_CONTROLLER_STEP = 1.0      # s; a recorded controller step beyond it is malformed metadata
 Q_WEIGHT = 1.0                 # the session cost J's weights (objective.cost's defaults)
@@ -244,6 +244,14 @@ def delivered_forces(commands, imperfections):
     return saturated(np.asarray(commands, float), imperfections.saturation_array(np.shape(commands)[-1]))
 
 
+def relative_deviation(q, v, recorded_q, recorded_v) -> np.ndarray:
+    """Per row, the largest deviation of (q, v) from the recorded values, relative to max(1, |recorded|): the
+    measure PLANT_STEP_TOLERANCE bounds."""
+    def worst(a, b):
+        return np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), axis=1)
+    return np.maximum(worst(q, recorded_q), worst(v, recorded_v))
+
+
 def plant_step_problem(record: SessionRecord, chain, imperfections=None) -> str | None:
     """Why the recorded states do not follow `chain`'s own step (plant_sim.dynamics.plant_step, MuJoCo's Euler) under
     the forces the plant reports applying -- state k+1 = plant_step(state k, effort of state k+1) for every pair of
@@ -263,8 +271,7 @@ def plant_step_problem(record: SessionRecord, chain, imperfections=None) -> str 
     with np.errstate(all='ignore'):
         q, v = (np.asarray(a) for a in plant_step(plant_arrays(chain), record.q[:-1], record.v[:-1],
                                                    record.effort[1:]))
-        error = np.maximum(np.max(np.abs(q - record.q[1:]) / np.maximum(1.0, np.abs(record.q[1:])), axis=1),
-                           np.max(np.abs(v - record.v[1:]) / np.maximum(1.0, np.abs(record.v[1:])), axis=1))
+        error = relative_deviation(q, v, record.q[1:], record.v[1:])
     finite = np.all(np.isfinite(np.hstack([record.q, record.v, record.effort])), axis=1)
     checked = record.transitions_valid & finite[:-1] & finite[1:]
     bad = np.flatnonzero(checked & ~(error <= PLANT_STEP_TOLERANCE))
@@ -293,14 +300,9 @@ def _imperfect_plant_problem(record: SessionRecord, chain, imperfections) -> str
                                      chain.initial_velocities, record.effort[1:count])
         q_true = np.vstack([chain.initial_positions, np.asarray(qs)])
         v_true = np.vstack([chain.initial_velocities, np.asarray(vs)])
-        readings = quantised(q_true + noise_sequence(imperfections, chain.n, count), imperfections.resolution)
-        d = imperfections.delay_steps
-        late = np.maximum(np.arange(count) - d, 0)
-        expected_q, expected_v = readings[late], v_true[late]
-        error = np.maximum(np.max(np.abs(expected_q - record.q[:count]) / np.maximum(1.0, np.abs(record.q[:count])),
-                                  axis=1),
-                           np.max(np.abs(expected_v - record.v[:count]) / np.maximum(1.0, np.abs(record.v[:count])),
-                                  axis=1))
+        expected_q = published_readings(imperfections, q_true)
+        expected_v = v_true[delayed_rows(count, imperfections.delay_steps)]
+        error = relative_deviation(expected_q, expected_v, record.q[:count], record.v[:count])
     bad = np.flatnonzero(~(error <= PLANT_STEP_TOLERANCE))
     if not bad.size:
         return unchecked[2:] or None

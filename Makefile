@@ -2,7 +2,7 @@
 SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
-SOURCES := $(shell find ninode_ros plant_sim -name '*.py') setup.py setup.cfg package.xml $(wildcard params/*.yaml launch/*.py scripts/* config/*.xml)
+SOURCES := $(shell find ninode_ros plant_sim -name '*.py') setup.py setup.cfg package.xml $(wildcard params/*.yaml params/*.xml launch/*.py scripts/* config/*.xml)
 # Set for every process make starts: loopback-only DDS discovery, the venv as the ament prefix.
 export AMENT_PREFIX_PATH := $(abspath $(VENV))
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST

@@ -23,7 +23,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/params', glob('params/*.yaml')),
+        ('share/' + package_name + '/params', glob('params/*.yaml') + glob('params/*.xml')),   # MJCF models too
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
         ('share/' + package_name + '/config', glob('config/*.xml')),
     ] + LIB_WRAPPERS,

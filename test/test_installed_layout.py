@@ -13,7 +13,7 @@ from ament_index_python.packages import get_package_prefix
 
 from ninode_ros.ros.env import NODE_EXECUTABLES, Participant, node_executable, stop_process
 
-from support import VENV, generated_controller
+from support import REPO, VENV, generated_controller
 
 
 def ros2_run_executables(prefix: Path, package: str) -> dict:
@@ -88,3 +88,16 @@ def test_launch_file_is_installed_and_imports_without_launch():
     else:
         with pytest.raises(ImportError, match='ninode session'):
             module.generate_launch_description()
+
+
+def test_every_installed_plant_file_loads_from_the_share_directory():
+    """The plant files installed in share/ninode_ros/params load there, as `ros2 run ninode_ros plant --ros-args
+    --params-file $(ros2 pkg prefix ninode_ros)/share/ninode_ros/params/<plant>.yaml` reads them: an MJCF plant file
+    names its model relative to itself, so the model must be installed next to it."""
+    from plant_sim.plant_file import load_plant
+
+    installed = VENV / 'share' / 'ninode_ros' / 'params'
+    plants = sorted(path for path in installed.glob('plant_*.yaml'))
+    assert {p.name for p in plants} == {p.name for p in (REPO / 'params').glob('plant_*.yaml')}
+    for path in plants:
+        assert load_plant(path).n >= 1, path

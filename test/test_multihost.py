@@ -9,11 +9,11 @@ no shared memory. Skipped, with the reason, where namespaces cannot be made (not
   measurements are stale, resumes when they return, the plant keeps its schedule (non-blocking sends), the chain
   still converges, and the recorder writes every message it received.
 """
+import json
 import os
 import re
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -23,8 +23,6 @@ import numpy as np
 import pytest
 
 from ninode_ros.files.controller_file import load_controller
-from ninode_ros.ros.env import node_executable
-from ninode_ros.ros.session import SESSION_HOSTS, SessionProcesses, node_commands
 from ninode_ros.ros.virtual_hosts import (
     NAMESPACE_PREFIX,
     VirtualHosts,
@@ -211,37 +209,17 @@ def test_realtime_across_three_hosts_converges_as_predicted(ros_env, tmp_path):
 @needs_namespaces
 @pytest.mark.slow
 def test_a_one_second_link_cut_gives_zero_force_then_recovery_and_loses_nothing_received(ros_env, tmp_path):
-    duration, cut_at, cut_for = 8.0, 2.0, 1.0
+    duration, cut_at, cut_for = 10.0, 2.0, 1.0
     chain = load_chain(PLANT)
-    with VirtualHosts(SESSION_HOSTS) as hosts:
-        env = hosts.environment(ros_env)
-        exes = {node: node_executable(node, env=env) for node in SESSION_HOSTS}
-        mcap = tmp_path / 'cut.mcap'
-        commands = node_commands(exes, PLANT, CONTROLLER, mcap, 'realtime', duration, rate_hz=500.0,
-                                 session_id=uuid.uuid4().hex[:12],
-                                 prefix={node: hosts.command_prefix(node) for node in SESSION_HOSTS})
-        processes = SessionProcesses(commands, env, tmp_path / 'logs')
-        cut = {}
-
-        def cut_the_plant_off():
-            time.sleep(cut_at)
-            cut['down'] = time.time_ns()
-            hosts.link_down('plant')
-            time.sleep(cut_for)
-            hosts.link_up('plant')
-            cut['up'] = time.time_ns()
-
-        try:
-            processes.start()
-            processes.wait_until_connected(180)
-            cutter = threading.Thread(target=cut_the_plant_off)
-            cutter.start()
-            processes.run_plant(duration + 120)
-            cutter.join()
-        finally:
-            codes = processes.stop()
-        controller, recorder = processes.controller_summary(), processes.log_tail('recorder')
-        plant = processes.plant_summary()
+    result = subprocess.run([sys.executable, str(Path(__file__).with_name('link_cut_session.py')), '--plant',
+                             str(PLANT), '--controller', str(CONTROLLER), '--out', str(tmp_path), '--duration',
+                             str(duration), '--cut-at', str(cut_at), '--cut-for', str(cut_for)],
+                            env=ros_env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    outcome = json.loads(result.stdout.strip().splitlines()[-1])
+    codes, controller, plant, recorder, cut = (outcome[k] for k in ('codes', 'controller', 'plant', 'recorder',
+                                                                    'cut'))
+    mcap = tmp_path / 'cut.mcap'
     assert codes == {'plant': 0, 'controller': 0, 'recorder': 0}, codes
     recorded = read_session(mcap)
     # the recorder wrote every message it received: its own count per topic is the file's

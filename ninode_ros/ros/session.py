@@ -71,6 +71,7 @@ from ninode_ros.model.certificate import CERTIFIED_FAMILIES
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.ros.env import (
     MAX_DOMAIN_ID,
+    NODE_EXECUTABLES,
     ExecutableNotFound,
     Participant,
     claim_free_domain,
@@ -96,7 +97,7 @@ TOPICS = {  # topic -> (publisher node, subscriber nodes)
     CONTROLLER_REPORT_TOPIC: (CONTROLLER_NODE, {PLANT_NODE, RECORDER_NODE}),
 }
 SETTLE_S = 0.5
-SESSION_HOSTS = ('plant', 'controller', 'recorder')    # --separate-hosts: one virtual host per node
+SESSION_HOSTS = NODE_EXECUTABLES    # --separate-hosts: one virtual host per node
 LOG_TAIL = 2000
 
 

@@ -2,8 +2,9 @@
 
 Layers, lowest first; a module may import its own layer and those below it, never one above:
   ninode_ros.interface (ROS names; imports nothing)  <  plant_sim (but plant_node)  <  model  <  files  <  sessions
-  <  training  <  ros (and plant_sim.plant_node)  <  cli
-plus: rclpy and ROS message packages only in the ROS room (ninode_ros.ros, plant_sim.plant_node); no two modules
+  <  training  <  sweeps  <  ros (and plant_sim.plant_node)  <  cli
+plus: rclpy and ROS message packages only in the ROS room (ninode_ros.ros, plant_sim.plant_node); ray only in the
+sweeps room; no two modules
 import each other, directly or in a circle (function-local imports included); a function-local import says why on
 its line (`# lazy: <reason>`), the only reason being start-up time.
 """
@@ -14,7 +15,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LAYERS = ['ninode_ros.interface', 'ninode_ros._lazy', 'ninode_ros.text', 'plant_sim', 'ninode_ros.model',
-          'ninode_ros.files', 'ninode_ros.sessions', 'ninode_ros.training', 'ninode_ros.ros', 'ninode_ros.cli']
+          'ninode_ros.files', 'ninode_ros.sessions', 'ninode_ros.training', 'ninode_ros.sweeps', 'ninode_ros.ros',
+          'ninode_ros.cli']
 ROS_ROOM = ('ninode_ros.ros', 'plant_sim.plant_node')
 ROS_PACKAGES = {'rclpy', 'rosidl_runtime_py', 'rcl_interfaces', 'rosgraph_msgs', 'builtin_interfaces', 'std_srvs',
                 'sensor_msgs', 'std_msgs', 'geometry_msgs', 'lifecycle_msgs', 'rmw'}
@@ -90,6 +92,12 @@ def test_ros_only_in_the_ros_room(name):
     assert in_room or ros == [], f'{name} imports ROS outside ninode_ros.ros and the plant node'
 
 
+@pytest.mark.parametrize('name', sorted(MODULES))
+def test_ray_only_in_the_sweeps_room(name):
+    ray = [f'line {line}: {target}' for target, line, _, _ in imports(name) if target.split('.')[0] == 'ray']
+    assert name.startswith('ninode_ros.sweeps') or ray == [], f'{name} imports ray outside ninode_ros.sweeps'
+
+
 def test_interface_imports_nothing():
     assert list(imports('ninode_ros.interface')) == []
 
@@ -155,7 +163,7 @@ def test_every_subcommand_module_has_the_two_entry_points():
 
 
 @pytest.mark.parametrize('package', ['ninode_ros', 'ninode_ros.model', 'ninode_ros.files', 'ninode_ros.training',
-                                     'ninode_ros.sessions', 'ninode_ros.ros'])
+                                     'ninode_ros.sessions', 'ninode_ros.sweeps', 'ninode_ros.ros'])
 def test_public_api_names_resolve(package):
     """Every name a package's __init__ lists is defined where it says (lazy exports cannot go stale)."""
     import importlib

@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     'replay': ('ninode_ros.cli.replay', 'replay a recorded session, or verify its commands offline'),
     'analyze': ('ninode_ros.cli.analyze', 'report and plots for recorded sessions'),
     'robustness': ('ninode_ros.cli.robustness', 'controllers on sampled members of a plant family'),
+    'sweep': ('ninode_ros.cli.sweep', 'train a grid of controllers as Ray tasks (local or on a cluster)'),
     'demo': ('ninode_ros.cli.demo', 'the package demo (make demo)'),
 }
 
@@ -54,7 +55,7 @@ INPUT_ERRORS = {'plant_sim.chain.PlantDescriptionError', 'plant_sim.parameter_fi
                 'ninode_ros.training.identification.IdentificationError',
                 'ninode_ros.training.offline.OfflineTrainingError', 'ninode_ros.sessions.cdr.CdrError',
                 'ninode_ros.sessions.verify.ReplayError', 'ninode_ros.cli.train.TrainConfigError',
-                'ninode_ros.sessions.writer.SessionWriteError'}
+                'ninode_ros.sessions.writer.SessionWriteError', 'ninode_ros.sweeps.spec.SweepSpecError'}
 MAX_MESSAGE_CHARS = 500
 
 

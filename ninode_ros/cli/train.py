@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,14 +28,11 @@ import yaml
 
 from ninode_ros.cli.variant import add_variant_arguments, variant_config
 from ninode_ros.files import controller_file
-from ninode_ros.model import controllers
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
-from ninode_ros.training import engine, offline
-from ninode_ros.training.robustness import stacked_chains
+from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
-from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
-from plant_sim.family import load_family, sample_members, softest_member
+from plant_sim.family import load_family, softest_member
 from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
 from plant_sim.plant_file import load_plant
 
@@ -120,52 +116,34 @@ def run(args) -> int:
     except ValueError as e:
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
-    controller_config = engine.controller_config(args.kind, chain.n, controller_overrides)
-    train_values = {**engine.train_config_values(args.kind), **training_overrides}
+    train_values = dict(training_overrides)
     for name, value in (('steps', args.steps), ('learning_rate', args.lr), ('horizon', args.horizon)):
         if value is not None:
             train_values[name] = value
-    try:
-        config = engine.TrainConfig.from_dict(train_values)
-    except ValueError as e:
-        print(f'ninode train: {e}', file=sys.stderr)
-        return 2
-
     if args.r is None:
         q0s = np.array([chain.initial_positions])
         v0s = np.array([chain.initial_velocities])
     else:
         q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
-    arrays = plant_arrays(chain)
-    params = engine.initial_controller(args.kind, controller_config, args.seed, plant_eta(certified_plant),
-                                         stiffness=plant_stiffness(certified_plant))
-    family_training = None if family is None else engine.FamilyTraining(
-        batch_at_step=lambda step: stacked_chains(sample_members(family, args.family_batch, seed=(family.seed, step))),
-        softest=plant_arrays(certified_plant))
-    start = time.perf_counter()
-    params, history = engine.train(params, arrays, (q0s, v0s), config, checkpoint_dir=args.checkpoint_dir,
-                                     resume=args.resume, progress=not args.quiet,
-                                     description=f'train {args.kind}', family=family_training)
-    seconds = time.perf_counter() - start
-    results = [engine.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(q0s, v0s)]
-    metadata = {'trained_by': 'ninode train', 'seed': args.seed, 'steps': config.steps,
-                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'reading': config.reading,
-                'normaliser': config.normaliser, 'train_seconds': round(seconds, 3),
-                'initial_positions': [float(x) for x in q0s.ravel()],
-                'initial_velocities': [float(x) for x in v0s.ravel()],
-                'J': [j for j, _, _ in results], 'q_final_ratio': [ratio for _, ratio, _ in results]}
+    training_job = job.TrainingJob(args.kind, chain, q0s, v0s, args.seed, controller_overrides, train_values,
+                                   family, args.family_batch)
+    try:
+        training_job.config()
+    except ValueError as e:
+        print(f'ninode train: {e}', file=sys.stderr)
+        return 2
+    result = job.run_job(training_job, checkpoint_dir=args.checkpoint_dir, resume=args.resume,
+                         progress=not args.quiet)
+    metadata = job.controller_metadata(training_job, result, 'ninode train', family_file=args.family)
     if args.r is not None:
         metadata['r'] = [float(r) for r in args.r]
-    if family is not None:
-        metadata.update({'family': str(args.family), 'family_batch': args.family_batch,
-                         'family_cvar': args.family_cvar, 'certified_against': 'softest member of the family'})
-    controller_file.save_controller(args.out, params, plant=certified_plant, metadata=metadata)
-    cert = controllers.certificate(params, plant_eta(certified_plant), plant_stiffness(certified_plant))
-    for q0, (j, ratio, _) in zip(q0s, results):
+    controller_file.save_controller(args.out, result.params, plant=certified_plant, metadata=metadata)
+    for q0, j, ratio in zip(q0s, result.J, result.q_final_ratio):
         print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
+    cert = result.certificate
     print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')
-    print(f'wrote {args.out} ({seconds:.1f} s of training, best step {history["best_step"]})')
+    print(f'wrote {args.out} ({result.seconds:.1f} s of training, best step {result.history["best_step"]})')
     return 0
 
 

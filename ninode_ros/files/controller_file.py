@@ -169,12 +169,10 @@ def controller_document(params: controllers.ControllerParams, plant: PlantDescri
     return {NODE_NAME: {'ros__parameters': {'controller': section}}}
 
 
-def save_controller(path, params: controllers.ControllerParams, plant: PlantDescription | None = None,
-                    metadata: dict | None = None) -> None:
-    """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against the plant (its eta,
-    or its stiffness matrix for the stiffness-scaled NINODE) and the plant's eta, stiffness matrix and content hash
-    are recorded; without one, against the config's eta_design. ControllerFileError (nothing written) for a file
-    larger than the MAX_FILE_BYTES every reader accepts: a file no node could load is never written."""
+def controller_text(params: controllers.ControllerParams, plant: PlantDescription | None = None,
+                    metadata: dict | None = None, path='the controller file') -> str:
+    """The parameter file's text (see save_controller). ControllerFileError, naming path, for a file larger than the
+    MAX_FILE_BYTES every reader accepts: a file no node could load is never made."""
     text = yaml.dump(controller_document(params, plant, metadata), Dumper=_Dumper, sort_keys=False,
                      default_flow_style=None, width=120)
     size = len(text.encode('utf-8'))
@@ -182,7 +180,16 @@ def save_controller(path, params: controllers.ControllerParams, plant: PlantDesc
         raise ControllerFileError(f'{path}: the controller file would have {size} bytes, more than the '
                                   f'{MAX_FILE_BYTES} a parameter file may have (a smaller controller: fewer states m '
                                   'or narrower layers)')
-    Path(path).write_text(text)
+    return text
+
+
+def save_controller(path, params: controllers.ControllerParams, plant: PlantDescription | None = None,
+                    metadata: dict | None = None) -> None:
+    """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against the plant (its eta,
+    or its stiffness matrix for the stiffness-scaled NINODE) and the plant's eta, stiffness matrix and content hash
+    are recorded; without one, against the config's eta_design. ControllerFileError (nothing written) for a file
+    larger than the MAX_FILE_BYTES every reader accepts."""
+    Path(path).write_text(controller_text(params, plant, metadata, path))
 
 
 # ------------------------------------------------------------------------------------------------------ reading

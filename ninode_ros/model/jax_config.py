@@ -10,3 +10,12 @@ import jax
 def configure_jax() -> None:
     jax.config.update('jax_enable_x64', True)
     jax.config.update('jax_cpu_enable_async_dispatch', False)
+
+
+def use_compilation_cache(folder) -> None:
+    """Keep compiled XLA programs in `folder` (JAX's persistent cache) and reuse them in any later process with
+    the same programs: a sweep's workers compile each training step once between them (a one-trial run measured 34 s
+    with an empty cache, 14 s with a warm one). Results are unchanged: the cache only skips compiling the same
+    program. Use one folder per host (compiled code is for this machine's CPU)."""
+    jax.config.update('jax_compilation_cache_dir', str(folder))
+    jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.5)

@@ -321,6 +321,15 @@ def _save_checkpoint(path: Path, step: int, state, histories) -> None:
     os.replace(tmp, path)
 
 
+def checkpoint_step(checkpoint_dir) -> int:
+    """The step of the checkpoint in checkpoint_dir (0 if there is none): where a resumed run continues."""
+    path = Path(checkpoint_dir) / CHECKPOINT_NAME
+    if not path.exists():
+        return 0
+    with np.load(path) as data:
+        return int(data['step'])
+
+
 def _load_checkpoint(path: Path, template):
     """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure and shapes."""
     with np.load(path) as data:

@@ -1,0 +1,114 @@
+"""One controller trained end to end: the unit that `ninode train` runs once and `ninode sweep` runs per trial.
+
+A TrainingJob names everything that fixes the result (engine.py: a run is deterministic given the initial params,
+the initial states and the TrainConfig): the kind, the plant (or a plant family), the initial states, the seed, the
+controller config overrides and the training values. `run_job` builds the seeded initial controller, trains it
+(checkpointing into checkpoint_dir when given, resuming from it with resume=True), evaluates it from every initial
+state on the nominal plant, and checks its certificate against the plant it is designed for (the plant, or the
+family's softest member, which certifies it for every member: plant_sim.family). Nothing is written but the
+checkpoints; the caller saves the controller (`controller_metadata` is what its file records).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ninode_ros.model import controllers
+from ninode_ros.model.certificate import Certificate
+from ninode_ros.training import engine
+from ninode_ros.training.robustness import stacked_chains
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
+from plant_sim.family import PlantFamily, sample_members, softest_member
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingJob:
+    """kind: 'ninode' | 'linear_ni' | 'ppf' | 'lstm'; plant: the nominal plant description (J, normalisers, and the
+    certificate unless family is given); q0s, v0s: (B, n) initial states, one controller trained on all of them;
+    controller_overrides: merged over engine.DEFAULT_CONTROLLER_CONFIGS[kind]; train_values: merged over
+    engine.DEFAULT_TRAIN_CONFIGS[kind]; family: train on family_batch members per step (engine.FamilyTraining)."""
+
+    kind: str
+    plant: object
+    q0s: np.ndarray
+    v0s: np.ndarray
+    seed: int = 0
+    controller_overrides: dict = dataclasses.field(default_factory=dict)
+    train_values: dict = dataclasses.field(default_factory=dict)
+    family: PlantFamily | None = None
+    family_batch: int = 8
+
+    @property
+    def certified_plant(self):
+        """The plant the certificate is checked against: the family's softest member, else the plant."""
+        return self.plant if self.family is None else softest_member(self.family)
+
+    def config(self) -> engine.TrainConfig:
+        """The TrainConfig (ValueError naming the field for a bad value)."""
+        return engine.TrainConfig.from_dict({**engine.train_config_values(self.kind), **self.train_values})
+
+
+@dataclasses.dataclass(frozen=True)
+class JobResult:
+    """params: the best controller seen; history: engine.train_population's; J, q_final_ratio: per initial state on
+    the nominal plant; certificate: against job.certified_plant (None for an uncertified kind); seconds: this call's
+    wall time; resumed_from_step: the checkpoint's step it continued from (0 for a fresh start)."""
+
+    params: controllers.ControllerParams
+    history: dict
+    config: engine.TrainConfig
+    J: list
+    q_final_ratio: list
+    certificate: Certificate | None
+    seconds: float
+    resumed_from_step: int
+
+
+def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progress: bool = True,
+            description: str | None = None) -> JobResult:
+    """Train job's controller. Guarantees: the same job gives the same params bit for bit, fresh or resumed from any
+    of its checkpoints; a certified kind's result is certified against job.certified_plant (engine.train raises
+    CertificateError otherwise). ValueError naming the field for a bad training value."""
+    config = job.config()
+    certified = job.certified_plant
+    controller_config = engine.controller_config(job.kind, job.plant.n, job.controller_overrides)
+    params = engine.initial_controller(job.kind, controller_config, job.seed, plant_eta(certified),
+                                       stiffness=plant_stiffness(certified))
+    arrays = plant_arrays(job.plant)
+    family_training = None
+    if job.family is not None:
+        family = job.family
+        family_training = engine.FamilyTraining(
+            batch_at_step=lambda step: stacked_chains(sample_members(family, job.family_batch,
+                                                                     seed=(family.seed, step))),
+            softest=plant_arrays(certified))
+    resumed = engine.checkpoint_step(checkpoint_dir) if resume and checkpoint_dir is not None else 0
+    start = time.perf_counter()
+    params, history = engine.train(params, arrays, (job.q0s, job.v0s), config, checkpoint_dir=checkpoint_dir,
+                                   resume=resume, progress=progress,
+                                   description=description or f'train {job.kind}', family=family_training)
+    seconds = time.perf_counter() - start
+    results = [engine.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(job.q0s, job.v0s)]
+    cert = controllers.certificate(params, plant_eta(certified), plant_stiffness(certified))
+    return JobResult(params, history, config, [j for j, _, _ in results], [ratio for _, ratio, _ in results], cert,
+                     seconds, resumed)
+
+
+def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, family_file=None) -> dict:
+    """What a trained controller's file records about its training (controller_file metadata values); family_file:
+    the family file's name as the user gave it."""
+    config = result.config
+    metadata = {'trained_by': trained_by, 'seed': int(job.seed), 'steps': config.steps,
+                'learning_rate': config.learning_rate, 'horizon': config.horizon, 'reading': config.reading,
+                'normaliser': config.normaliser, 'train_seconds': round(result.seconds, 3),
+                'best_step': int(result.history['best_step']),
+                'initial_positions': [float(x) for x in np.ravel(job.q0s)],
+                'initial_velocities': [float(x) for x in np.ravel(job.v0s)],
+                'J': [float(j) for j in result.J], 'q_final_ratio': [float(r) for r in result.q_final_ratio]}
+    if job.family is not None:
+        metadata.update({'family': str(family_file or job.family.plant_file), 'family_batch': int(job.family_batch),
+                         'family_cvar': float(config.member_cvar),
+                         'certified_against': 'softest member of the family'})
+    return metadata

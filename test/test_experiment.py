@@ -144,3 +144,28 @@ def test_experiment_refuses_bad_plants_with_one_line_and_exit_2(tmp_path, capsys
     err = capsys.readouterr().err
     assert 'initial_positions are all zero' in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / 'b').exists()
+
+
+def test_splitting_a_population_into_tasks_does_not_change_what_a_member_learns(tmp_path):
+    """The engine may train a kind's population as several tasks (Plan.split, `--workers N`): members are
+    independent, so every row is the one-population run's (J within 1e-9)."""
+    import dataclasses
+    plan = dataclasses.replace(experiment.QUICK_PLAN, kinds=('linear_ni',), inits=((0, None), (1, None)),
+                               train_overrides=(('linear_ni', (('steps', 4), ('warmup_steps', 1))),),
+                               open_loop_iterations=5, horizon=300)
+    quiet = dict(progress=False, log=lambda *a: None)
+    whole = experiment.run_experiment(plan, tmp_path / 'whole', **quiet)
+    seen = []
+
+    def in_tasks(tasks):
+        seen.append(len(tasks))
+        return experiment.run_in_process(tasks)
+
+    split = experiment.run_experiment(dataclasses.replace(plan, split=3), tmp_path / 'split', map_tasks=in_tasks,
+                                      **quiet)
+    assert seen == [3]
+    assert [(row['controller'], row['r']) for row in split] == [(row['controller'], row['r']) for row in whole]
+    for a, b in zip(split, whole):
+        assert a['J'] == pytest.approx(b['J'], rel=1e-9), a
+        if 'all_inits_J' in b:                        # the trained rows: every initialisation's J
+            assert a['all_inits_J'] == pytest.approx(b['all_inits_J'], rel=1e-9), a

@@ -265,3 +265,28 @@ def test_ctrl_c_then_the_same_command_finishes_without_redoing_a_trial(uninterru
     for row in partial:
         assert len(attempts(out / TRIALS_DIR / row['trial'])) == started[row['trial']]      # not started again
     assert_rows_equal(rows(out), rows(reference_out))
+
+
+# ------------------------------------------------------------------------------------------------ one CPU per worker
+CLAIM = ('import os, sys, time; from ninode_ros.sweeps.cores import claim_core; cpu = claim_core(sys.argv[1]); '
+         'print(cpu, sorted(os.sched_getaffinity(0)), flush=True); time.sleep(float(sys.argv[2]))')
+
+
+def test_workers_claim_different_cpus_and_a_dead_workers_cpu_is_free_again(tmp_path):
+    cpus = sorted(os.sched_getaffinity(0))
+    holders = [subprocess.Popen([sys.executable, '-c', CLAIM, str(tmp_path), '30'], stdout=subprocess.PIPE, text=True)
+               for _ in cpus]
+    try:
+        claimed = [int(p.stdout.readline().split(' ', 1)[0]) for p in holders]
+        assert sorted(claimed) == cpus                   # each holder got a CPU of its own
+        late = subprocess.run([sys.executable, '-c', CLAIM, str(tmp_path), '0'], capture_output=True, text=True)
+        assert late.stdout.split(' ', 1)[0] == 'None'    # every CPU held: left unpinned
+        holders[0].kill()
+        holders[0].wait()
+        again = subprocess.run([sys.executable, '-c', CLAIM, str(tmp_path), '0'], capture_output=True, text=True)
+        cpu, affinity = again.stdout.split(' ', 1)
+        assert int(cpu) == claimed[0] and json.loads(affinity) == [claimed[0]]    # pinned to the freed CPU
+    finally:
+        for p in holders:
+            p.kill()
+            p.wait()

@@ -1,6 +1,10 @@
 """`ninode experiment paper --out DIR`: the paper's comparison (training.experiment) with its settings from flags;
 `ninode experiment plant --plant FILE --out DIR`: the same comparison on any plant file (a chain or an MJCF model),
-from r times the file's initial state. `paper --plant FILE` is accepted too and runs the same as `plant`."""
+from r times the file's initial state. `paper --plant FILE` is accepted too and runs the same as `plant`.
+
+The controllers are trained on the sweep engine (sweeps.driver.RayPool): each kind's population is split into one
+task per CPU of a local Ray instance (--workers, default 1: one population per kind, the committed runs'
+computation) or of the cluster at --address."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +13,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from ninode_ros.cli.sweep import MAX_WORKERS
 from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.sweeps.driver import RayPool, RayUnavailable
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
 from plant_sim.plant_file import load_plant
 
@@ -32,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='cap on the L-BFGS iterations of the open-loop optimum per r (default 3000; --quick 300)')
     parser.add_argument('--stiffness-scaled', action='store_true',
                         help='train the stiffness-scaled NINODE (docs/model.md §5) in place of the paper\'s')
+    parser.add_argument('--workers', type=int, default=None,
+                        help='CPUs of the local Ray instance that trains the controllers (default 1: each kind one '
+                             'population, as the committed runs were trained); with N, each kind\'s population is '
+                             'split into N tasks')
+    parser.add_argument('--address', default=None,
+                        help='train on the Ray cluster at this address (HOST:PORT) instead of a local instance')
     parser.add_argument('--quiet', action='store_true', help='no progress bars')
 
 
@@ -51,6 +63,13 @@ def run(args) -> int:
         return 2
     if args.r is not None and not all(r > 0 and r < float('inf') for r in args.r):
         print(f'ninode experiment: error: --r {args.r}: every r must be positive and finite', file=sys.stderr)
+        return 2
+    if args.workers is not None and args.address is not None:
+        print('ninode experiment: error: --workers is for the local instance; a cluster (--address) has its own',
+              file=sys.stderr)
+        return 2
+    if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
+        print(f'ninode experiment: error: --workers {args.workers}: expected 1 to {MAX_WORKERS}', file=sys.stderr)
         return 2
     configure_jax()
 
@@ -73,6 +92,17 @@ def run(args) -> int:
         plan = dataclasses.replace(plan, train_overrides=tuple((k, tuple(v.items())) for k, v in overrides.items()))
     chain = load_plant(args.plant) if args.plant else None
     command = 'ninode ' + ' '.join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ['experiment'] else None
-    rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command, plant_name=args.plant)
+    try:
+        workers = 1 if args.workers is None and args.address is None else args.workers
+        with RayPool(args.address, workers) as pool:
+            plan = dataclasses.replace(plan, split=pool.cpus)
+            rows = run_experiment(plan, args.out, chain, progress=not args.quiet, command=command,
+                                  plant_name=args.plant, map_tasks=pool.map)
+    except RayUnavailable as e:
+        print(f'ninode experiment: error: {e}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print('ninode experiment: interrupted (nothing is kept: run it again)', file=sys.stderr)
+        return 130
     print((Path(args.out) / 'results.md').read_text())
     return 0 if rows else 1

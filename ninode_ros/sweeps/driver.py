@@ -10,11 +10,14 @@
 
 Ray is the engine. Without an address the driver starts a private local instance (`ray.init(address='local')`, so
 it never joins a cluster by accident) with `workers` CPUs, one trial per CPU, and stops it at the end; with one it
-joins that cluster and leaves it running. Fault tolerance is Ray's task retry: a trial whose worker process dies is
-run again (up to `retries` times) and resumes from its last checkpoint (sweeps.trial), so the sweep ends with the
-rows an uninterrupted run gives. A trial that raises is not retried (training is deterministic: it would raise
-again); it is reported and the others go on. A rerun of the same spec into the same folder keeps every finished
-trial (same key: sweeps.spec) and runs the rest, resuming each from its checkpoint; that is what to do after Ctrl-C.
+joins that cluster and leaves it running. Where a host has more than one CPU, each worker pins itself to one
+(sweeps.cores: two unpinned JAX processes on two cores were slower than one after the other).
+
+Fault tolerance is Ray's task retry: a trial whose worker process dies is run again (up to `retries` times) and
+resumes from its last checkpoint (sweeps.trial), so the sweep ends with the rows an uninterrupted run gives. A trial
+that raises is not retried (training is deterministic: it would raise again); it is reported and the others go on.
+A rerun of the same spec into the same folder keeps every finished trial (same key: sweeps.spec) and runs the rest,
+resuming each from its checkpoint; that is what to do after Ctrl-C.
 
 The checkpoints live in DIR, so on a cluster DIR must be a folder every node sees at the same path (NFS or similar),
 and every node needs this package installed; without a shared DIR a retried trial starts from step 0 (same result,
@@ -32,6 +35,7 @@ from pathlib import Path
 import ray
 
 from ninode_ros.sweeps import report
+from ninode_ros.sweeps.cores import claim_core
 from ninode_ros.sweeps.spec import SweepSpec, Trial
 from ninode_ros.sweeps.trial import CACHE_DIR, run_trial
 from ninode_ros.text import clip
@@ -41,6 +45,10 @@ RESULT_NAME = 'result.json'
 ERROR_NAME = 'error.txt'
 RESULTS_PERIOD_S = 2.0
 CONNECT_TIMEOUT_S = 5.0
+# float64 from the worker's start: a task's arguments (controller weights as JAX arrays) are unpickled before the
+# task can call configure_jax(), and JAX without x64 turns them into float32 (measured: a worker-trained controller's
+# J differed from its file's in the 8th digit until this was set).
+WORKER_ENVIRONMENT = {'env_vars': {'JAX_ENABLE_X64': 'True'}}
 
 
 class SweepInterrupted(Exception):
@@ -90,11 +98,11 @@ def _start_ray(address: str | None, workers: int | None) -> None:
     os.environ.setdefault('RAY_USAGE_STATS_ENABLED', '0')     # no network calls home
     if address is None:
         ray.init(address='local', num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                 _node_ip_address='127.0.0.1', configure_logging=False)
+                 _node_ip_address='127.0.0.1', configure_logging=False, runtime_env=WORKER_ENVIRONMENT)
         return
     check_reachable(address)
     try:
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
+        ray.init(address=address, log_to_driver=False, configure_logging=False, runtime_env=WORKER_ENVIRONMENT)
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise RayUnavailable(f'cannot join the Ray cluster at {address!r}: {clip(str(e), 200, one_line=True)}') \
             from None
@@ -112,6 +120,60 @@ def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
     except OSError as e:
         raise RayUnavailable(f'cannot join the Ray cluster at {address!r}: nothing answers there ({e.strerror or e})') \
             from None
+
+
+class RayPool:
+    """The engine: a Ray instance (a private local one with `workers` CPUs, or the cluster at `address`) that runs
+    (function, arguments) tasks, one CPU each, a task whose worker dies run again up to `retries` times. Used as a
+    context manager (Ray starts on entry and stops, or is left, on exit); `cpus` is what the instance has."""
+
+    def __init__(self, address: str | None = None, workers: int | None = None, retries: int = 3):
+        self.address, self.workers, self.retries = address, workers, retries
+        self.cpus = 0
+        self._task = None       # _worker_task as a Ray remote function (registered with Ray once)
+
+    def __enter__(self) -> RayPool:
+        _start_ray(self.address, self.workers)
+        self.cpus = int(ray.cluster_resources().get('CPU', 1))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        ray.shutdown()
+
+    def submit(self, function, *arguments):
+        """Start function(*arguments) on a worker; returns the Ray object reference of its result. With more than
+        one CPU, the worker first pins itself to a CPU of its own (sweeps.cores)."""
+        if self._task is None:
+            self._task = ray.remote(num_cpus=1, max_retries=self.retries, retry_exceptions=False)(_worker_task)
+        return self._task.remote(self.cpus > 1, function, *arguments)
+
+    def map(self, tasks) -> list:
+        """The results of every (function, arguments) task, in order. A task's exception is raised here (its cause,
+        not Ray's wrapper); on Ctrl-C the pending tasks are cancelled and KeyboardInterrupt raised."""
+        refs = [self.submit(function, *arguments) for function, arguments in tasks]
+        try:
+            return ray.get(refs)
+        except ray.exceptions.RayTaskError as e:
+            cause = getattr(e, 'cause', None)
+            raise (cause if isinstance(cause, Exception) else e) from None
+        except KeyboardInterrupt:
+            cancel(refs)
+            raise
+
+
+def _worker_task(pin: bool, function, *arguments):
+    """What a worker runs: function(*arguments), on a CPU of its own when pin (sweeps.cores)."""
+    if pin:
+        claim_core()
+    return function(*arguments)
+
+
+def cancel(refs) -> None:
+    for ref in refs:
+        try:
+            ray.cancel(ref, force=True)
+        except ray.exceptions.RayError:     # already finished or gone: nothing to cancel
+            pass
 
 
 def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int | None = None, retries: int = 3,
@@ -137,43 +199,37 @@ def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int
 
     write_results(force=True)
     if todo:
-        _start_ray(address, workers)
-        try:
-            task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(run_trial)
+        with RayPool(address, workers, retries) as pool:
             cache = str(out_dir / CACHE_DIR)
-            pending = {task.remote(t, str(trial_dir(out_dir, t)), cache): t for t in todo}
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
-                    trial = pending.pop(ref)
-                    try:
-                        output = ray.get(ref)
-                    except ray.exceptions.RayError as e:
-                        cause = getattr(e, 'cause', None) or e
-                        failed[trial.name] = clip(f'{type(cause).__name__}: {cause}', 300, one_line=True)
-                        (trial_dir(out_dir, trial) / ERROR_NAME).write_text(str(e) + '\n')
-                        log(f'[{len(rows) + len(failed)}/{len(spec.trials)}] {trial.name}: FAILED '
-                            f'({failed[trial.name]})')
-                        continue
-                    row = output['row']
-                    _write_atomic(out_dir / row['params_file'], output['controller'])
-                    _write_atomic(trial_dir(out_dir, trial) / RESULT_NAME, json.dumps(row, indent=1) + '\n')
-                    rows[trial.name] = row
-                    write_results()
-                    log(f'[{len(rows) + len(failed)}/{len(spec.trials)}] {trial.name}: J = {row["J"]:.6g}, '
-                        f'{_certified_text(row)}, {row["train_seconds"]:.1f} s'
-                        + (f' (resumed at step {row["resumed_from_step"]})' if row['resumed_from_step'] else ''))
-        except KeyboardInterrupt:
-            for ref in pending:
-                try:
-                    ray.cancel(ref, force=True)
-                except ray.exceptions.RayError:     # already finished or gone: nothing to cancel
-                    pass
-            write_results(force=True)
-            raise SweepInterrupted(f'interrupted: {len(rows)} of {len(spec.trials)} trials finished (in '
-                                   f'{out_dir / "results.json"}); rerun the same command to run the rest') from None
-        finally:
-            ray.shutdown()
+            pending = {pool.submit(run_trial, t, str(trial_dir(out_dir, t)), cache): t for t in todo}
+            try:
+                while pending:
+                    done, _ = ray.wait(list(pending), num_returns=1)
+                    for ref in done:
+                        trial = pending.pop(ref)
+                        try:
+                            output = ray.get(ref)
+                        except ray.exceptions.RayError as e:
+                            cause = getattr(e, 'cause', None) or e
+                            failed[trial.name] = clip(f'{type(cause).__name__}: {cause}', 300, one_line=True)
+                            (trial_dir(out_dir, trial) / ERROR_NAME).write_text(str(e) + '\n')
+                            log(f'[{len(rows) + len(failed)}/{len(spec.trials)}] {trial.name}: FAILED '
+                                f'({failed[trial.name]})')
+                            continue
+                        row = output['row']
+                        _write_atomic(out_dir / row['params_file'], output['controller'])
+                        _write_atomic(trial_dir(out_dir, trial) / RESULT_NAME, json.dumps(row, indent=1) + '\n')
+                        rows[trial.name] = row
+                        write_results()
+                        log(f'[{len(rows) + len(failed)}/{len(spec.trials)}] {trial.name}: J = {row["J"]:.6g}, '
+                            f'{_certified_text(row)}, {row["train_seconds"]:.1f} s'
+                            + (f' (resumed at step {row["resumed_from_step"]})' if row['resumed_from_step'] else ''))
+            except KeyboardInterrupt:
+                cancel(pending)
+                write_results(force=True)
+                raise SweepInterrupted(f'interrupted: {len(rows)} of {len(spec.trials)} trials finished (in '
+                                       f'{out_dir / "results.json"}); rerun the same command to run the rest') \
+                    from None
     ordered = _results_in_grid_order(spec, rows)
     write_results(force=True)
     report.write_report(out_dir, spec, ordered, failed)

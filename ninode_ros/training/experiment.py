@@ -33,11 +33,13 @@ import platform
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ninode_ros.files import controller_file
 from ninode_ros.model import controllers, objective
+from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
 from ninode_ros.training import closed_loop, engine, lqg, lqr, open_loop
@@ -73,6 +75,7 @@ class Plan:
     substep_check: int = 16
     stiffness_scaled: bool = False
     horizon: int = engine.TrainConfig().horizon
+    split: int = 1
 
     def train_values(self, kind: str) -> dict:
 
@@ -113,11 +116,15 @@ def initial_direction(plant, plant_name: str = 'plant') -> tuple[np.ndarray, np.
 
 
 def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,
-                   command: str | None = None, plant_name: str | None = None) -> list[dict]:
+                   command: str | None = None, plant_name: str | None = None, map_tasks=None) -> list[dict]:
     """Run the plan on `chain` (any plant description: a ChainDescription or an MjcfDescription; None = the
     paper's chain) from r times its initial state, write every output into out_dir, return the rows (also in
     results.json). plant_name (default: the paper's chain, or the description's source) is what results.md
-    names. PlantDescriptionError for a plant with zero initial positions."""
+    names. PlantDescriptionError for a plant with zero initial positions.
+
+    map_tasks(tasks) -> results: runs a list of (function, arguments) training tasks (train_members, plan.split per
+    kind) and returns their results in order; None runs them in this process (run_in_process). `ninode
+    experiment` passes the sweep engine's (sweeps.driver.ray_map: one Ray task each)."""
 
     started = time.perf_counter()
     out_dir = Path(out_dir)
@@ -169,7 +176,9 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         log(f'r = {r:g}: J_zero = {rows[-4]["J"]:.6g}, J_lqr = {rows[-3]["J"]:.6g}, J_lqg = {rows[-2]["J"]:.6g}, '
             f'J_open_loop_opt = {result.J:.6g} ({result.iterations} L-BFGS iterations, {result.seconds:.1f} s)')
 
-    # trained controllers: one population per kind (every r x every initialisation, trained side by side)
+    # trained controllers: one population per kind (every r x every initialisation, trained side by side), split
+    # into plan.split tasks per kind, all of them run by map_tasks (the engine: in this process, or Ray workers)
+    populations, tasks = {}, []
     for kind in plan.kinds:
         config = engine.TrainConfig.from_dict(plan.train_values(kind))
         controller_config = engine.controller_config(kind, n, plan.controller_overrides(kind))
@@ -185,13 +194,25 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         kept = sorted(distinct.values())
         members, initial = [members[i] for i in kept], [initial[i] for i in kept]
         states = [(np.array([r * direction]), np.array([r * v_direction])) for r, _, _ in members]
-        start = time.perf_counter()
-        trained, histories = engine.train_population(initial, arrays, states, config, progress=progress,
-                                                       description=f'{kind} x{len(members)}')
-        seconds = time.perf_counter() - start
+        chunks = np.array_split(np.arange(len(members)), min(max(1, plan.split), len(members)))
+        populations[kind] = (config, members, [len(chunk) for chunk in chunks], uses_log_scale)
+        for part, chunk in enumerate(chunks):
+            tasks.append((train_members, ([initial[i] for i in chunk], arrays, [states[i] for i in chunk], config,
+                                          progress, f'{kind} x{len(chunk)}'
+                                          + (f' ({part + 1}/{len(chunks)})' if len(chunks) > 1 else ''))))
+    outputs = iter((map_tasks or run_in_process)(tasks))
+    for kind in plan.kinds:
+        config, members, sizes, uses_log_scale = populations[kind]
+        trained, histories, seconds = [], [], 0.0
+        for _ in sizes:
+            part_trained, part_histories, part_seconds = next(outputs)
+            trained += part_trained
+            histories += part_histories
+            seconds += part_seconds
         timings[f'{kind}_train_seconds'] = seconds
         timings[f'{kind}_steps'] = config.steps
         timings[f'{kind}_population'] = len(members)
+        timings[f'{kind}_tasks'] = len(sizes)
         for r in plan.r_values:
             candidates = []
             for index, ((r_m, seed, log_scale), params, history) in enumerate(zip(members, trained, histories)):
@@ -232,6 +253,22 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     timings['total_seconds'] = time.perf_counter() - started
     write_outputs(out_dir, rows, timings, plan, chain, trajectories, direction)
     return rows
+
+
+def train_members(initial, arrays, states, config, progress: bool, description: str):
+    """One training task of the experiment: engine.train_population of these members, with its wall time. Returns
+    (params list as numpy leaves, histories, seconds), so that it can travel from a worker process."""
+    configure_jax()
+    start = time.perf_counter()
+    trained, histories = engine.train_population(initial, arrays, states, config, progress=progress,
+                                                 description=description)
+    seconds = time.perf_counter() - start
+    return [jax.tree.map(np.asarray, params) for params in trained], histories, seconds
+
+
+def run_in_process(tasks):
+    """The engine without workers: each (function, arguments) task called here, in order."""
+    return [function(*arguments) for function, arguments in tasks]
 
 
 def lower_bound(rows, r):
@@ -308,9 +345,12 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     for kind in plan.kinds:
         if f'{kind}_train_seconds' in timings:
             per_r = timings[f'{kind}_population'] // len(plan.r_values)
-            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers trained side by side ({per_r} '
+            tasks = timings.get(f'{kind}_tasks', 1)
+            split = f' in {tasks} tasks' if tasks > 1 else ''
+            lines.append(f'- {kind}: {timings[f"{kind}_population"]} controllers trained side by side{split} ({per_r} '
                          f'initialisation(s) per r, the best per r kept) x {timings[f"{kind}_steps"]} gradient steps '
-                         f'in {timings[f"{kind}_train_seconds"]:.0f} s (train_seconds of a row = this / number of r)')
+                         f'in {timings[f"{kind}_train_seconds"]:.0f} s of task time (train_seconds of a row = this / '
+                         'number of r)')
     lines.append(f'- open-loop optimum (L-BFGS, <= {plan.open_loop_iterations} iterations per r): '
                  f'{timings["open_loop_seconds"]:.0f} s')
     lines.append(f'- total wall time: {timings["total_seconds"]:.0f} s on {platform.machine()} '

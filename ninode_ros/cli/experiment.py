@@ -13,7 +13,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from ninode_ros.cli.sweep import MAX_WORKERS
+from ninode_ros.cli.sweep import engine_flags_error
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.sweeps.driver import RayPool, RayUnavailable
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
@@ -64,12 +64,8 @@ def run(args) -> int:
     if args.r is not None and not all(r > 0 and r < float('inf') for r in args.r):
         print(f'ninode experiment: error: --r {args.r}: every r must be positive and finite', file=sys.stderr)
         return 2
-    if args.workers is not None and args.address is not None:
-        print('ninode experiment: error: --workers is for the local instance; a cluster (--address) has its own',
-              file=sys.stderr)
-        return 2
-    if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
-        print(f'ninode experiment: error: --workers {args.workers}: expected 1 to {MAX_WORKERS}', file=sys.stderr)
+    if (error := engine_flags_error(args)) is not None:
+        print(f'ninode experiment: error: {error}', file=sys.stderr)
         return 2
     configure_jax()
 

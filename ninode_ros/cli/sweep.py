@@ -27,13 +27,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='times a trial whose worker died is run again, from its last checkpoint (default 3)')
 
 
-def run(args) -> int:
+def engine_flags_error(args) -> str | None:
+    """What is wrong with --workers / --address (the engine's flags, shared with `ninode experiment`), or None."""
     if args.workers is not None and args.address is not None:
-        print('ninode sweep: error: --workers is for the local instance; a cluster (--address) has its own',
-              file=sys.stderr)
-        return 2
+        return '--workers is for the local instance; a cluster (--address) has its own'
     if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
-        print(f'ninode sweep: error: --workers {args.workers}: expected 1 to {MAX_WORKERS}', file=sys.stderr)
+        return f'--workers {args.workers}: expected 1 to {MAX_WORKERS}'
+    return None
+
+
+def run(args) -> int:
+    if (error := engine_flags_error(args)) is not None:
+        print(f'ninode sweep: error: {error}', file=sys.stderr)
         return 2
     if not 0 <= args.retries <= MAX_RETRIES:
         print(f'ninode sweep: error: --retries {args.retries}: expected 0 to {MAX_RETRIES}', file=sys.stderr)

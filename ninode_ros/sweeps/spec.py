@@ -175,8 +175,6 @@ def load_spec(path) -> SweepSpec:
         if kind not in TRAINED_KINDS:
             _fail(where, f'kinds: {clip(repr(kind), 40)} is not one of {", ".join(TRAINED_KINDS)}')
     r_values = [_number(where, 'r', r, 1e-9, 1e6) for r in _list(where, doc, 'r', [1.0])]
-    if any(r <= 0 for r in r_values):
-        _fail(where, 'r: every r must be positive')
     seeds = [_number(where, 'seeds', s, 0, MAX_SEED, integer=True) for s in _list(where, doc, 'seeds', [0])]
     variant = doc.get('ninode_variant', 'stiffness_scaled')
     if variant not in VARIANTS:

@@ -23,7 +23,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 
-from ninode_ros.files.controller_file import save_controller
+from ninode_ros.files.controller_file import load_controller, save_controller
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.model import certified_loop, controllers
 from ninode_ros.model.jax_config import configure_jax
@@ -39,6 +39,7 @@ from ninode_ros.sessions.reader import (
     read_raw_messages,
     read_session,
 )
+from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.mujoco_plant import MujocoPlant
@@ -66,6 +67,7 @@ ROLLOUT = jax.jit(certified_loop.dissipative_rollout, static_argnums=(4,))
 
 PROCESS_TIMEOUT = 120   # s to wait for a node process; generous for a loaded machine, nothing is asserted about time
 CLI_TIMEOUT = 300       # s for a whole `ninode` command run (a session, a replay); likewise generous
+SESSION_TIMEOUT = 600   # s for a `ninode session` of up to 10 s (across virtual hosts, on a loaded machine)
 
 COMMANDS = '/ninode_controller/commands'
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -230,14 +232,30 @@ def run_cli(*args, env=None, timeout=CLI_TIMEOUT):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def record_session(folder: Path, name: str, controller: Path, mode: str, duration: float, plant: Path = PLANT) -> Path:
-    """Run `ninode session` (plant, controller, recorder processes) on a domain held for it, its ROS logs in
-    <folder>/<name>.env, and return the recording <folder>/<name>.mcap."""
-    with held_ros_env(folder / f'{name}.env') as env:
-        result = run_cli('session', '--duration', duration, '--mode', mode, '--plant', plant, '--controller',
-                         controller, '--out', folder, '--name', name, env=env)
+def run_session(env: dict, out: Path, name: str, plant: Path, controller: Path, *extra, mode: str = 'lockstep',
+                duration: float = 10.0) -> tuple[Path, str]:
+    """The installed `ninode session` (plant, controller and recorder processes) with `env` (a held domain) and any
+    `extra` flags; asserts that it exits 0 and returns (the recording <out>/<name>.mcap, the command's stdout)."""
+    result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--mode', mode, '--plant',
+                             str(plant), '--controller', str(controller), '--out', str(out), '--name', name,
+                             *map(str, extra)], env=env, capture_output=True, text=True, timeout=SESSION_TIMEOUT)
     assert result.returncode == 0, result.stdout + result.stderr
-    return folder / f'{name}.mcap'
+    return Path(out) / f'{name}.mcap', result.stdout
+
+
+def record_session(folder: Path, name: str, controller: Path, mode: str, duration: float, plant: Path = PLANT) -> Path:
+    """run_session on a domain held for it, its ROS logs in <folder>/<name>.env: the recording <folder>/<name>.mcap."""
+    with held_ros_env(folder / f'{name}.env') as env:
+        return run_session(env, folder, name, plant, controller, mode=mode, duration=duration)[0]
+
+
+def offline_rollout(plant_file: Path, controller_file: Path, n_steps: int):
+    """closed_loop.rollout of the controller file on the chain of the plant file from its initial state: what a
+    session of n_steps records, computed offline."""
+    chain = load_chain(plant_file)
+    params, _ = load_controller(controller_file, plant=chain)
+    return closed_loop.rollout(params, plant_arrays(chain), jnp.asarray(chain.initial_positions),
+                               jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 
 
 def rewrite(source: Path, target: Path, change) -> Path:

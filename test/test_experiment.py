@@ -148,7 +148,9 @@ def test_experiment_refuses_bad_plants_with_one_line_and_exit_2(tmp_path, capsys
 
 def test_splitting_a_population_into_tasks_does_not_change_what_a_member_learns(tmp_path):
     """The engine may train a kind's population as several tasks (Plan.split, `--workers N`): members are
-    independent, so every row is the one-population run's (J within 1e-9)."""
+    independent, so over a few steps every row is the one-population run's (J within 1e-9). (Over the full 500 steps
+    the float rounding of a different population size grows: a full run differed by up to 20 % in one row's J,
+    docs/performance.md "Sweeps"; that is why the default is one task per kind.)"""
     import dataclasses
     plan = dataclasses.replace(experiment.QUICK_PLAN, kinds=('linear_ni',), inits=((0, None), (1, None)),
                                train_overrides=(('linear_ni', (('steps', 4), ('warmup_steps', 1))),),

@@ -18,11 +18,9 @@ import time
 import uuid
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros.files.controller_file import load_controller
 from ninode_ros.ros.virtual_hosts import (
     NAMESPACE_PREFIX,
     VirtualHosts,
@@ -30,11 +28,9 @@ from ninode_ros.ros.virtual_hosts import (
     unavailable_reason,
 )
 from ninode_ros.sessions.reader import read_session
-from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_arrays
 
-from support import NINODE, PARAMS, PLANT, generated_controller, rms_decay
+from support import NINODE, PARAMS, PLANT, generated_controller, offline_rollout, rms_decay, run_session
 
 CONTROLLER = PARAMS / 'ninode_scaled_3mass_r1.yaml'
 REASON = unavailable_reason()
@@ -150,24 +146,33 @@ def test_separate_hosts_without_network_namespaces_is_refused_in_one_line(tmp_pa
     assert not (tmp_path / 'out' / 'none.mcap').exists()
 
 
-def session(ros_env, tmp_path, name, *extra, mode='lockstep', duration=10.0):
-    result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--mode', mode, '--plant',
-                             str(PLANT), '--controller', str(CONTROLLER), '--out', str(tmp_path), '--name', name,
-                             *extra], env=ros_env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return read_session(tmp_path / f'{name}.mcap'), result.stdout
+@needs_namespaces
+def test_separate_hosts_without_the_installed_profile_is_refused_in_one_line(tmp_path, monkeypatch, capsys):
+    """An install without the Fast DDS profile for separate hosts (here: the profile's name points at no file):
+    --separate-hosts exits 2 with one line naming the missing file, no node starts, and the virtual hosts it made
+    are removed."""
+    from ninode_ros import cli
+    from ninode_ros.ros import env as ros_env_module
+    monkeypatch.setattr(ros_env_module, 'ACROSS_HOSTS_PROFILE', 'config/no_such_profile.xml')
+    before = set(namespaces())
+    code = cli.main(['session', '--separate-hosts', '--plant', str(PLANT), '--controller', str(CONTROLLER),
+                     '--out', str(tmp_path / 'out'), '--name', 'none'])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and 'no_such_profile.xml' in lines[0] and 'not installed' in lines[0], err
+    assert not (tmp_path / 'out' / 'none.mcap').exists()
+    assert not set(namespaces()) - before
 
 
 @needs_namespaces
 def test_lockstep_across_three_hosts_equals_one_host_and_the_offline_rollout(ros_env, tmp_path):
     n_steps = 5000
-    across, stdout = session(ros_env, tmp_path, 'across', '--separate-hosts')
+    path, stdout = run_session(ros_env, tmp_path, 'across', PLANT, CONTROLLER, '--separate-hosts')
+    across = read_session(path)
     assert re.search(r'hosts plant 10\.231\.\d+\.1, controller 10\.231\.\d+\.2, recorder 10\.231\.\d+\.3', stdout)
-    local, _ = session(ros_env, tmp_path, 'local')
-    chain = load_chain(PLANT)
-    params, _ = load_controller(CONTROLLER, plant=chain)
-    traj = closed_loop.rollout(params, plant_arrays(chain), jnp.asarray(chain.initial_positions),
-                               jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
+    local = read_session(run_session(ros_env, tmp_path, 'local', PLANT, CONTROLLER)[0])
+    traj = offline_rollout(PLANT, CONTROLLER, n_steps)
     q = across.joint_states.positions
     assert q.shape == (n_steps + 1, 3)
     assert np.abs(q[1:] - np.asarray(traj.q)).max() <= 1e-6
@@ -186,21 +191,15 @@ def test_realtime_across_three_hosts_converges_as_predicted(ros_env, tmp_path):
     certified linear NI controller of test_session, for the same reason); the on-time rate is printed (the machine's
     load sets it: docs/performance.md has the measured figures across hosts and on one)."""
     controller = generated_controller(tmp_path, 'linear_ni')
-    result = subprocess.run([str(NINODE), 'session', '--separate-hosts', '--duration', '10', '--mode', 'realtime',
-                             '--plant', str(PLANT), '--controller', str(controller), '--out', str(tmp_path),
-                             '--name', 'realtime'], env=ros_env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    recorded = read_session(tmp_path / 'realtime.mcap')
-    chain = load_chain(PLANT)
-    params, _ = load_controller(controller, plant=chain)
-    traj = closed_loop.rollout(params, plant_arrays(chain), jnp.asarray(chain.initial_positions),
-                               jnp.asarray(chain.initial_velocities), 5000, chain.timestep)
-    offline_q = np.vstack([chain.initial_positions, np.asarray(traj.q)])
+    path, stdout = run_session(ros_env, tmp_path, 'realtime', PLANT, controller, '--separate-hosts', mode='realtime')
+    recorded = read_session(path)
+    traj = offline_rollout(PLANT, controller, 5000)
+    offline_q = np.vstack([load_chain(PLANT).initial_positions, np.asarray(traj.q)])
     js = recorded.joint_states
     steps = js.stamp_ns // 2_000_000
-    assert np.all(np.diff(steps) > 0) and steps[0] == 0 and len(js) >= 2500, result.stdout
+    assert np.all(np.diff(steps) > 0) and steps[0] == 0 and len(js) >= 2500, stdout
     predicted, measured = rms_decay(offline_q[steps], steps, 500), rms_decay(js.positions, steps, 500)
-    late = re.search(r'controller: \d+ ticks, \d+ late \(([\d.]+) %\)', result.stdout)
+    late = re.search(r'controller: \d+ ticks, \d+ late \(([\d.]+) %\)', stdout)
     print(f'across hosts, realtime 500 Hz: RMS |q| last/first second {measured:.4f} (offline {predicted:.4f}); '
           f'late ticks {late.group(1) if late else "?"} %')
     assert predicted < 0.5 and abs(measured - predicted) <= 0.1 * predicted

@@ -13,15 +13,7 @@ import subprocess
 from ninode_ros.sessions import schema as ms
 from ninode_ros.sessions.reader import read_session
 
-from support import NINODE, TRAINED_NINODE
-
-
-def run_session(ros_env, tmp_path, plant_params, name, *extra, duration=4.0):
-    result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--plant', str(plant_params),
-                             '--controller', str(TRAINED_NINODE), '--out', str(tmp_path), '--name', name, *extra],
-                            env=ros_env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return tmp_path / f'{name}.mcap', result.stdout
+from support import NINODE, TRAINED_NINODE, run_session
 
 
 def cost_of(stdout: str) -> float:
@@ -31,8 +23,10 @@ def cost_of(stdout: str) -> float:
 def test_realtime_start_waits_for_the_controller(ros_env, tmp_path, plant_params):
     """The plant's first step comes after the controller's report and applies the controller's force; the summary
     counts as control only the ticks while the plant ran (4 s at 500 Hz: at most 2001), and names the others."""
-    _, lockstep = run_session(ros_env, tmp_path, plant_params, 'lockstep', '--mode', 'lockstep')
-    path, realtime = run_session(ros_env, tmp_path, plant_params, 'realtime', '--mode', 'realtime')
+    _, lockstep = run_session(ros_env, tmp_path, 'lockstep', plant_params, TRAINED_NINODE, mode='lockstep',
+                              duration=4.0)
+    path, realtime = run_session(ros_env, tmp_path, 'realtime', plant_params, TRAINED_NINODE, mode='realtime',
+                                 duration=4.0)
     j_lockstep, j_realtime = cost_of(lockstep), cost_of(realtime)
     print(f'J lockstep {j_lockstep}, realtime {j_realtime} ({100 * (j_realtime / j_lockstep - 1):+.2f} %)')
     session = read_session(path)
@@ -51,8 +45,8 @@ def test_realtime_start_waits_for_the_controller(ros_env, tmp_path, plant_params
 
 
 def test_realtime_session_at_250_hz_verifies(ros_env, tmp_path, plant_params):
-    path, stdout = run_session(ros_env, tmp_path, plant_params, 'rt250', '--mode', 'realtime', '--rate-hz', '250',
-                               duration=2.0)
+    path, stdout = run_session(ros_env, tmp_path, 'rt250', plant_params, TRAINED_NINODE, '--rate-hz', 250,
+                               mode='realtime', duration=2.0)
     assert float(read_session(path).metadata.custom_data[ms.KEY_CONTROLLER_H]) == 0.004
     verify = subprocess.run([str(NINODE), 'replay', '--verify', str(path)], env=ros_env, capture_output=True,
                             text=True, timeout=600)

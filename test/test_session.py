@@ -7,18 +7,14 @@
 """
 import subprocess
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros.files.controller_file import load_controller
 from ninode_ros.model import objective
 from ninode_ros.sessions.reader import read_session
-from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain
-from plant_sim.dynamics import plant_arrays
 
-from support import NINODE, PARAMS, generated_controller, rms_decay
+from support import NINODE, PARAMS, generated_controller, offline_rollout, rms_decay, run_session
 
 TRAINED = sorted(PARAMS.glob('*ninode*.yaml'))
 
@@ -39,26 +35,16 @@ def converging_controller(tmp_path_factory):
     return generated_controller(tmp_path_factory.mktemp('controller'), 'linear_ni')
 
 
-def run_session(ros_env, tmp_path, plant_params, controller_file, mode, duration=10.0):
-    result = subprocess.run([str(NINODE), 'session', '--duration', str(duration), '--mode', mode,
-                             '--plant', str(plant_params), '--controller', str(controller_file),
-                             '--out', str(tmp_path / 'sessions'), '--name', mode],
-                            env=ros_env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return read_session(tmp_path / 'sessions' / f'{mode}.mcap'), result.stdout
-
-
-def offline(plant_params, controller_file, n_steps):
-    chain = load_chain(plant_params)
-    params, _ = load_controller(controller_file, plant=chain)
-    return closed_loop.rollout(params, plant_arrays(chain), jnp.asarray(chain.initial_positions),
-                               jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
+def session_of(ros_env, tmp_path, plant_params, controller_file, mode):
+    """A 10 s session in `mode`: (the recording read, the command's stdout)."""
+    path, stdout = run_session(ros_env, tmp_path / 'sessions', mode, plant_params, controller_file, mode=mode)
+    return read_session(path), stdout
 
 
 def test_lockstep_session_reproduces_the_offline_rollout(ros_env, tmp_path, plant_params, controller_file):
     n_steps = 5000
-    session, stdout = run_session(ros_env, tmp_path, plant_params, controller_file, 'lockstep')
-    traj = offline(plant_params, controller_file, n_steps)
+    session, stdout = session_of(ros_env, tmp_path, plant_params, controller_file, 'lockstep')
+    traj = offline_rollout(plant_params, controller_file, n_steps)
     js = session.joint_states
     _, first = np.unique(js.stamp_ns, return_index=True)       # a resent state counts once
     q = js.positions[np.sort(first)]
@@ -84,8 +70,8 @@ def test_realtime_session_converges_as_predicted(ros_env, tmp_path, plant_params
     recorder's speed is issue 15, its completeness at a rate it keeps up with is test_recorder's), so the test takes
     each recorded state at its step (stamp / timestep) against the offline rollout's state at that step."""
     n_steps = 5000
-    session, stdout = run_session(ros_env, tmp_path, plant_params, converging_controller, 'realtime')
-    traj = offline(plant_params, converging_controller, n_steps)
+    session, stdout = session_of(ros_env, tmp_path, plant_params, converging_controller, 'realtime')
+    traj = offline_rollout(plant_params, converging_controller, n_steps)
     offline_q = np.vstack([load_chain(plant_params).initial_positions, np.asarray(traj.q)])   # row k = step k
     js = session.joint_states
     steps = js.stamp_ns // 2_000_000

@@ -417,6 +417,17 @@ def _closed_session(path, plant_params, closing_extra=None):
     return path
 
 
+def _first_record(data: bytes, opcode: int) -> int:
+    """The offset of the first top-level record with this opcode in an MCAP file's bytes."""
+    pos = 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from('<BQ', data, pos)
+        if op == opcode:
+            return pos
+        pos += 9 + length
+    raise AssertionError(f'no record with opcode 0x{opcode:02x}')
+
+
 def test_a_flip_anywhere_in_a_closed_file_is_noted(tmp_path, plant_params):
     """The metadata records and the summary have no CRC of their own: the data section's CRC (DataEnd) and the
     summary's (footer) cover them, so one flipped bit in any of them is a problem of the session, never a silently
@@ -428,7 +439,8 @@ def test_a_flip_anywhere_in_a_closed_file_is_noted(tmp_path, plant_params):
     for name, position in (('the rosbag2 record\'s session_end_ns', data.index(b'session_end_ns', closing) + 20),
                            ('a key of the ninode_session record', data.index(ms.KEY_PLANT_HASH.encode()) + 3),
                            ('a key of the rosbag2 record', data.index(ms.KEY_PLANT_HASH.encode(), closing) + 3),
-                           ('a schema in the summary', struct.unpack_from('<Q', data, len(data) - 37 + 9)[0] + 20)):
+                           ('a schema in the summary', struct.unpack_from('<Q', data, len(data) - 37 + 9)[0] + 20),
+                           ('a message index (a record the reader skips)', _first_record(data, 0x07) + 9 + 2)):
         flipped = bytearray(data)
         flipped[position] ^= 0x01
         damaged = tmp_path / f'flip_{position}.mcap'

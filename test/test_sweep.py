@@ -4,9 +4,12 @@ checkpoint and Ctrl-C of the driver followed by the same command finishes the sw
 uninterrupted run (J within 1e-9) and without redoing a finished trial."""
 import json
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -201,15 +204,17 @@ def assert_rows_equal(got: list, reference: list) -> None:
                 assert row[field] == ref[field], (row['trial'], field)
 
 
-def start_sweep(spec: Path, out: Path) -> subprocess.Popen:
-    """The sweep on one local worker, as a process group of its own (the test kills what is left of it)."""
-    return subprocess.Popen(sweep_command(spec, out, '--workers', 1), cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
-
-
-def finish(driver: subprocess.Popen, timeout: float = SWEEP_TIMEOUT) -> tuple[str, str]:
+def disturbed_sweep(spec: Path, out: Path, condition, what: str, disturb, timeout: float = SWEEP_TIMEOUT):
+    """Run the sweep on one local worker (a process group of its own), wait until condition() gives a value, call
+    disturb(value, driver), and let the driver finish: (returncode, stdout, stderr, value). Whatever is left of the
+    process group after `timeout` is killed."""
+    driver = subprocess.Popen(sweep_command(spec, out, '--workers', 1), cwd=REPO, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        return driver.communicate(timeout=timeout)
+        value = wait_for(condition, SWEEP_TIMEOUT, what, driver)
+        disturb(value, driver)
+        stdout, stderr = driver.communicate(timeout=timeout)
+        return driver.returncode, stdout, stderr, value
     finally:
         if driver.poll() is None:
             os.killpg(driver.pid, signal.SIGKILL)
@@ -221,14 +226,10 @@ def test_a_worker_killed_mid_trial_is_retried_from_its_checkpoint_with_the_same_
     spec, reference_out, _ = uninterrupted
     trials = load_spec(spec).trials
     out = tmp_path / 'out'
-    driver = start_sweep(spec, out)
-    try:
-        killed, pid = wait_for(lambda: checkpointed_unfinished_trial(out, trials), SWEEP_TIMEOUT,
-                               'a checkpoint of an unfinished trial', driver)
-        os.kill(pid, signal.SIGKILL)            # the Ray worker process running that trial
-    finally:
-        stdout, stderr = finish(driver)
-    assert driver.returncode == 0, stdout + stderr
+    returncode, stdout, stderr, (killed, pid) = disturbed_sweep(
+        spec, out, lambda: checkpointed_unfinished_trial(out, trials), 'a checkpoint of an unfinished trial',
+        lambda found, driver: os.kill(found[1], signal.SIGKILL))      # the Ray worker process running that trial
+    assert returncode == 0, stdout + stderr
     retried = attempts(out / TRIALS_DIR / killed.name)
     assert len(retried) == 2 and retried[1]['pid'] != pid and retried[1]['resumed_from_step'] > 0, retried
     got = rows(out)
@@ -242,14 +243,13 @@ def test_ctrl_c_then_the_same_command_finishes_without_redoing_a_trial(uninterru
     spec, reference_out, _ = uninterrupted
     trials = load_spec(spec).trials
     out = tmp_path / 'out'
-    driver = start_sweep(spec, out)
-    try:
-        wait_for(lambda: any((out / TRIALS_DIR / t.name / RESULT_NAME).exists() for t in trials), SWEEP_TIMEOUT,
-                 'a finished trial', driver)
-        driver.send_signal(signal.SIGINT)
-    finally:
-        stdout, stderr = finish(driver, timeout=120)
-    assert driver.returncode == 130, stdout + stderr
+    # the interrupt comes while a trial is still training (it has a checkpoint, no result), so that the driver is
+    # in its loop when the signal comes: trials after the first take ~1 s, faster than a loaded driver may look
+    returncode, stdout, stderr, _ = disturbed_sweep(
+        spec, out, lambda: any((out / TRIALS_DIR / t.name / RESULT_NAME).exists() for t in trials)
+        and checkpointed_unfinished_trial(out, trials), 'a finished trial and another one training',
+        lambda _, driver: driver.send_signal(signal.SIGINT), timeout=120)
+    assert returncode == 130, stdout + stderr
     last = stderr.strip().splitlines()[-1]
     assert last.startswith('ninode sweep: interrupted:') and 'rerun the same command' in last, stderr
     assert 'Traceback' not in stderr
@@ -265,6 +265,77 @@ def test_ctrl_c_then_the_same_command_finishes_without_redoing_a_trial(uninterru
     for row in partial:
         assert len(attempts(out / TRIALS_DIR / row['trial'])) == started[row['trial']]      # not started again
     assert_rows_equal(rows(out), rows(reference_out))
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(('127.0.0.1', 0))
+        return probe.getsockname()[1]
+
+
+def stop_ray_head(head: subprocess.Popen, marker: str) -> None:
+    """Stop a `ray start --head --block` process group, then anything of that cluster still alive (its processes
+    name `marker`, the cluster's own temporary folder, on their command lines)."""
+    if head.poll() is None:
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait()
+    for proc in Path('/proc').iterdir():
+        try:
+            if proc.name.isdigit() and marker.encode() in (proc / 'cmdline').read_bytes():
+                os.kill(int(proc.name), signal.SIGKILL)
+        except (OSError, ProcessLookupError):
+            pass
+
+
+@pytest.mark.slow
+def test_a_sweep_joins_a_running_cluster_and_gives_the_local_engines_row(uninterrupted, tmp_path):
+    """`ray start --head` on loopback (a one-node cluster, as the README starts one), then `ninode sweep --address`:
+    the trial runs in a worker of that cluster (its log is in the cluster's folder), and its row equals the local
+    engine's for the same trial (so the cluster's workers compute in float64 too)."""
+    _, reference_out, _ = uninterrupted
+    spec = write_spec(tmp_path, plants=[str(PLANT)], kinds=['linear_ni'], seeds=[0])
+    port = free_port()
+    ray_dir = tempfile.mkdtemp(prefix='ninode_ray_', dir='/tmp')      # short: Ray's socket paths must fit 107 bytes
+    log_path = tmp_path / 'ray_start.log'
+    log = log_path.open('w')
+    head = subprocess.Popen([str(Path(sys.executable).parent / 'ray'), 'start', '--head', '--block',
+                             f'--port={port}', '--node-ip-address=127.0.0.1', '--num-cpus=1',
+                             '--include-dashboard=false', '--disable-usage-stats', f'--temp-dir={ray_dir}'],
+                            cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def head_listens() -> bool:
+        if head.poll() is not None:
+            raise AssertionError(f'ray start exited with {head.returncode}: {log_path.read_text()}')
+        return port_open(port)
+
+    try:
+        wait_for(head_listens, 120, 'the Ray head')
+        result = subprocess.run(sweep_command(spec, tmp_path / 'out', '--address', f'127.0.0.1:{port}'), cwd=REPO,
+                                capture_output=True, text=True, timeout=SWEEP_TIMEOUT)
+        assert result.returncode == 0, result.stdout + result.stderr
+        got = rows(tmp_path / 'out')
+        worker_pid = attempts(tmp_path / 'out' / TRIALS_DIR / got[0]['trial'])[0]['pid']
+        logs = [path.name for path in Path(ray_dir).glob('session_*/logs/worker-*')]
+        assert any(name.endswith((f'-{worker_pid}.out', f'-{worker_pid}.err')) for name in logs), (worker_pid, logs)
+    finally:
+        stop_ray_head(head, ray_dir)
+        log.close()
+        shutil.rmtree(ray_dir, ignore_errors=True)
+    reference = [row for row in rows(reference_out) if row['trial'] == got[0]['trial']]
+    assert len(got) == 1 and len(reference) == 1, (got, rows(reference_out))
+    assert_rows_equal(got, reference)
+
+
+def port_open(port: int) -> bool:
+    try:
+        socket.create_connection(('127.0.0.1', port), timeout=1).close()
+        return True
+    except OSError:
+        return False
 
 
 # ------------------------------------------------------------------------------------------------ one CPU per worker

@@ -34,18 +34,16 @@ from ninode_ros.training.robustness import (
     THEOREM_COVERS,
     family_metrics,
     imperfection_sweep,
-    summary,
+    robustness_markdown,
+    robustness_report,
 )
 from plant_sim.chain import ChainDescription, PlantDescriptionError
-from plant_sim.dynamics import plant_eta
-from plant_sim.family import MAX_SAMPLES, load_family, sample_members, softest_member
+from plant_sim.family import MAX_SAMPLES, load_family, sample_members
 from plant_sim.imperfections import HiddenMode, ImperfectionError, check_hidden_mode_step
 from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_WRITTEN, EXIT_BAD_INPUT = 0, 2
 MAX_DURATION_S = 600.0
-METRICS = (('J', 'J', True), ('q_ratio', r'\|q(T)\| / \|q0\|', True), ('rate', 'convergence rate (1/s)', False),
-           ('w_rise', 'largest W rise / W(0)', True))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,8 +87,8 @@ def run(args) -> int:
         results = {str(path): family_metrics(params, members, q0, v0, n_steps) for path, params in controllers}
     except ValueError as e:
         return fail(str(e))
-    report = robustness_report(args, family, results, n_steps)
-    return write_report(args.out, report, report_markdown(report), 'robustness.png',
+    report = robustness_report(str(args.family), family, results, n_steps, args.samples, args.duration)
+    return write_report(args.out, report, robustness_markdown(report), 'robustness.png',
                         lambda path: plot_robustness(path, results))
 
 
@@ -160,39 +158,3 @@ def imperfections_markdown(report: dict) -> str:
               '| imperfection | covered |', '|---|---|']
     lines += [f'| {k} | {v} |' for k, v in report['theorem_covers'].items()]
     return '\n'.join(lines) + '\n'
-
-
-def robustness_report(args, family, results: dict, n_steps: int) -> dict:
-    controllers = {}
-    for name, r in results.items():
-        certified = r['certified']
-        entry = {'members_certified': int(certified.sum()), 'members_outside': int((~certified).sum())}
-        for key, _, larger_is_worse in METRICS:
-            entry[key] = {'certified': summary(r[key], certified, larger_is_worse),
-                          'outside': summary(r[key], ~certified, larger_is_worse)}
-        entry['members'] = {key: [float(x) for x in r[key]] for key in ('J', 'q_ratio', 'rate', 'w_rise', 'eta')}
-        entry['members']['certified'] = [bool(x) for x in certified]
-        controllers[name] = entry
-    return {'family': str(args.family), 'nominal_plant': str(family.plant_file), 'seed': family.seed,
-            'scale': {k: list(v) for k, v in family.scale.items()}, 'samples': args.samples,
-            'eta_family': plant_eta(softest_member(family)), 'duration_s': args.duration, 'n_steps': n_steps,
-            'initial_positions': list(family.nominal.initial_positions), 'controllers': controllers}
-
-
-def report_markdown(report: dict) -> str:
-    lines = [f'# Robustness over {report["samples"]} members of {report["family"]}', '',
-             f'Nominal plant {report["nominal_plant"]}; ranges {report["scale"]}; seed {report["seed"]}; '
-             f'eta_family = {report["eta_family"]:.6g}; {report["duration_s"]:g} s from q0 = '
-             f'{report["initial_positions"]}.', '',
-             '| controller | members (certified / outside) | metric | median | p95 | worst | outside: worst |',
-             '|---|---|---|---|---|---|---|']
-    for name, entry in report['controllers'].items():
-        counts = f'{entry["members_certified"]} / {entry["members_outside"]}'
-        for key, label, _ in METRICS:
-            s, o = entry[key]['certified'], entry[key]['outside']
-            lines.append(f'| {Path(name).name} | {counts} | {label} | {s["median"]:.4g} | {s["p95"]:.4g} | '
-                         f'{s["worst"]:.4g} | {o["worst"]:.4g} |')
-    lines += ['', 'p95: the 95th percentile (for the rate, the 5th: 95 % of members converge faster); worst: the '
-              'largest (for the rate, the smallest). "certified": members inside the controller\'s certificate; an '
-              'uncertified controller (LSTM) has every member outside.', '']
-    return '\n'.join(lines)

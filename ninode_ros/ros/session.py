@@ -192,10 +192,10 @@ def run_session(args, chain, name: str, mcap_path: Path, log_dir: Path, domain_i
     nodes)."""
     env = ros_environment(domain_id=domain_id, log_dir=log_dir)
     env['ROS_DOMAIN_ID'] = str(domain_id)
-    if hosts is not None:
-        env = hosts.environment(env)
     session_id = uuid.uuid4().hex[:12]
     try:
+        if hosts is not None:
+            env = hosts.environment(env)     # needs the installed Fast DDS profile for separate hosts
         exes = {node: node_executable(node, env=env) for node in ('plant', 'controller', 'recorder')}
     except ExecutableNotFound as e:
         print(f'ninode session: {e}', file=sys.stderr)

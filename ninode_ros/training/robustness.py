@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,7 @@ from ninode_ros.model.certified_loop import lyapunov
 from ninode_ros.training.closed_loop import imperfect_rollout_jit, rollout
 from plant_sim import imperfections as imp
 from plant_sim.dynamics import ChainArrays, plant_arrays, plant_eta, plant_stiffness
+from plant_sim.family import softest_member
 
 BATCH_MEMBERS = 100
 RATE_WINDOW_S = 1.0
@@ -109,6 +111,50 @@ def summary(values, mask=None, larger_is_worse: bool = True) -> dict:
     return {'count': int(chosen.size), 'median': float(np.median(chosen)),
             'p95': float(np.percentile(chosen, 95 if larger_is_worse else 5)),
             'worst': float(np.max(chosen) if larger_is_worse else np.min(chosen))}
+
+
+METRICS = (('J', 'J', True), ('q_ratio', r'\|q(T)\| / \|q0\|', True), ('rate', 'convergence rate (1/s)', False),
+           ('w_rise', 'largest W rise / W(0)', True))     # (key, label, larger is worse)
+
+
+def robustness_report(family_label: str, family, results: dict, n_steps: int, samples: int, duration_s: float) -> dict:
+    """The report of family_metrics results (controller label -> metrics) on `samples` members of `family` over
+    n_steps (duration_s): per controller, the METRICS summaries over the members inside its certificate and over
+    those outside, and every member's values; JSON-ready."""
+    controllers = {}
+    for name, r in results.items():
+        certified = r['certified']
+        entry = {'members_certified': int(certified.sum()), 'members_outside': int((~certified).sum())}
+        for key, _, larger_is_worse in METRICS:
+            entry[key] = {'certified': summary(r[key], certified, larger_is_worse),
+                          'outside': summary(r[key], ~certified, larger_is_worse)}
+        entry['members'] = {key: [float(x) for x in r[key]] for key in ('J', 'q_ratio', 'rate', 'w_rise', 'eta')}
+        entry['members']['certified'] = [bool(x) for x in certified]
+        controllers[name] = entry
+    return {'family': family_label, 'nominal_plant': str(family.plant_file), 'seed': family.seed,
+            'scale': {k: list(v) for k, v in family.scale.items()}, 'samples': samples,
+            'eta_family': plant_eta(softest_member(family)), 'duration_s': duration_s, 'n_steps': n_steps,
+            'initial_positions': list(family.nominal.initial_positions), 'controllers': controllers}
+
+
+def robustness_markdown(report: dict) -> str:
+    """robustness_report as markdown: one table row per controller and metric."""
+    lines = [f'# Robustness over {report["samples"]} members of {report["family"]}', '',
+             f'Nominal plant {report["nominal_plant"]}; ranges {report["scale"]}; seed {report["seed"]}; '
+             f'eta_family = {report["eta_family"]:.6g}; {report["duration_s"]:g} s from q0 = '
+             f'{report["initial_positions"]}.', '',
+             '| controller | members (certified / outside) | metric | median | p95 | worst | outside: worst |',
+             '|---|---|---|---|---|---|---|']
+    for name, entry in report['controllers'].items():
+        counts = f'{entry["members_certified"]} / {entry["members_outside"]}'
+        for key, label, _ in METRICS:
+            s, o = entry[key]['certified'], entry[key]['outside']
+            lines.append(f'| {Path(name).name} | {counts} | {label} | {s["median"]:.4g} | {s["p95"]:.4g} | '
+                         f'{s["worst"]:.4g} | {o["worst"]:.4g} |')
+    lines += ['', 'p95: the 95th percentile (for the rate, the 5th: 95 % of members converge faster); worst: the '
+              'largest (for the rate, the smallest). "certified": members inside the controller\'s certificate; an '
+              'uncertified controller (LSTM) has every member outside.', '']
+    return '\n'.join(lines)
 
 
 # -- imperfections of one plant (plant_sim.imperfections) --------------------------------------------------------------

@@ -87,3 +87,12 @@ def test_bad_family_experiment_input_exits_2_with_one_line(tmp_path, name, flags
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr and result.stderr.count('\n') == 1, result.stderr
     assert not (tmp_path / 'out' / 'report.json').exists()
+
+
+@pytest.mark.parametrize('name', ['family', 'paper'])
+def test_an_out_that_is_a_file_exits_2_with_one_line_and_keeps_the_file(tmp_path, name):
+    out = tmp_path / 'results.txt'
+    out.write_text('kept')
+    result = run_cli('experiment', name, '--out', out, *(('--family', FAMILY) if name == 'family' else ()))
+    assert result.returncode == 2 and 'exists and is not a folder' in result.stderr, result.stdout + result.stderr
+    assert result.stderr.count('\n') == 1 and out.read_text() == 'kept'

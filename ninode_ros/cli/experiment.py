@@ -83,6 +83,9 @@ def run(args) -> int:
     if (error := engine_flags_error(args)) is not None:
         print(f'ninode experiment: error: {error}', file=sys.stderr)
         return 2
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        print(f'ninode experiment: error: --out {args.out}: exists and is not a folder', file=sys.stderr)
+        return 2
     if args.name == 'family':
         return run_family(args)
     if args.name == 'plant' and not args.plant:

@@ -117,8 +117,9 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
 
 
 def comparisons(results: dict, nominal_j: dict, seeds) -> list[dict]:
-    """Per seed: the family-trained NINODE against the nominal-trained one on the same members (ratios < 1: the
-    family-trained is better)."""
+    """Per seed: the family-trained NINODE against the nominal-trained one on the same members, all of them (also
+    those outside the nominal-trained one's certificate, if the family reaches softer springs); ratios < 1: the
+    family-trained is better."""
     out = []
     for seed in seeds:
         family_label, nominal_label = (f'ninode ({t}-trained, seed {seed})' for t in ('family', 'nominal'))
@@ -127,7 +128,7 @@ def comparisons(results: dict, nominal_j: dict, seeds) -> list[dict]:
         f, n = results[family_label], results[nominal_label]
         entry = {'seed': int(seed), 'family_trained': family_label, 'nominal_trained': nominal_label}
         for stat in ('median', 'p95', 'worst'):
-            a, b = summary(f['J'], f['certified'])[stat], summary(n['J'], n['certified'])[stat]
+            a, b = summary(f['J'])[stat], summary(n['J'])[stat]         # over every member, the same for both
             entry[f'J_{stat}'] = [a, b, a / b]
         entry['J_nominal_plant'] = [nominal_j[family_label], nominal_j[nominal_label],
                                     nominal_j[family_label] / nominal_j[nominal_label]]

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 from ninode_ros.files.controller_file import load_controller
-from ninode_ros.sweeps.driver import RESULT_NAME, TRIALS_DIR
+from ninode_ros.sweeps.driver import RESULT_NAME, TRIALS_DIR, RayUnavailable, check_reachable
 from ninode_ros.sweeps.spec import MAX_TRIALS, SweepSpecError, load_spec
 from ninode_ros.sweeps.trial import attempts
 from plant_sim.plant_file import load_plant
@@ -192,6 +192,30 @@ def checkpointed_unfinished_trial(out: Path, trials):
     return None
 
 
+def running(pid: int) -> bool:
+    """Whether process pid exists and is not a zombie."""
+    try:
+        return Path(f'/proc/{pid}/stat').read_text().rpartition(')')[2].split()[0] != 'Z'
+    except (OSError, IndexError):
+        return False
+
+
+def ctrl_c_mid_trial(spec: Path, out: Path, trials, engine=('--workers', 1)):
+    """SIGINT the sweep's driver once a trial has finished and another one is training (so that the driver is in
+    its loop: trials after the first take ~1 s in a warm worker, faster than a loaded driver may look). Asserts the
+    one-line exit 130 and that the worker which was training stops within 10 s; returns the driver's output."""
+    returncode, stdout, stderr, (_, pid) = disturbed_sweep(
+        spec, out, lambda: any((out / TRIALS_DIR / t.name / RESULT_NAME).exists() for t in trials)
+        and checkpointed_unfinished_trial(out, trials), 'a finished trial and another one training',
+        lambda _, driver: driver.send_signal(signal.SIGINT), timeout=120, engine=engine)
+    assert returncode == 130, stdout + stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith('ninode sweep: interrupted:') and 'rerun the same command' in last, stderr
+    assert 'Traceback' not in stderr
+    wait_for(lambda: not running(pid), 10, f'the worker {pid} to stop after Ctrl-C')
+    return stdout + stderr
+
+
 def assert_rows_equal(got: list, reference: list) -> None:
     """The rows of two runs of one spec agree: the same trials in the same order, J and the certificates within
     1e-9 (deterministic training), every other deterministic field equal."""
@@ -204,11 +228,12 @@ def assert_rows_equal(got: list, reference: list) -> None:
                 assert row[field] == ref[field], (row['trial'], field)
 
 
-def disturbed_sweep(spec: Path, out: Path, condition, what: str, disturb, timeout: float = SWEEP_TIMEOUT):
-    """Run the sweep on one local worker (a process group of its own), wait until condition() gives a value, call
-    disturb(value, driver), and let the driver finish: (returncode, stdout, stderr, value). Whatever is left of the
-    process group after `timeout` is killed."""
-    driver = subprocess.Popen(sweep_command(spec, out, '--workers', 1), cwd=REPO, stdout=subprocess.PIPE,
+def disturbed_sweep(spec: Path, out: Path, condition, what: str, disturb, timeout: float = SWEEP_TIMEOUT,
+                    engine=('--workers', 1)):
+    """Run the sweep (on one local worker unless `engine` names other flags) as a process group of its own, wait
+    until condition() gives a value, call disturb(value, driver), and let the driver finish: (returncode, stdout,
+    stderr, value). Whatever is left of the process group after `timeout` is killed."""
+    driver = subprocess.Popen(sweep_command(spec, out, *engine), cwd=REPO, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         value = wait_for(condition, SWEEP_TIMEOUT, what, driver)
@@ -243,16 +268,7 @@ def test_ctrl_c_then_the_same_command_finishes_without_redoing_a_trial(uninterru
     spec, reference_out, _ = uninterrupted
     trials = load_spec(spec).trials
     out = tmp_path / 'out'
-    # the interrupt comes while a trial is still training (it has a checkpoint, no result), so that the driver is
-    # in its loop when the signal comes: trials after the first take ~1 s, faster than a loaded driver may look
-    returncode, stdout, stderr, _ = disturbed_sweep(
-        spec, out, lambda: any((out / TRIALS_DIR / t.name / RESULT_NAME).exists() for t in trials)
-        and checkpointed_unfinished_trial(out, trials), 'a finished trial and another one training',
-        lambda _, driver: driver.send_signal(signal.SIGINT), timeout=120)
-    assert returncode == 130, stdout + stderr
-    last = stderr.strip().splitlines()[-1]
-    assert last.startswith('ninode sweep: interrupted:') and 'rerun the same command' in last, stderr
-    assert 'Traceback' not in stderr
+    ctrl_c_mid_trial(spec, out, trials)
     partial = rows(out)
     assert 1 <= len(partial) < len(trials)
     started = {t.name: len(attempts(out / TRIALS_DIR / t.name)) for t in trials}
@@ -295,8 +311,9 @@ def stop_ray_head(head: subprocess.Popen, marker: str) -> None:
 def test_a_sweep_joins_a_running_cluster_and_gives_the_local_engines_row(uninterrupted, tmp_path):
     """`ray start --head` on loopback (a one-node cluster, as the README starts one), then `ninode sweep --address`:
     the trial runs in a worker of that cluster (its log is in the cluster's folder), and its row equals the local
-    engine's for the same trial (so the cluster's workers compute in float64 too)."""
-    _, reference_out, _ = uninterrupted
+    engine's for the same trial (so the cluster's workers compute in float64 too). Ctrl-C of a second sweep on the
+    cluster stops the worker that was training (the job ends with the driver) and leaves the cluster up."""
+    big_spec, reference_out, _ = uninterrupted
     spec = write_spec(tmp_path, plants=[str(PLANT)], kinds=['linear_ni'], seeds=[0])
     port = free_port()
     ray_dir = tempfile.mkdtemp(prefix='ninode_ray_', dir='/tmp')      # short: Ray's socket paths must fit 107 bytes
@@ -310,7 +327,11 @@ def test_a_sweep_joins_a_running_cluster_and_gives_the_local_engines_row(uninter
     def head_listens() -> bool:
         if head.poll() is not None:
             raise AssertionError(f'ray start exited with {head.returncode}: {log_path.read_text()}')
-        return port_open(port)
+        try:
+            check_reachable(f'127.0.0.1:{port}', timeout_s=1)
+            return True
+        except RayUnavailable:
+            return False
 
     try:
         wait_for(head_listens, 120, 'the Ray head')
@@ -321,6 +342,9 @@ def test_a_sweep_joins_a_running_cluster_and_gives_the_local_engines_row(uninter
         worker_pid = attempts(tmp_path / 'out' / TRIALS_DIR / got[0]['trial'])[0]['pid']
         logs = [path.name for path in Path(ray_dir).glob('session_*/logs/worker-*')]
         assert any(name.endswith((f'-{worker_pid}.out', f'-{worker_pid}.err')) for name in logs), (worker_pid, logs)
+        ctrl_c_mid_trial(big_spec, tmp_path / 'interrupted', load_spec(big_spec).trials,
+                         engine=('--address', f'127.0.0.1:{port}'))
+        assert head.poll() is None, log_path.read_text()
     finally:
         stop_ray_head(head, ray_dir)
         log.close()
@@ -328,14 +352,6 @@ def test_a_sweep_joins_a_running_cluster_and_gives_the_local_engines_row(uninter
     reference = [row for row in rows(reference_out) if row['trial'] == got[0]['trial']]
     assert len(got) == 1 and len(reference) == 1, (got, rows(reference_out))
     assert_rows_equal(got, reference)
-
-
-def port_open(port: int) -> bool:
-    try:
-        socket.create_connection(('127.0.0.1', port), timeout=1).close()
-        return True
-    except OSError:
-        return False
 
 
 # ------------------------------------------------------------------------------------------------ one CPU per worker

@@ -52,7 +52,7 @@ WORKER_ENVIRONMENT = {'env_vars': {'JAX_ENABLE_X64': 'True'}}
 
 
 class SweepInterrupted(Exception):
-    """Ctrl-C: the pending trials were cancelled; the finished ones are on disk."""
+    """Ctrl-C: the finished trials are on disk; the driver's Ray job ends on the way out, which stops the rest."""
 
 
 class RayUnavailable(Exception):
@@ -138,6 +138,10 @@ class RayPool:
         return self
 
     def __exit__(self, *exc) -> None:
+        """Stop the job: a local instance is shut down with its workers; on a cluster the driver leaves, and Ray ends
+        the job and kills its workers (measured: a worker in mid-task is gone within 1 s). This is how Ctrl-C stops
+        the pending trials: ray.cancel(force=True) is not used, because force-cancelling a task whose reply is on the
+        way aborts the driver inside Ray 2.61's core worker ("Tried to complete task that was not pending")."""
         ray.shutdown()
 
     def submit(self, function, *arguments):
@@ -149,16 +153,14 @@ class RayPool:
 
     def map(self, tasks) -> list:
         """The results of every (function, arguments) task, in order. A task's exception is raised here (its cause,
-        not Ray's wrapper); on Ctrl-C the pending tasks are cancelled and KeyboardInterrupt raised."""
+        not Ray's wrapper). Ctrl-C raises KeyboardInterrupt; leaving the pool then ends the job, which stops its
+        tasks (see stop_on_exit)."""
         refs = [self.submit(function, *arguments) for function, arguments in tasks]
         try:
             return ray.get(refs)
         except ray.exceptions.RayTaskError as e:
             cause = getattr(e, 'cause', None)
             raise (cause if isinstance(cause, Exception) else e) from None
-        except KeyboardInterrupt:
-            cancel(refs)
-            raise
 
 
 def _worker_task(pin: bool, function, *arguments):
@@ -166,14 +168,6 @@ def _worker_task(pin: bool, function, *arguments):
     if pin:
         claim_core()
     return function(*arguments)
-
-
-def cancel(refs) -> None:
-    for ref in refs:
-        try:
-            ray.cancel(ref, force=True)
-        except ray.exceptions.RayError:     # already finished or gone: nothing to cancel
-            pass
 
 
 def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int | None = None, retries: int = 3,
@@ -225,7 +219,6 @@ def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int
                             f'{_certified_text(row)}, {row["train_seconds"]:.1f} s'
                             + (f' (resumed at step {row["resumed_from_step"]})' if row['resumed_from_step'] else ''))
             except KeyboardInterrupt:
-                cancel(pending)
                 write_results(force=True)
                 raise SweepInterrupted(f'interrupted: {len(rows)} of {len(spec.trials)} trials finished (in '
                                        f'{out_dir / "results.json"}); rerun the same command to run the rest') \

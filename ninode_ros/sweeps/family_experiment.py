@@ -56,10 +56,10 @@ class FamilyExperimentPlan:
 QUICK_FAMILY_PLAN = FamilyExperimentPlan(steps=10, horizon=1000, family_batch=4, samples=100)
 
 
-def write_specs(family_file, out_dir, plan: FamilyExperimentPlan) -> SweepSpec:
-    """DIR/spec_nominal.yaml and DIR/spec_family.yaml, and the sweep of both (their trials, nominal first)."""
+def write_specs(family_file, family: PlantFamily, out_dir, plan: FamilyExperimentPlan) -> SweepSpec:
+    """DIR/spec_nominal.yaml and DIR/spec_family.yaml, and the sweep of both (their trials, nominal first); family is
+    family_file loaded."""
     family_file = Path(family_file).resolve()
-    family = load_family(family_file)
     training = {k: v for k, v in (('steps', plan.steps), ('horizon', plan.horizon)) if v is not None}
     common = {'seeds': list(plan.seeds), 'ninode_variant': plan.variant, 'training': training}
     nominal = {'plants': [str(Path(family.plant_file).resolve())], 'kinds': list(plan.kinds), **common}
@@ -73,9 +73,13 @@ def write_specs(family_file, out_dir, plan: FamilyExperimentPlan) -> SweepSpec:
     return SweepSpec(f'{Path(out_dir) / "spec_nominal.yaml"} and spec_family.yaml', tuple(trials))
 
 
-def controller_label(row: dict) -> str:
-    trained_on = 'family' if row['family'] is not None else 'nominal'
-    return f'{row["controller"]} ({trained_on}-trained, seed {row["seed"]})'
+def controller_label(kind: str, trained_on: str, seed: int) -> str:
+    """The one name of a controller in the report: kind, 'family' or 'nominal' (what it was trained on), seed."""
+    return f'{kind} ({trained_on}-trained, seed {seed})'
+
+
+def row_label(row: dict) -> str:
+    return controller_label(row['controller'], 'family' if row['family'] is not None else 'nominal', row['seed'])
 
 
 def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = FamilyExperimentPlan(),
@@ -86,7 +90,7 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
     family = load_family(family_file)          # a file that cannot be used is refused before anything is written
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    spec = write_specs(family_file, out_dir, plan)
+    spec = write_specs(family_file, family, out_dir, plan)
     outcome: SweepOutcome = run_sweep(spec, out_dir / SWEEP_DIR, address=address, workers=workers, log=log)
     if outcome.failed:
         raise RuntimeError(f'{len(outcome.failed)} training trial(s) failed ({", ".join(outcome.failed)}); see '
@@ -97,7 +101,7 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
     v0 = np.asarray(family.nominal.initial_velocities)
     results, nominal_j, files = {}, {}, {}
     for row in outcome.rows:
-        label = controller_label(row)
+        label = row_label(row)
         params, _ = load_controller(out_dir / SWEEP_DIR / row['params_file'])
         results[label] = family_metrics(params, members, q0, v0, n_steps)
         nominal_j[label] = float(family_metrics(params, [family.nominal], q0, v0, n_steps)['J'][0])
@@ -107,7 +111,7 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
     for label, entry in report['controllers'].items():
         entry['params_file'] = files[label]
         entry['J_nominal_plant'] = nominal_j[label]
-        entry['diverged'] = int(np.sum(~np.isfinite(results[label]['J'])))
+        entry['diverged'] = diverged_count(results[label])
     report['comparison'] = comparisons(results, nominal_j, plan.seeds)
     report['targets'] = targets(report, results)
     (out_dir / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
@@ -122,7 +126,7 @@ def comparisons(results: dict, nominal_j: dict, seeds) -> list[dict]:
     family-trained is better."""
     out = []
     for seed in seeds:
-        family_label, nominal_label = (f'ninode ({t}-trained, seed {seed})' for t in ('family', 'nominal'))
+        family_label, nominal_label = (controller_label('ninode', t, seed) for t in ('family', 'nominal'))
         if family_label not in results or nominal_label not in results:
             continue
         f, n = results[family_label], results[nominal_label]
@@ -134,6 +138,11 @@ def comparisons(results: dict, nominal_j: dict, seeds) -> list[dict]:
                                     nominal_j[family_label] / nominal_j[nominal_label]]
         out.append(entry)
     return out
+
+
+def diverged_count(metrics: dict) -> int:
+    """How many members' closed loops diverged (J not finite)."""
+    return int(np.sum(~np.isfinite(metrics['J'])))
 
 
 def targets(report: dict, results: dict) -> list[dict]:
@@ -149,9 +158,9 @@ def targets(report: dict, results: dict) -> list[dict]:
                         'value': worst, 'limit': CONVERGED_RATIO, 'met': bool(worst <= CONVERGED_RATIO)})
         else:
             finite = r['J'][np.isfinite(r['J'])]
-            diverged = int(r['J'].size - finite.size)
-            out.append({'target': f'{label} (no certificate): worst member; {diverged} of {r["J"].size} diverged, '
-                                  f'worst finite J {float(finite.max()) if finite.size else float("nan"):.4g}',
+            worst_j = float(finite.max()) if finite.size else float('nan')
+            out.append({'target': f'{label} (no certificate): worst member; {diverged_count(r)} of {r["J"].size} '
+                                  f'diverged, worst finite J {worst_j:.4g}',
                         'value': float(np.nanmax(r['q_ratio'])), 'limit': None, 'met': None})
     for entry in report['comparison']:
         for key, what, limit in (('J_p95', '95th-percentile J', P95_TARGET),

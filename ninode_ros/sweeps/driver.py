@@ -154,7 +154,7 @@ class RayPool:
     def map(self, tasks) -> list:
         """The results of every (function, arguments) task, in order. A task's exception is raised here (its cause,
         not Ray's wrapper). Ctrl-C raises KeyboardInterrupt; leaving the pool then ends the job, which stops its
-        tasks (see stop_on_exit)."""
+        tasks (see __exit__)."""
         refs = [self.submit(function, *arguments) for function, arguments in tasks]
         try:
             return ray.get(refs)

@@ -3,11 +3,11 @@
     .venv/bin/python benchmarks/bench_gradient_hang.py [--n 30] [--horizon 20] [--runs 5] [--limit 30]
 
 Each run is a fresh process: the stiffness-scaled NINODE with the training defaults (m = 2n, rank-4 J/R above
-m = 16) on bench_scale's linear MJCF chain of n masses, jax.grad of engine.loss_and_costs through a `--horizon`-step
+m = 16) on bench_scale's linear MJCF chain of n masses, bench_scale.training_gradient through a `--horizon`-step
 closed loop, compiled first, then called once; a call still running `--limit` seconds later counts as hung (a call
 that returns takes well under a second at n = 30). Set XLA_FLAGS or edit model.jax_config to compare settings.
-docs/performance.md ("A hang at n = 30") has the figures and the diagnosis (jaxlib 0.10.2's LAPACK kernels waiting
-on XLA's thread pool).
+docs/performance.md ("A hang at n = 30") has the figures, the diagnosis (jaxlib 0.10.2's LAPACK kernels waiting
+on XLA's thread pool) and the fix (no LAPACK call in a training step: plant_sim.linear_algebra).
 """
 from __future__ import annotations
 
@@ -24,19 +24,12 @@ from pathlib import Path
 sys.path[:0] = [{repo!r}, {benchmarks!r}]
 from ninode_ros.model.jax_config import configure_jax
 configure_jax()
-import jax, numpy as np
+import jax
 import bench_scale
-from ninode_ros.training import engine
-from plant_sim.dynamics import plant_arrays
 from plant_sim.plant_file import load_plant
 plant = load_plant(bench_scale.chain_plant_file(Path(tempfile.mkdtemp()), {n}))
 params = bench_scale.make_controller('ninode', plant)
-arrays = plant_arrays(plant)
-config = engine.TrainConfig.from_dict({{**engine.train_config_values('ninode'), 'horizon': {horizon}}})
-q0s = np.array([plant.initial_positions]); v0s = np.zeros_like(q0s)
-norms = engine.normalisers(arrays, q0s, v0s, config)
-compiled = jax.jit(jax.grad(lambda p: engine.loss_and_costs(p, arrays, q0s, v0s, norms, config)[0])).lower(
-    params).compile()
+compiled = bench_scale.training_gradient('ninode', plant, {horizon}).lower(params).compile()
 threading.Timer({limit}, lambda: (print('hung', flush=True), os._exit(0))).start()
 start = time.perf_counter()
 jax.block_until_ready(compiled(params))

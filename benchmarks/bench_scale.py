@@ -1,7 +1,8 @@
 """How the controllers scale with the plant (prints a table; asserts nothing).
 
     .venv/bin/python benchmarks/bench_scale.py [--sizes 3 10 30 100] [--kinds linear_ni ninode] [--horizon 5000]
-                                               [--lockstep-seconds 2] [--no-lockstep]
+                                               [--lockstep-seconds 2] [--no-lockstep] [--realtime-seconds 10]
+                                               [--no-gradient] [--no-examples]
 
 Plants: the linear chain as MJCF with n = 3, 10, 30, 100 masses (plant_sim.mjcf_chain.linear_chain_mjcf, the
 3-mass values repeated, q0 a ramp), the 3-link arm and the 10-link beam (params/). For each plant and controller kind
@@ -11,11 +12,15 @@ Plants: the linear chain as MJCF with n = 3, 10, 30, 100 masses (plant_sim.mjcf_
                  under jax.value_and_grad, jitted; compile time shown separately)
   lockstep/s     `ninode session --mode lockstep` steps/s (plant + controller + recorder processes) for
                  --lockstep-seconds of sim time, from the session's own summary line
+  realtime       with --realtime-seconds S: `ninode session --mode realtime --duration S` at the plant's own rate
+                 (500 Hz for every plant here), normal priority, with the recorder: the share of controller releases
+                 on time and the node's compute p50/p99 (µs), from the session's summary line
 A controller whose parameter file would exceed the file limit is reported as such (it cannot be run as a node).
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import subprocess
@@ -74,14 +79,20 @@ def tick_times(params, n: int) -> tuple[float, float]:
     return float(np.percentile(times, 50) * 1e6), float(np.percentile(times, 99) * 1e6)
 
 
-def gradient_rate(params, plant, horizon: int, repeats: int = 3) -> tuple[float, float]:
-    """(compile + first call s, gradient steps/s) of value_and_grad of the normalised cost over `horizon` steps."""
+def training_gradient(kind: str, plant, horizon: int):
+    """The jitted value_and_grad of the normalised training cost (engine.loss_and_costs) of a `kind` controller over
+    `horizon` closed-loop steps from the plant's initial positions (the training defaults otherwise)."""
     arrays = plant_arrays(plant)
-    config = engine.TrainConfig.from_dict({**engine.train_config_values(params.kind), 'horizon': horizon})
+    config = engine.TrainConfig.from_dict({**engine.train_config_values(kind), 'horizon': horizon})
     q0s = np.array([plant.initial_positions])
     v0s = np.zeros_like(q0s)
     norms = engine.normalisers(arrays, q0s, v0s, config)
-    loss = jax.jit(jax.value_and_grad(lambda p: engine.loss_and_costs(p, arrays, q0s, v0s, norms, config)[0]))
+    return jax.jit(jax.value_and_grad(lambda p: engine.loss_and_costs(p, arrays, q0s, v0s, norms, config)[0]))
+
+
+def gradient_rate(params, plant, horizon: int, repeats: int = 3) -> tuple[float, float]:
+    """(compile + first call s, gradient steps/s) of training_gradient over `horizon` steps."""
+    loss = training_gradient(params.kind, plant, horizon)
     start = time.perf_counter()
     jax.block_until_ready(loss(params))
     first = time.perf_counter() - start
@@ -91,15 +102,31 @@ def gradient_rate(params, plant, horizon: int, repeats: int = 3) -> tuple[float,
     return first, repeats / (time.perf_counter() - start)
 
 
-def lockstep_rate(plant_file: Path, controller_file: Path, seconds: float, folder: Path) -> str:
-    """steps/s of `ninode session --mode lockstep` (it holds a free ROS domain of its own)."""
+def run_session(plant_file: Path, controller_file: Path, mode: str, seconds: float, folder: Path):
+    """`ninode session --mode MODE` (it holds a free ROS domain of its own): (summary text, exit status)."""
     env = {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
     result = subprocess.run([str(REPO / '.venv' / 'bin' / 'ninode'), 'session', '--plant', str(plant_file),
-                             '--controller', str(controller_file), '--mode', 'lockstep', '--duration', str(seconds),
-                             '--out', str(folder), '--name', controller_file.stem],
+                             '--controller', str(controller_file), '--mode', mode, '--duration', str(seconds),
+                             '--out', str(folder), '--name', f'{controller_file.stem}_{mode}'],
                             env=env, capture_output=True, text=True, timeout=900)
-    match = re.search(r'\((\d+) steps/s\)', result.stdout)
-    return match.group(1) if match else f'failed (exit {result.returncode})'
+    return result.stdout, result.returncode
+
+
+def lockstep_rate(plant_file: Path, controller_file: Path, seconds: float, folder: Path) -> str:
+    """steps/s of `ninode session --mode lockstep`."""
+    text, status = run_session(plant_file, controller_file, 'lockstep', seconds, folder)
+    match = re.search(r'\((\d+) steps/s\)', text)
+    return match.group(1) if match else f'failed (exit {status})'
+
+
+def realtime_figures(plant_file: Path, controller_file: Path, seconds: float, folder: Path) -> str:
+    """'on-time % (compute p50/p99 µs)' of `ninode session --mode realtime`."""
+    text, status = run_session(plant_file, controller_file, 'realtime', seconds, folder)
+    late = re.search(r'controller: (\d+) ticks, (\d+) late \(([\d.]+) %\).*?compute p50 (\d+) us / p99 (\d+) us',
+                     text)
+    if not late:
+        return f'failed (exit {status})'
+    return f'{100 - float(late.group(3)):.2f} % ({late.group(4)}/{late.group(5)})'
 
 
 def main() -> int:
@@ -110,6 +137,9 @@ def main() -> int:
     parser.add_argument('--lockstep-seconds', type=float, default=2.0)
     parser.add_argument('--no-lockstep', action='store_true')
     parser.add_argument('--no-examples', action='store_true', help='only the chains')
+    parser.add_argument('--no-gradient', action='store_true', help='skip the training gradient')
+    parser.add_argument('--realtime-seconds', type=float, default=0.0,
+                        help='also run a realtime session this long (default 0: none)')
     args = parser.parse_args()
     configure_jax()
     folder = Path(tempfile.mkdtemp(prefix='bench_scale_'))
@@ -118,23 +148,25 @@ def main() -> int:
         plant_files += [('arm_3link', REPO / 'params' / 'plant_arm_3link.yaml'),
                         ('beam_10link', REPO / 'params' / 'plant_beam_10link.yaml')]
     print(f'{"plant":<14} {"n":>4} {"kind":<10} {"m":>4} {"tick p50 us":>11} {"tick p99 us":>11} '
-          f'{"compile s":>9} {"grad/s":>8} {"lockstep/s":>10}', flush=True)
+          f'{"compile s":>9} {"grad/s":>8} {"lockstep/s":>10} {"realtime on time (p50/p99 us)":>30}', flush=True)
     for name, plant_file in plant_files:
         plant = load_plant(plant_file)
         for kind in args.kinds:
             params = make_controller(kind, plant)
             m = getattr(params.config, 'm', 2 * plant.n)
             p50, p99 = tick_times(params, plant.n)
-            first, rate = gradient_rate(params, plant, args.horizon)
+            first, rate = (math.nan, math.nan) if args.no_gradient else gradient_rate(params, plant, args.horizon)
             controller_file = folder / f'{kind}_{plant_file.stem}.yaml'
             try:
                 save_controller(controller_file, params, plant=plant)
                 lockstep = '-' if args.no_lockstep else lockstep_rate(plant_file, controller_file,
                                                                      args.lockstep_seconds, folder)
+                realtime = '-' if not args.realtime_seconds else realtime_figures(plant_file, controller_file,
+                                                                                 args.realtime_seconds, folder)
             except ControllerFileError:
-                lockstep = 'file too big'
+                lockstep = realtime = 'file too big'
             print(f'{name:<14} {plant.n:>4} {kind:<10} {m:>4} {p50:>11.0f} {p99:>11.0f} {first:>9.1f} {rate:>8.2f} '
-                  f'{lockstep:>10}', flush=True)
+                  f'{lockstep:>10} {realtime:>30}', flush=True)
     return 0
 
 

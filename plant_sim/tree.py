@@ -34,6 +34,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from plant_sim.linear_algebra import inverse_without_pivoting, solve_positive_definite
+
 EULER = 'euler'
 RK4 = 'rk4'
 INTEGRATORS = {int(mujoco.mjtIntegrator.mjINT_EULER): EULER, int(mujoco.mjtIntegrator.mjINT_RK4): RK4}
@@ -405,11 +407,12 @@ def integrator_inertia(tree: TreeArrays):
 
 def acceleration(tree: TreeArrays, q, v, force):
     """The integrator's qacc = (M + integrator_inertia)^-1 (force + qfrc_passive - qfrc_bias) (no constraints in
-    the class): mjData.qacc for RK4, the eulerdamp-corrected acceleration mj_Euler advances with for Euler."""
+    the class): mjData.qacc for RK4, the eulerdamp-corrected acceleration mj_Euler advances with for Euler. The
+    solve calls no LAPACK (plant_sim.linear_algebra), so a vmapped, compiled rollout cannot hang in it."""
     terms = rigid_body_terms(tree, q)
     inertia = composite_mass_matrix(tree, terms) + integrator_inertia(tree)
     total = force + passive_force(tree, q, v) - newton_euler_bias(tree, terms, v)
-    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(inertia), total)
+    return solve_positive_definite(inertia, total)
 
 
 def has_constant_inertia(structure: TreeStructure) -> bool:
@@ -419,13 +422,13 @@ def has_constant_inertia(structure: TreeStructure) -> bool:
 
 def constant_inertia_acceleration(tree: TreeArrays):
     """For a tree of slides only (has_constant_inertia): the function (q, v, force) -> acceleration(tree, q, v,
-    force) with M + integrator_inertia factorised and the bias force evaluated once, here."""
+    force) with (M + integrator_inertia)^-1 and the bias force evaluated once, here: each step is a matmul."""
     zero = jnp.zeros(tree.structure.nv)
-    factor = jax.scipy.linalg.cho_factor(mass_matrix(tree, zero) + integrator_inertia(tree))
+    inverse = inverse_without_pivoting(mass_matrix(tree, zero) + integrator_inertia(tree))
     bias = bias_force(tree, zero, zero)
 
     def accelerate(q, v, force):
-        return jax.scipy.linalg.cho_solve(factor, force + passive_force(tree, q, v) - bias)
+        return inverse @ (force + passive_force(tree, q, v) - bias)
 
     return accelerate
 

@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 
 from ninode_ros.model import certified_loop, controllers, linear_ni, ppf
-from ninode_ros.model.integrators import discrete_gradient_step, implicit_midpoint_linear_step
+from ninode_ros.model.integrators import discrete_gradient_step, implicit_midpoint_hamiltonian_step
 from plant_sim.dynamics import stiffness_matrix
 
 from support import ARRAYS, CHAIN, DG, ETA, ROLLOUT, randomized
@@ -99,7 +99,11 @@ def test_linear_integrators_against_the_exact_solution():
     x2, h = np.arange(6.0) / 6, 0.002
     exact = scipy.linalg.expm(a * h) @ x2 + np.linalg.solve(a, (scipy.linalg.expm(a * h) - np.eye(6)) @ b)
     rk4, _ = controllers.step(params, jnp.asarray(x2), jnp.ones(3), None, h)
-    midpoint = implicit_midpoint_linear_step(jnp.asarray(a), jnp.asarray(b), jnp.asarray(x2), h)
+    midpoint = implicit_midpoint_hamiltonian_step(system.j - system.r, system.hessian, system.c.T @ jnp.ones(3),
+                                                  jnp.asarray(x2), h)
+    eye = np.eye(6)   # the same step by a LAPACK solve, to rounding
+    by_lapack = np.linalg.solve(eye - 0.5 * h * a, (eye + 0.5 * h * a) @ x2 + h * b)
+    np.testing.assert_allclose(np.asarray(midpoint), by_lapack, rtol=1e-12, atol=1e-14)
     scale = np.linalg.norm(exact - x2)
     assert np.linalg.norm(np.asarray(rk4) - exact) <= 1e-8 * scale
     assert np.linalg.norm(np.asarray(midpoint) - exact) <= 1e-3 * scale

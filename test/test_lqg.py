@@ -117,9 +117,10 @@ def test_the_tuned_observer_is_the_best_of_its_grid_and_no_worse_than_the_defaul
     paper chain from q0 = (1, 2, 3) it gains: measured 5.8e5 at V = 1e-4, 9.7e4 at V = 1)."""
     q0, v0 = jnp.asarray(CHAIN.initial_positions), jnp.zeros(3)
     grid = (1e-4, 1e-2, 1.0, 1e2)
-    tuned, j = lqg.tuned_lqg(ARRAYS, q0, v0, N_STEPS, grid=grid)
+    tuned, trajectory, j = lqg.tuned_lqg(ARRAYS, q0, v0, N_STEPS, grid=grid)
     costs = [float(objective.cost(lqg.lqg_rollout_jit(lqg.design_lqg(ARRAYS, measurement_noise=v), ARRAYS, q0, v0,
                                                       n_steps=N_STEPS))) for v in grid]
     assert j == min(costs) and tuned.measurement_noise[0, 0] == grid[int(np.argmin(costs))]
+    assert float(objective.cost(trajectory)) == j       # the chosen design's own rollout, not another one
     assert lqg.DEFAULT_MEASUREMENT_NOISE in lqg.MEASUREMENT_NOISE_GRID
     assert j < costs[0]

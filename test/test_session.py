@@ -100,3 +100,69 @@ def test_session_refuses_a_controller_the_plant_does_not_cover(ros_env, tmp_path
     assert result.returncode == 2, result.stdout + result.stderr
     assert 'certificate violated' in result.stderr and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert not (tmp_path / 'refused.mcap').exists()
+
+
+# Values rcl's YAML reading of '-p name:=text' changes when unquoted: digits (an INTEGER), an exponent (a DOUBLE),
+# a bool word, ' #' (a comment), ': ' (a mapping: rcl refuses it), flow brackets, '~', a quote, the empty string.
+AWKWARD_VALUES = ['804790185114', '1e5', 'true', 'off', '/tmp/runs #1/x.mcap', 'a: b', '[1, 2]', '{a: 1}', '~',
+                  "it's", '', 'ä €', 0.002, 1e20, -3.5, True, False, 7]
+
+RCLPY_OVERRIDES = '''
+import json, sys
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+context = Context()
+rclpy.init(context=context, args=['--ros-args', *json.loads(sys.argv[1])])
+node = Node('reader', context=context, start_parameter_services=False, enable_rosout=False)
+print(json.dumps({name: [p.value, type(p.value).__name__] for name, p in node._parameter_overrides.items()}))
+node.destroy_node()
+rclpy.shutdown(context=context)
+'''
+
+
+def test_a_parameter_override_reaches_the_node_as_written(ros_env):
+    """What the session passes on a node's command line (node_commands) reaches a real rclpy node unchanged, value
+    and type: a session id of digits stays a string (unquoted it became an INTEGER and every node refused it) and
+    an output path with ' #' keeps its tail (unquoted the recorder wrote to the path cut at the '#')."""
+    import json
+    import sys
+
+    from ninode_ros.ros.session import parameter_override
+    words = [word for i, value in enumerate(AWKWARD_VALUES) for word in parameter_override(f'p{i}', value)]
+    result = subprocess.run([sys.executable, '-c', RCLPY_OVERRIDES, json.dumps(words)], env=ros_env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    read = json.loads(result.stdout.strip().splitlines()[-1])
+    for i, value in enumerate(AWKWARD_VALUES):
+        assert read[f'p{i}'] == [value, type(value).__name__], (value, read[f'p{i}'])
+
+
+@pytest.mark.parametrize('value, message', [('a\nb', 'line break'), (float('nan'), 'cannot be passed'),
+                                            (float('inf'), 'cannot be passed')])
+def test_a_value_no_override_can_carry_is_refused(value, message):
+    from ninode_ros.ros.session import parameter_override
+    with pytest.raises(ValueError, match=message):
+        parameter_override('output', value)
+
+
+def test_a_session_records_where_it_was_told_whatever_the_characters(ros_env, tmp_path, plant_params,
+                                                                     controller_file):
+    """--out and --name with YAML's special characters: the recording is at exactly <out>/<name>.mcap."""
+    out = tmp_path / 'runs #1'
+    path, stdout = run_session(ros_env, out, "a: b 'c'", plant_params, controller_file, duration=0.2)
+    assert path.is_file() and read_session(path).joint_states.positions.shape == (101, 3), stdout
+    assert not (tmp_path / 'runs').exists()
+
+
+@pytest.mark.parametrize('flag', ['--name', '--out'])
+def test_a_line_break_in_a_path_is_refused_before_anything_is_made(tmp_path, plant_params, controller_file, capsys,
+                                                                    flag):
+    from ninode_ros import cli
+    values = {'--name': 'ok', '--out': str(tmp_path / 'out')}
+    values[flag] = values[flag] + '\nx'
+    code = cli.main(['session', '--plant', str(plant_params), '--controller', str(controller_file), '--duration', '1',
+                     *[word for item in values.items() for word in item]])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and f'{flag} ' in err, err
+    assert 'must not contain a line break' in err and not list(tmp_path.iterdir())

@@ -8,6 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from plant_sim.linear_algebra import inverse_without_pivoting
+
 # Frobenius norms below this are treated as this (the map a*w/|w|_F has a singular gradient at w = 0).
 _NORM_FLOOR = 1e-12
 
@@ -16,7 +18,8 @@ def cayley(w: jnp.ndarray) -> jnp.ndarray:
     """Cay(w) for w of shape (p, q): Cay(w)^T Cay(w) = I_q when p >= q, Cay(w) Cay(w)^T = I_p when p < q.
 
     With w = [U; V] (U: q x q), Z = U - U^T + V^T V and Cay(w) = [(I+Z)^-1 (I-Z); -2 V (I+Z)^-1].
-    I + Z is always invertible (its symmetric part is >= I). A square w gives a rotation (det +1).
+    I + Z is always invertible (its symmetric part is >= I). A square w gives a rotation (det +1). The inverse is
+    Gauss-Jordan in plain JAX (plant_sim.linear_algebra): no LAPACK call inside a compiled training step.
     """
     if w.ndim != 2:
         raise ValueError(f'cayley: expected a matrix, got shape {w.shape}')
@@ -26,7 +29,7 @@ def cayley(w: jnp.ndarray) -> jnp.ndarray:
     u, v = w[:q], w[q:]
     z = u - u.T + v.T @ v
     eye = jnp.eye(q, dtype=w.dtype)
-    inverse = jnp.linalg.inv(eye + z)
+    inverse = inverse_without_pivoting(eye + z)
     return jnp.concatenate([inverse @ (eye - z), -2.0 * v @ inverse], axis=0)
 
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from ninode_ros.model import controllers
 from ninode_ros.model.integrators import chain_discrete_gradient_step
 from plant_sim.dynamics import ChainArrays, plant_energy, spring_force
+from plant_sim.linear_algebra import solve_positive_definite
 from plant_sim.tree import bias_force, mass_matrix, passive_force
 
 
@@ -26,7 +27,7 @@ def plant_acceleration(chain, q, v, force):
     if isinstance(chain, ChainArrays):
         return (spring_force(chain.k_linear, chain.k_cubic, q) - chain.damping * v + force) / chain.masses
     tree = chain.tree
-    return jnp.linalg.solve(mass_matrix(tree, q), force + passive_force(tree, q, v) - bias_force(tree, q, v))
+    return solve_positive_definite(mass_matrix(tree, q), force + passive_force(tree, q, v) - bias_force(tree, q, v))
 
 
 def closed_loop_field(params, chain, state: jnp.ndarray) -> jnp.ndarray:

@@ -5,8 +5,8 @@ docs/model.md §7.5.
 * `discrete_gradient_step`: Gonzalez midpoint discrete gradient for x' = (J - R)(x) grad Phi(x), J and R taken at the
   midpoint: Phi(x') - Phi(x) = -h g^T R g <= 0 with g the discrete gradient, exact up to the fixed-point residual.
   Fixed iteration count, so it jits and differentiates like a loop.
-* `implicit_midpoint_linear_step`: x' = x + h (A (x + x')/2 + b), solved exactly; for a quadratic storage it IS the
-  discrete gradient step.
+* `implicit_midpoint_hamiltonian_step`: x' = x + h (J - R)(Q (x + x')/2 - c), solved exactly; for this quadratic
+  storage it IS the discrete gradient step.
 * `chain_discrete_gradient_step`: the chain plant stepped so that H1' - H1 = u^T (q' - q) - h c|v_mid|^2 exactly
   (docs/model.md §7.5).
 """
@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from plant_sim.dynamics import ChainArrays, spring_stretch
+from plant_sim.linear_algebra import inverse_without_pivoting
 
 # Below this squared step length the discrete gradient is the midpoint gradient (the correction term is 0/0).
 _TINY_STEP_SQUARED = 1e-300
@@ -74,10 +75,16 @@ def discrete_gradient_step(potential: Callable, structure: Callable, x: jnp.ndar
     return jax.lax.fori_loop(0, iterations, sweep, guess)
 
 
-def implicit_midpoint_linear_step(a: jnp.ndarray, b: jnp.ndarray, x: jnp.ndarray, h) -> jnp.ndarray:
-    """x' solving x' = x + h (A (x + x')/2 + b), i.e. (I - hA/2) x' = (I + hA/2) x + h b."""
-    eye = jnp.eye(x.shape[0], dtype=a.dtype)
-    return jnp.linalg.solve(eye - 0.5 * h * a, (eye + 0.5 * h * a) @ x + h * b)
+def implicit_midpoint_hamiltonian_step(structure: jnp.ndarray, hessian: jnp.ndarray, c: jnp.ndarray,
+                                       x: jnp.ndarray, h) -> jnp.ndarray:
+    """x' solving x' = x + h M (Q (x + x')/2 - c) for M = structure = J - R (J skew, R >= 0) and Q = hessian > 0.
+
+    (I - h M Q / 2) = S Q with S = Q^-1 - h M / 2, whose symmetric part Q^-1 + h R / 2 is positive definite, so
+    x' = Q^-1 S^-1 ((I + h M Q / 2) x - h M c) by two inverses of the class plant_sim.linear_algebra inverts without
+    pivoting (no LAPACK call in a compiled rollout). Exact for every h > 0."""
+    q_inverse = inverse_without_pivoting(hessian)
+    rhs = x + h * structure @ (0.5 * hessian @ x - c)
+    return q_inverse @ inverse_without_pivoting(q_inverse - 0.5 * h * structure) @ rhs
 
 
 def spring_tension_discrete_gradient(k_linear, k_cubic, delta, delta_next):

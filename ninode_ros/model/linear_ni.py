@@ -5,7 +5,8 @@ A linear Hamiltonian controller: x2' = (J - R)(Q x2 - C^T q), y2 = C x2, storage
 Gs(0) = C Q^-1 C^T (independent of J and R). For the paper's form H2 = x2^T P x2 (no 1/2): Q = 2P.
 
 Parameterisation (for every weight value): P = L_P L_P^T + p_eps I, R = L_R L_R^T + r_eps I, J = A - A^T,
-C = sqrt(2 eta_design) W_hat L_P^T with W_hat = rho W0 / max(1, |W0|_2). Then Gs(0) = 1/2 C P^-1 C^T
+C = sqrt(2 eta_design) W_hat L_P^T with W_hat = rho W0 / max(1, |W0|_2) (|W0|_2 from above, by
+plant_sim.linear_algebra.spectral_norm_bound: no SVD in a training step). Then Gs(0) = 1/2 C P^-1 C^T
 <= eta_design rho^2 I, so condition (b), lambda_max(Gs(0)) < eta, holds on every plant with eta >= rho^2 eta_design.
 """
 from __future__ import annotations
@@ -19,8 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ninode_ros.model.integrators import implicit_midpoint_linear_step, rk4_step
+from ninode_ros.model.integrators import implicit_midpoint_hamiltonian_step, rk4_step
 from ninode_ros.model.ninode import check_integrator, extra_input
+from plant_sim.linear_algebra import spectral_norm_bound
 
 
 class LinearSystem(NamedTuple):
@@ -50,9 +52,7 @@ def linear_step(system: LinearSystem, integrator: str, x, q, h):
     if integrator == 'rk4':
         x_next = rk4_step(lambda x: linear_vector_field(system, x, q), x, h)
     else:
-        a = (system.j - system.r) @ system.hessian
-        b = -(system.j - system.r) @ system.c.T @ q
-        x_next = implicit_midpoint_linear_step(a, b, x, h)
+        x_next = implicit_midpoint_hamiltonian_step(system.j - system.r, system.hessian, system.c.T @ q, x, h)
     return x_next, linear_output(system, x_next)
 
 
@@ -117,7 +117,7 @@ def system(config: LinearNIConfig, weights: dict) -> LinearSystem:
     r = weights['r_factor'] @ weights['r_factor'].T + config.r_eps * jnp.eye(m)
     j = weights['j_factor'] - weights['j_factor'].T
     w0 = weights['w']
-    w_hat = config.rho * w0 / jnp.maximum(1.0, jnp.linalg.norm(w0, ord=2))
+    w_hat = config.rho * w0 / jnp.maximum(1.0, spectral_norm_bound(w0))
     c = math.sqrt(2.0 * config.eta_design) * w_hat @ l_p.T
     return LinearSystem(j, r, 2.0 * p, c)
 

@@ -102,6 +102,9 @@ LOG_TAIL = 2000
 
 
 SESSION_NODE_NAMES = set(SESSION_NODES)
+# An endpoint can be discovered before the node that owns it: rclpy names that node UNNAMED_NODE meanwhile.
+UNNAMED_NODE = '_NODE_NAME_UNKNOWN_'
+NAME_WAIT_S = 5.0
 DISCOVERY_WAIT_S = 1.0     # s of discovery before deciding that a domain is free (loopback: peers show in ~0.1 s)
 
 
@@ -131,7 +134,15 @@ MAX_DURATION_S = 1e6        # sim seconds of one session (5e8 steps at 2 ms)
 
 
 def argument_problem(args) -> str | None:
-    """Why the numeric arguments cannot run a session (None if they can): finite, positive, bounded."""
+    """Why the arguments cannot run a session (None if they can): numbers finite, positive, bounded; paths and the
+    name without a line break (they reach the nodes as parameter overrides, which cannot carry one)."""
+    for flag, text in (('--plant', args.plant), ('--controller', args.controller), ('--out', args.out),
+                       ('--name', args.name)):
+        try:
+            if text is not None:
+                parameter_override(flag, str(text))     # the one rule for what an override can carry
+        except ValueError:
+            return f'{flag} {clip(repr(str(text)), 80)}: must not contain a line break'
     checks = [('--duration', args.duration, 0.0, MAX_DURATION_S),
               ('--startup-timeout', args.startup_timeout, 0.0, 3600.0),
               ('--real-time-factor', args.real_time_factor, -math.inf, 1e4)]   # <= 0: as fast as possible
@@ -251,6 +262,29 @@ def run_session(args, chain, name: str, mcap_path: Path, log_dir: Path, domain_i
     return status
 
 
+def parameter_override(name: str, value) -> list[str]:
+    """['-p', 'name:=text'] whose text rcl reads back as exactly `value` and of its type. rcl reads the text after
+    ':=' as YAML, so a str goes single-quoted ('' for a quote): unquoted, a session id of digits only became an
+    INTEGER (the node then refused it) and a path with ' #' lost everything after it (a comment). bool is
+    true/false, int and float are written in full (a float always with a point or an exponent). A str with a line
+    break (YAML would fold it into a space) or a non-finite float is a ValueError: neither can be passed as is."""
+    if isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, int):
+        text = str(value)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f'parameter {name}: {value} cannot be passed to a node')
+        text = repr(value)
+    elif isinstance(value, str):
+        if '\n' in value or '\r' in value:
+            raise ValueError(f'parameter {name}: a line break cannot be passed to a node ({value!r})')
+        text = "'" + value.replace("'", "''") + "'"
+    else:
+        raise TypeError(f'parameter {name}: {type(value).__name__} is not a parameter value')
+    return ['-p', f'{name}:={text}']
+
+
 def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str, duration: float, rate_hz: float,
                   real_time_factor: float = 1.0, use_sim_time: bool = False, strict: bool = False,
                   allow_uncertified: bool = False, prefix: dict | None = None, session_id: str = '',
@@ -260,23 +294,25 @@ def node_commands(exes: dict, plant_file, controller_file, mcap_path, mode: str,
     takes no step before the controller reports ready (see the module docstring). prefix: node -> argv to put
     in front (e.g. ['chrt', '-f', '50']). session_id: given to every node, which then accept only each other's
     messages (JointState frame_id, command layout label, plant report)."""
+    def overrides(**values) -> list[str]:
+        return [word for name, value in values.items() for word in parameter_override(name, value)]
+
     prefix = prefix or {}
     commands = {}
     if mcap_path is not None:
-        commands['recorder'] = [str(exes['recorder']), '--ros-args', '-p', f'output:={mcap_path}',
-                                '-p', f'plant_params_file:={plant_file}',
-                                '-p', f'controller_params_file:={controller_file}']
+        commands['recorder'] = [str(exes['recorder']), '--ros-args',
+                                *overrides(output=str(mcap_path), plant_params_file=str(plant_file),
+                                           controller_params_file=str(controller_file))]
     commands['controller'] = [
         str(exes['controller']), '--ros-args', '--params-file', str(controller_file),
-        '-p', f'plant_params_file:={plant_file}', '-p', f'mode:={mode}', '-p', f'rate_hz:={float(rate_hz)!r}',
-        '-p', f'strict:={str(strict).lower()}', '-p', f'require_certificate:={str(not allow_uncertified).lower()}',
-        '-p', f'use_sim_time:={str(use_sim_time and mode == "realtime").lower()}']
-    commands['plant'] = [str(exes['plant']), '--ros-args', '--params-file', str(plant_file), '-p', f'mode:={mode}',
-                         '-p', f'duration:={float(duration)!r}', '-p', 'start_paused:=true',
-                         '-p', f'real_time_factor:={float(real_time_factor)!r}',
-                         '-p', f'wait_for_controller:={str(bool(wait_for_controller)).lower()}']
+        *overrides(plant_params_file=str(plant_file), mode=mode, rate_hz=float(rate_hz), strict=bool(strict),
+                   require_certificate=not allow_uncertified, use_sim_time=bool(use_sim_time and mode == 'realtime'))]
+    commands['plant'] = [str(exes['plant']), '--ros-args', '--params-file', str(plant_file),
+                         *overrides(mode=mode, duration=float(duration), start_paused=True,
+                                    real_time_factor=float(real_time_factor),
+                                    wait_for_controller=bool(wait_for_controller))]
     if session_id:
-        commands = {node: argv + ['-p', f'session_id:={session_id}'] for node, argv in commands.items()}
+        commands = {node: argv + parameter_override('session_id', session_id) for node, argv in commands.items()}
     return {node: list(prefix.get(node, [])) + argv for node, argv in commands.items()}
 
 
@@ -314,15 +350,22 @@ class SessionProcesses:
             log.close()
 
     def occupants(self, wait: float) -> list[str]:
-        """What already runs on the domain that a session would collide with (after `wait` s of discovery)."""
+        """What already runs on the domain that a session would collide with (after `wait` s of discovery, and up to
+        NAME_WAIT_S more while a publisher found is still unnamed, so that the refusal can name it)."""
         self.participant.spin_for(wait)
-        names = {name for name, _ in self.participant.node.get_node_names_and_namespaces()} - {'ninode_session'}
-        found = [f'node {name}' for name in sorted(names & SESSION_NODE_NAMES)]
-        for topic in sorted(set(self.topics) | {PLANT_REPORT_TOPIC}):
-            pubs, _ = self.participant.endpoint_nodes(topic)
-            if pubs - {'ninode_session'}:
-                found.append(f'publishers on {topic}: {sorted(pubs)}')
-        return found
+        deadline = time.monotonic() + NAME_WAIT_S
+        while True:
+            names = {name for name, _ in self.participant.node.get_node_names_and_namespaces()} - {'ninode_session'}
+            found = [f'node {name}' for name in sorted(names & SESSION_NODE_NAMES)]
+            unnamed = False
+            for topic in sorted(set(self.topics) | {PLANT_REPORT_TOPIC}):
+                pubs = self.participant.endpoint_nodes(topic)[0] - {'ninode_session'}
+                unnamed = unnamed or UNNAMED_NODE in pubs
+                if pubs:
+                    found.append(f'publishers on {topic}: {sorted(pubs)}')
+            if not unnamed or time.monotonic() > deadline:
+                return found
+            self.participant.spin_for(0.1)
 
     def check_alive(self, except_plant: bool = False) -> None:
         for node, proc in self.procs.items():

@@ -159,10 +159,9 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         lqr_traj = lqr.lqr_rollout_jit(solution, arrays, q0, v0, n_steps=horizon)
         add_row(r, 'lqr_full_state', objective.cost(lqr_traj), objective.q_final_ratio(lqr_traj, q0),
                 spectral_radius=lqr_radius)
-        lqg_solution, _ = lqg.tuned_lqg(arrays, q0, v0, horizon, lqr_solution=solution)
-        lqg_traj = lqg.lqg_rollout_jit(lqg_solution, arrays, q0, v0, n_steps=horizon)
+        lqg_solution, lqg_traj, lqg_j = lqg.tuned_lqg(arrays, q0, v0, horizon, lqr_solution=solution)
         estimate_error = np.asarray(lqg_traj.x2[-1]) - np.concatenate([lqg_traj.q[-1], lqg_traj.v[-1]])
-        add_row(r, 'lqg_output_feedback', objective.cost(lqg_traj), objective.q_final_ratio(lqg_traj, q0),
+        add_row(r, 'lqg_output_feedback', lqg_j, objective.q_final_ratio(lqg_traj, q0),
                 certified=None, spectral_radius=lqr_radius,
                 observer_spectral_radius=lqg.spectral_radius(lqg.observer_matrix(lqg_solution)),
                 final_estimate_error=float(np.linalg.norm(estimate_error)),

@@ -126,19 +126,22 @@ MEASUREMENT_NOISE_GRID = tuple(10.0 ** k for k in range(-6, 5))
 
 
 def tuned_lqg(arrays, q0, v0, n_steps: int, lqr_solution: lqr.LQRSolution | None = None,
-              grid=MEASUREMENT_NOISE_GRID, cost=None) -> tuple[LQGSolution, float]:
-    """(design, J): of the designs for each measurement noise V of `grid` (process noise the default), the one whose
-    rollout from (q0, v0) over n_steps has the lowest finite J -- the observer tuned for that initial state, as the
-    trained controllers are trained for theirs. From x_hat = 0 a fast observer (small V) peaks: its first velocity
-    estimates are the jump of the position estimate over one step. cost: Trajectory -> J (objective.cost's default)."""
+              grid=MEASUREMENT_NOISE_GRID, cost=None) -> tuple[LQGSolution, Trajectory, float]:
+    """(design, its trajectory, J): of the designs for each measurement noise V of `grid` (process noise the
+    default), the one whose rollout from (q0, v0) over n_steps has the lowest finite J -- the observer tuned for that
+    initial state, as the trained controllers are trained for theirs. The trajectory is that rollout, so a caller
+    never rolls the chosen design out again. From x_hat = 0 a fast observer (small V) peaks: its first velocity
+    estimates are the jump of the position estimate over one step. cost: Trajectory -> J (objective.cost's
+    default)."""
     cost = objective.cost if cost is None else cost
     solution = lqr.solve_lqr(arrays) if lqr_solution is None else lqr_solution
     best = None
     for measurement_noise in grid:
         design = design_lqg(arrays, measurement_noise=measurement_noise, lqr_solution=solution)
-        value = float(cost(lqg_rollout_jit(design, arrays, q0, v0, n_steps=n_steps)))
-        if np.isfinite(value) and (best is None or value < best[1]):
-            best = (design, value)
+        trajectory = lqg_rollout_jit(design, arrays, q0, v0, n_steps=n_steps)
+        value = float(cost(trajectory))
+        if np.isfinite(value) and (best is None or value < best[2]):
+            best = (design, trajectory, value)
     if best is None:
         raise ValueError('LQG: every measurement noise of the grid gives a non-finite cost from this initial state')
     return best

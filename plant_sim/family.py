@@ -24,26 +24,48 @@ softest member -- has the Loewner-smallest K of the family: K(member) >= K(softe
 member are at least the softest member's, and the softest member belongs to the family. A certificate against the
 softest member therefore holds for every member, and the family constants are exact (attained), not bounds.
 
-MJCF plants: a family of an MJCF model is refused for now (its constants are proved bounds, plant_sim.mjcf_bounds,
-whose worst corner over body masses is not yet derived).
+MJCF plants (the nominal plant file names `model.mjcf`): the scaled fields are instead
+
+        scale:
+          masses: [0.8, 1.5]             # every body's mass AND rotational inertia x one factor per body (a denser
+                                         # body, centre of mass unchanged); one factor per body, world excluded
+          joint_stiffness: [0.9, 1.1]    # one factor per joint
+          tendon_stiffness: [0.9, 1.1]   # one factor per fixed tendon (its spring)
+          joint_damping: [0.5, 2.0]      # one factor per joint
+
+and the member is the compiled nominal model with those arrays scaled (MjcfMember; MuJoCo's derived constants
+recomputed by mj_setConst). The constants are the proved bounds of plant_sim.mjcf_bounds at the family's weakest
+corner (docs/model.md §4.9): K_s is linear in the joint and tendon stiffnesses with positive semidefinite terms, and
+the gravity Hessian bound B is linear in the body masses with nonnegative entries, so every member has K_s >=
+K_s(corner) and ||B|| <= ||B(corner)|| for the corner with every stiffness at its low end and every mass at its high
+end:
+eta(member) >= eta(corner) and K(member) = K_s - ||B|| I >= K(corner). These are bounds, like the nominal plant's,
+not attained minima. A masses range is refused when some body's own weight pulls a joint at q = 0 (the equilibrium
+would then move with the mass ratios), and the weakest corner must itself have a positive eta.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
+import hashlib
 import itertools
 import math
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from ninode_ros.text import clip
 from plant_sim.chain import MAX_PLANT_FILE_BYTES, ChainDescription, PlantDescriptionError
+from plant_sim.mjcf_bounds import MjcfBoundError, certified_stiffness, check_certifiable
+from plant_sim.mjcf_class import EQUILIBRIUM_RTOL, MjcfClassError, body_name, effective_gravity, joint_name
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 from plant_sim.plant_file import load_plant
 
 FAMILY_NODE_NAME = 'plant_family'
-SCALED_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping')
-POSITIVE_FIELDS = ('masses', 'k_linear')      # a zero factor would make a member that is not a chain
+SCALED_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping')          # a chain family
+MJCF_SCALED_FIELDS = ('masses', 'joint_stiffness', 'tendon_stiffness', 'joint_damping')   # an MJCF family
+POSITIVE_FIELDS = ('masses', 'k_linear')      # a zero factor would make a member that is not a plant
 MAX_SCALE = 1e6
 MAX_SEED = 2**63 - 1
 MAX_SAMPLES = 1_000_000
@@ -53,11 +75,88 @@ class FamilyError(PlantDescriptionError):
     """A family file that cannot be used; the message names the file and the key."""
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class MjcfMember:
+    """A member of an MJCF family: the nominal compiled model with body masses and inertias, joint stiffnesses and
+    joint damping scaled (scaled_model), its proved constants (plant_sim.mjcf_bounds: eta > 0 and the certified K)
+    and the nominal initial state. What plant_sim.dynamics reads of an MJCF plant (model, eta, stiffness, timestep);
+    it has no model text, so it is simulated and certified, not written to a plant file. Its content hash names the
+    nominal model's text and the factors (member_hash)."""
+
+    model: mujoco.MjModel
+    eta: float
+    stiffness: np.ndarray
+    initial_positions: tuple[float, ...]
+    initial_velocities: tuple[float, ...]
+    hash: str
+
+    def content_hash(self) -> str:
+        return self.hash
+
+    @property
+    def n(self) -> int:
+        return self.model.njnt
+
+    @property
+    def timestep(self) -> float:
+        return float(self.model.opt.timestep)
+
+
+def scaled_model(model: mujoco.MjModel, mass_factors, stiffness_factors, tendon_factors,
+                 damping_factors) -> mujoco.MjModel:
+    """A copy of `model` with body_mass and body_inertia of body b (1..nbody-1) x mass_factors[b - 1], jnt_stiffness
+    x stiffness_factors, tendon_stiffness x tendon_factors and dof_damping x damping_factors (one dof per joint), and
+    MuJoCo's derived constants (subtree masses, inverse weights, dof_M0, actuator_acc0) recomputed; nothing else
+    differs, and the nominal model is not modified."""
+    member = copy.copy(model)
+    mass_factors = np.concatenate([[1.0], np.asarray(mass_factors, float)])
+    member.body_mass[:] = model.body_mass * mass_factors
+    member.body_inertia[:] = model.body_inertia * mass_factors[:, None]
+    member.jnt_stiffness[:] = model.jnt_stiffness * np.asarray(stiffness_factors, float)
+    member.tendon_stiffness[:] = model.tendon_stiffness * np.asarray(tendon_factors, float)
+    member.dof_damping[:] = model.dof_damping * np.asarray(damping_factors, float)
+    mujoco.mj_setConst(member, mujoco.MjData(member))
+    return member
+
+
+def member_hash(nominal_hash: str, factors: dict) -> str:
+    """sha256 of the nominal plant's content hash and each field's factors (name and float64 bytes, sorted by name)."""
+    digest = hashlib.sha256(b'mjcf-member\0' + nominal_hash.encode())
+    for name in sorted(factors):
+        digest.update(name.encode() + b'\0' + np.ascontiguousarray(factors[name], dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
+def unbalanced_weights(model: mujoco.MjModel) -> list[str]:
+    """The bodies whose own weight pulls some joint at q = 0 (beyond the class's equilibrium tolerance): gravity is
+    balanced there only by the mass ratios, which a masses range would change. [] when every body's weight alone
+    is balanced (e.g. every centre of mass straight below its joints), or without gravity."""
+    gravity = effective_gravity(model)
+    if not gravity.any():
+        return []
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos_spring
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    out = []
+    jacobian = np.zeros((3, model.nv))
+    for b in range(1, model.nbody):
+        mujoco.mj_jacBodyCom(model, data, jacobian, None, b)
+        pull = model.body_mass[b] * jacobian.T @ gravity
+        reach = 1.0 + float(np.max(np.linalg.norm(data.xipos[b] - data.xanchor[:model.njnt], axis=1), initial=0.0))
+        if np.max(np.abs(pull), initial=0.0) > EQUILIBRIUM_RTOL * (1.0 + float(np.linalg.norm(gravity))
+                                                                  * float(model.body_mass[b]) * reach):
+            j = int(np.argmax(np.abs(pull)))
+            out.append(f'{body_name(model, b)} (pulls {joint_name(model, j)} by {float(pull[j]):.3g})')
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class PlantFamily:
-    """A validated family: the nominal chain, a factor range per scaled field ((1, 1) when fixed), a seed."""
+    """A validated family: the nominal plant (a chain or an MJCF plant), a factor range per scaled field ((1, 1)
+    when fixed; the fields are SCALED_FIELDS for a chain, MJCF_SCALED_FIELDS for an MJCF plant), a seed."""
 
-    nominal: ChainDescription
+    nominal: object
     scale: dict
     seed: int
     plant_file: Path
@@ -66,11 +165,40 @@ class PlantFamily:
     def n(self) -> int:
         return self.nominal.n
 
-    def member(self, factors: dict) -> ChainDescription:
-        """The chain with each scaled field = nominal x factors[field] (an array, one factor per entry)."""
+    @property
+    def is_mjcf(self) -> bool:
+        return not isinstance(self.nominal, ChainDescription)
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return MJCF_SCALED_FIELDS if self.is_mjcf else SCALED_FIELDS
+
+    def field_size(self, name: str) -> int:
+        """How many factors the field takes: for an MJCF plant one per body (world excluded) for masses and one per
+        fixed tendon for tendon_stiffness; otherwise one per joint."""
+        if self.is_mjcf and name == 'masses':
+            return self.nominal.model.nbody - 1
+        if self.is_mjcf and name == 'tendon_stiffness':
+            return self.nominal.model.ntendon
+        return self.n
+
+    def member(self, factors: dict):
+        """The member with each scaled field = nominal x factors[field] (an array of field_size(field) factors): a
+        ChainDescription, or an MjcfMember (MjcfBoundError if its eta bound is not positive)."""
+        if self.is_mjcf:
+            model = scaled_model(self.nominal.model, factors['masses'], factors['joint_stiffness'],
+                                 factors['tendon_stiffness'], factors['joint_damping'])
+            return MjcfMember(model, check_certifiable(model), certified_stiffness(model),
+                              self.nominal.initial_positions, self.nominal.initial_velocities,
+                              member_hash(self.nominal.content_hash(), factors))
         fields = {name: tuple(float(x) for x in np.asarray(getattr(self.nominal, name)) * np.asarray(factors[name]))
                   for name in SCALED_FIELDS}
         return dataclasses.replace(self.nominal, **fields)
+
+    def factors_at(self, ends: dict) -> dict:
+        """Factors with every entry of field f at ends[f] (0: low, 1: high; a field not in ends: 1, nominal)."""
+        return {name: np.full(self.field_size(name), self.scale[name][ends[name]] if name in ends else 1.0)
+                for name in self.fields}
 
 
 def _range(where: str, name: str, value) -> tuple[float, float]:
@@ -108,10 +236,6 @@ def load_family(path) -> PlantFamily:
     scale = params.get('scale', {})
     if not isinstance(scale, dict):
         raise FamilyError(f'{where}: scale: expected scale.<field>: [low, high] entries')
-    unknown = sorted(set(scale) - set(SCALED_FIELDS))
-    if unknown:
-        raise FamilyError(f'{where}: scale: unknown field(s) {clip(repr(unknown), 80)}; known: {list(SCALED_FIELDS)}')
-    ranges = {name: _range(where, name, scale[name]) if name in scale else (1.0, 1.0) for name in SCALED_FIELDS}
     plant_file = Path(path).parent / params['plant']
     if plant_file.resolve() == Path(path).resolve():
         raise FamilyError(f'{where}: plant: names the family file itself, not a plant file')
@@ -119,29 +243,65 @@ def load_family(path) -> PlantFamily:
         nominal = load_plant(plant_file)
     except PlantDescriptionError as e:
         raise FamilyError(f'{where}: plant: {e}') from None
-    if not isinstance(nominal, ChainDescription):
-        raise FamilyError(f'{where}: plant: {plant_file} is an MJCF plant; families of MJCF plants are not supported '
-                          'yet (only chains: their family constant is exact, plant_sim.family)')
+    fields = SCALED_FIELDS if isinstance(nominal, ChainDescription) else MJCF_SCALED_FIELDS
+    unknown = sorted(set(scale) - set(fields))
+    if unknown:
+        kind = 'a chain' if fields is SCALED_FIELDS else 'an MJCF plant'
+        raise FamilyError(f'{where}: scale: unknown field(s) {clip(repr(unknown), 80)} for {kind}; known: '
+                          f'{list(fields)}')
+    ranges = {name: _range(where, name, scale[name]) if name in scale else (1.0, 1.0) for name in fields}
     family = PlantFamily(nominal=nominal, scale=ranges, seed=seed, plant_file=plant_file)
+    if family.is_mjcf:
+        _check_mjcf_family(where, family)
+        return family
     for ends in itertools.product((0, 1), repeat=len(SCALED_FIELDS)):   # every corner is a valid chain
-        factors = {name: np.full(family.n, ranges[name][end]) for name, end in zip(SCALED_FIELDS, ends)}
         try:
-            family.member(factors)
+            family.member(family.factors_at(dict(zip(SCALED_FIELDS, ends))))
         except PlantDescriptionError as e:
             corner = ', '.join(f'{name} x {ranges[name][end]:g}' for name, end in zip(SCALED_FIELDS, ends))
             raise FamilyError(f'{where}: the member with {corner} is not a valid chain ({e})') from None
     return family
 
 
-def softest_member(family: PlantFamily) -> ChainDescription:
-    """The member with every k_linear at the low end of its range (the other fields nominal): its stiffness matrix is
-    the Loewner minimum of the family's, so its eta and eta_S are the family's (module docstring)."""
-    factors = {name: np.ones(family.n) for name in SCALED_FIELDS}
-    factors['k_linear'] = np.full(family.n, family.scale['k_linear'][0])
-    return family.member(factors)
+def _check_mjcf_family(where: str, family: PlantFamily) -> None:
+    """A masses range keeps q = 0 an equilibrium only if each body's weight is balanced on its own; the weakest
+    corner needs a positive eta (then every member has one: module docstring)."""
+    if family.scale['masses'] != (1.0, 1.0):
+        unbalanced = unbalanced_weights(family.nominal.model)
+        if unbalanced:
+            raise FamilyError(f'{where}: scale.masses: at q = 0 the weight of {clip(", ".join(unbalanced), 120)} is '
+                              'balanced only by other bodies; scaling masses independently would move the equilibrium')
+    try:
+        weakest_member(family)
+    except (MjcfBoundError, MjcfClassError) as e:
+        raise FamilyError(f'{where}: the weakest member ({weakest_member_description(family, short=True)}) has no '
+                          f'certified eta: {e}') from None
 
 
-def sample_members(family: PlantFamily, count: int, seed=None) -> list[ChainDescription]:
+def weakest_member(family: PlantFamily):
+    """The member every certificate of the family is checked against. A chain family: the member with every k_linear
+    at the low end of its range (the other fields nominal), whose stiffness matrix is the Loewner minimum of the
+    family's, so its eta and eta_S are the family's, exactly. An MJCF family: the corner with every joint stiffness
+    low and every mass high (damping nominal), whose proved eta and K are at most every member's (module
+    docstring)."""
+    if family.is_mjcf:
+        return family.member(family.factors_at({'joint_stiffness': 0, 'tendon_stiffness': 0, 'masses': 1}))
+    return family.member(family.factors_at({'k_linear': 0}))
+
+
+def weakest_member_description(family: PlantFamily, short: bool = False) -> str:
+    """Which member the family's certificate is checked against (its factors), and, unless short, why that member
+    covers the rest; one line."""
+    if family.is_mjcf:
+        ends = (('joint_stiffness', 0), ('tendon_stiffness', 0), ('masses', 1))
+        factors = ', '.join(f'{name} x {family.scale[name][end]:g}' for name, end in ends
+                            if name != 'tendon_stiffness' or family.nominal.model.ntendon)
+        return factors if short else f'{factors}: every member\'s proved eta and K are at least that member\'s'
+    factors = f'k_linear x {family.scale["k_linear"][0]:g}'
+    return factors if short else f'{factors}: every member\'s eta and eta_S are at least that member\'s'
+
+
+def sample_members(family: PlantFamily, count: int, seed=None) -> list:
     """`count` members drawn independently: each entry of each scaled field = nominal x U[low, high], from
     numpy's Generator(seed) (the family's seed when None; a tuple of integers, e.g. (family seed, training step),
     seeds one stream per tuple). Same seed, same members."""
@@ -150,6 +310,6 @@ def sample_members(family: PlantFamily, count: int, seed=None) -> list[ChainDesc
     rng = np.random.default_rng(family.seed if seed is None else seed)
     members = []
     for _ in range(count):
-        factors = {name: rng.uniform(*family.scale[name], size=family.n) for name in SCALED_FIELDS}
+        factors = {name: rng.uniform(*family.scale[name], size=family.field_size(name)) for name in family.fields}
         members.append(family.member(factors))
     return members

@@ -44,7 +44,7 @@ SLOW_TESTS = {
     'test/test_robustness.py::test_each_members_values_are_the_rollout_of_that_member',
     'test/test_robustness.py::test_members_outside_the_certificate_are_reported_apart',
     'test/test_robustness.py::test_a_controller_for_another_plant_size_is_refused',
-    'test/test_plant_family.py::test_certify_family_refuses_a_controller_the_softest_member_breaks',
+    'test/test_plant_family.py::test_certify_family_refuses_a_controller_the_weakest_member_breaks',
     'test/test_plant_family.py::test_a_controller_certified_for_the_family_keeps_w_non_increasing_on_100_members',
     'test/test_family_training.py::test_the_batch_loss_is_the_risk_of_the_members_own_losses',
     'test/test_family_training.py::test_train_family_writes_a_controller_certified_for_every_member',

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ninode_ros.files.controller_file import load_controller
-from plant_sim.family import load_family, softest_member
+from plant_sim.family import load_family, weakest_member
 
 from support import PARAMS, REPO, run_cli
 
@@ -39,7 +39,7 @@ def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it
     # the family-trained file is certified for every member (its softest), and `ninode certify --family` agrees
     family = load_family(FAMILY)
     family_file = out / report['controllers']['ninode (family-trained, seed 0)']['params_file']
-    load_controller(family_file, plant=softest_member(family))
+    load_controller(family_file, plant=weakest_member(family))
     certify = run_cli('certify', family_file, '--family', FAMILY)
     assert certify.returncode == 0, certify.stdout + certify.stderr
 

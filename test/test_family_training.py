@@ -6,7 +6,7 @@ import pytest
 from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller
 from ninode_ros.training import engine
-from ninode_ros.training.robustness import stacked_chains
+from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays
 from plant_sim.family import load_family, sample_members
 
@@ -23,7 +23,7 @@ def test_the_batch_loss_is_the_risk_of_the_members_own_losses(cvar):
     config = engine.TrainConfig(horizon=200, member_cvar=cvar)
     q0s, v0s = np.array([[1.0, 2.0, 3.0], [0.5, 1.0, 1.5]]), np.zeros((2, 3))
     norms = np.array([2.0, 3.0])
-    loss, costs = engine.loss_and_costs(params, stacked_chains(members), q0s, v0s, norms, config)
+    loss, costs = engine.loss_and_costs(params, stacked_plants(members), q0s, v0s, norms, config)
     own = [engine.loss_and_costs(params, plant_arrays(m), q0s, v0s, norms, config) for m in members]
     own_losses = np.array([float(member_loss) for member_loss, _ in own])
     expected = own_losses.mean() if cvar == 0.0 else np.sort(own_losses)[-2:].mean()

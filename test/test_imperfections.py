@@ -11,19 +11,20 @@ report says what ran, verification rebuilds the run from the seed and refuses a 
 import dataclasses
 import json
 import subprocess
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ninode_ros.cli import main
-from ninode_ros.files.controller_file import load_controller
-from ninode_ros.model import objective
+from ninode_ros.files.controller_file import load_controller, save_controller
+from ninode_ros.model import controllers, objective
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import plant_step_problem, session_record
 from ninode_ros.training import closed_loop
 from plant_sim import imperfections as imp
-from plant_sim.dynamics import plant_arrays
+from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.plant_file import load_imperfections, load_plant
 from plant_sim.plant_report import PlantReport, PlantReportError
 
@@ -128,6 +129,30 @@ def run_imperfect(params, plant, imperfections, n_steps):
                                              jnp.asarray(plant.initial_velocities), n_steps)
 
 
+def lockstep_session_against_the_imperfect_loop(ros_env, folder, name, controller_file, params, plant_file,
+                                                n_steps):
+    """Records `ninode session --mode lockstep` of n_steps on plant_file and asserts that its plant report names the
+    file's imperfections and that the published readings and applied forces of every step are those of the offline
+    imperfect loop (run_imperfect) to 1e-9. Returns (session, its joint states, the first row of each stamp)."""
+    plant = load_plant(plant_file)
+    imperfections = load_imperfections(plant_file, plant)
+    result = subprocess.run([str(NINODE), 'session', '--duration', str(n_steps * H), '--mode', 'lockstep',
+                             '--plant', str(plant_file), '--controller', str(controller_file), '--out', str(folder),
+                             '--name', name], env=ros_env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    session = read_session(folder / f'{name}.mcap')
+    assert session.plant_report.imperfections == imperfections
+    traj = run_imperfect(params, plant, imperfections, n_steps)
+    js = session.joint_states
+    _, first = np.unique(js.stamp_ns, return_index=True)
+    rows = np.sort(first)
+    q_true = np.vstack([plant.initial_positions, np.asarray(traj.q)])
+    assert len(rows) == n_steps + 1
+    assert np.abs(js.positions[rows] - imp.published_readings(imperfections, q_true)).max() <= 1e-9
+    assert np.abs(js.efforts[rows][1:] - np.asarray(traj.force)).max() <= 1e-9
+    return session, js, rows
+
+
 def test_the_imperfect_loop_without_imperfections_is_the_nominal_rollout(certified):
     _, plant, params = certified
     nominal = closed_loop.rollout_jit(params, plant_arrays(plant), jnp.asarray(plant.initial_positions),
@@ -174,13 +199,73 @@ def test_the_imperfection_sweep_reports_every_setting_as_the_imperfect_loop_runs
     assert '| hidden_mode | k = 50 |' in (out / 'report.md').read_text()
 
 
-def test_the_imperfection_sweep_refuses_an_mjcf_plant_in_one_line(tmp_path, certified, capsys):
-    path, _, _ = certified
-    assert main(['robustness', '--controller', str(path), '--plant', str(PARAMS / 'plant_arm_3link.yaml'),
-                 '--out', str(tmp_path / 'out')]) == 2
-    err = capsys.readouterr().err
-    assert 'the imperfection sweep runs on chains' in err and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / 'out').exists()
+ARM_IMPERFECTIONS = """    imperfections:
+      seed: 3
+      noise_std: 0.001            # rad
+      resolution: 0.0001          # rad
+      delay_steps: 1
+      force_saturation: 20.0      # N m
+      hidden_mode:
+        joint: wrist
+        mass: 0.001               # kg m^2: a hidden inertia on a torsional spring
+        stiffness: 20.0           # N m / rad
+        damping: 0.001
+"""
+
+
+def imperfect_arm(folder) -> Path:
+    """The 3-link arm (an MJCF plant, params/plant_arm_3link.yaml) with every imperfection at once."""
+    path = folder / 'plant_arm_imperfect.yaml'
+    text = (PARAMS / 'plant_arm_3link.yaml').read_text().replace('mjcf: arm_3link.xml',
+                                                                 f'mjcf: {PARAMS / "arm_3link.xml"}')
+    path.write_text(text + ARM_IMPERFECTIONS)
+    return path
+
+
+@pytest.fixture(scope='module')
+def arm_controller(tmp_path_factory):
+    """A certified, randomly initialised linear NI controller saved with the arm, and the imperfect arm's file."""
+    folder = tmp_path_factory.mktemp('arm')
+    plant = load_plant(PARAMS / 'plant_arm_3link.yaml')
+    path = folder / 'linear_ni_arm.yaml'
+    save_controller(path, controllers.init_controller('linear_ni', {'n': 3}, 0, plant_eta(plant)), plant=plant)
+    return path, imperfect_arm(folder)
+
+
+@pytest.mark.slow
+def test_the_imperfection_sweep_runs_on_an_mjcf_plant(tmp_path, arm_controller):
+    """`ninode robustness --plant` on the arm: the row without imperfections is the nominal rollout's J, the row with
+    all of the file's at once is the imperfect loop's (the plant node's equations on the MJCF tree)."""
+    path, plant_file = arm_controller
+    out = tmp_path / 'out'
+    assert main(['robustness', '--controller', str(path), '--plant', str(plant_file), '--duration', '0.5',
+                 '--out', str(out)]) == 0
+    rows = json.loads((out / 'report.json').read_text())['controllers'][str(path)]
+    assert all(r['finite'] for r in rows) and rows[-1]['imperfection'] == 'all'
+    plant = load_plant(plant_file)
+    params, _ = load_controller(path, plant)
+    n_steps = 250
+    assert rows[0]['J'] == pytest.approx(float(objective.cost(run_imperfect(params, plant, imp.NONE, n_steps))),
+                                         rel=1e-12)
+    everything = load_imperfections(plant_file, plant)
+    assert everything.hidden_mode.joint == 2 and everything.delay_steps == 1
+    assert rows[-1]['J'] == pytest.approx(float(objective.cost(run_imperfect(params, plant, everything, n_steps))),
+                                          rel=1e-12)
+    assert '| hidden_mode | k = 20 |' in (out / 'report.md').read_text()
+
+
+@pytest.mark.slow
+def test_a_lockstep_session_on_an_imperfect_mjcf_plant_records_the_offline_imperfect_loop(ros_env, tmp_path,
+                                                                                          arm_controller):
+    """The plant node on the arm with every imperfection: its readings and applied torques are those of the offline
+    imperfect loop (closed_loop.imperfect_rollout on the arm's JAX tree) to 1e-9, and `replay --verify` passes."""
+    path, plant_file = arm_controller
+    plant = load_plant(plant_file)
+    params, _ = load_controller(path, plant)
+    lockstep_session_against_the_imperfect_loop(ros_env, tmp_path, 'arm', path, params, plant_file, 500)
+    verify = subprocess.run([str(NINODE), 'replay', str(tmp_path / 'arm.mcap'), '--verify'], env=ros_env,
+                            capture_output=True, text=True, timeout=300)
+    assert verify.returncode == 0 and 'OK' in verify.stdout, verify.stdout + verify.stderr
 
 
 @pytest.mark.slow
@@ -193,22 +278,8 @@ def test_a_lockstep_session_on_an_imperfect_plant_records_the_offline_imperfect_
     plant_file.write_text(text.replace('force_saturation: 30.0', 'force_saturation: 1.0'))
     plant = load_plant(plant_file)
     imperfections = load_imperfections(plant_file, plant)
-    n_steps = 1500
-    result = subprocess.run([str(NINODE), 'session', '--duration', str(n_steps * H), '--mode', 'lockstep',
-                             '--plant', str(plant_file), '--controller', str(path), '--out', str(tmp_path),
-                             '--name', 'imperfect'], env=ros_env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout + result.stderr
-    session = read_session(tmp_path / 'imperfect.mcap')
-    assert session.plant_report.imperfections == imperfections
-    traj = run_imperfect(params, plant, imperfections, n_steps)
-    js = session.joint_states
-    _, first = np.unique(js.stamp_ns, return_index=True)
-    rows = np.sort(first)
-    q_true = np.vstack([plant.initial_positions, np.asarray(traj.q)])
-    expected = imp.published_readings(imperfections, q_true)
-    assert len(rows) == n_steps + 1
-    assert np.abs(js.positions[rows] - expected).max() <= 1e-9
-    assert np.abs(js.efforts[rows][1:] - np.asarray(traj.force)).max() <= 1e-9
+    session, js, rows = lockstep_session_against_the_imperfect_loop(ros_env, tmp_path, 'imperfect', path, params,
+                                                                    plant_file, 1500)
     assert np.abs(js.efforts[rows]).max() <= 1.0 < np.abs(session.commands.forces).max()    # it did saturate
     record = session_record(session)
     assert plant_step_problem(record, plant, imperfections) is None

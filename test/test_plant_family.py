@@ -6,9 +6,9 @@ import pytest
 
 from ninode_ros.cli import main
 from ninode_ros.model import certified_loop, controllers, ninode
-from ninode_ros.training.robustness import stacked_chains
+from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import ChainArrays, plant_eta, plant_stiffness
-from plant_sim.family import FamilyError, load_family, sample_members, softest_member
+from plant_sim.family import FamilyError, load_family, sample_members, weakest_member
 
 from support import DG, REPO, SMALL
 
@@ -27,7 +27,7 @@ def test_the_committed_family_is_the_issues_target_family():
     family = load_family(REPO / 'params' / 'family_3mass.yaml')
     assert family.scale['masses'] == (0.5, 2.0) and family.scale['k_linear'] == (1.0, 2.0)
     assert family.scale['k_cubic'] == (1.0, 1.0) and family.scale['damping'] == (1.0, 1.0)
-    assert plant_eta(softest_member(family)) == plant_eta(family.nominal)
+    assert plant_eta(weakest_member(family)) == plant_eta(family.nominal)
 
 
 def test_the_family_constants_are_never_above_a_members(tmp_path):
@@ -35,7 +35,7 @@ def test_the_family_constants_are_never_above_a_members(tmp_path):
     path = family_file(tmp_path, f'{nominal_plant_line()}\nseed: 7\nscale:\n  masses: [0.5, 2.0]\n'
                                  '  k_linear: [0.6, 3.0]\n  k_cubic: [0.0, 4.0]\n  damping: [0.0, 2.0]')
     family = load_family(path)
-    softest = softest_member(family)
+    softest = weakest_member(family)
     eta_family = plant_eta(softest)
     design = plant_stiffness(family.nominal) + np.diag([0.5, 0.0, 1.0])     # a design stiffness K_c
     eta_s_family = ninode.scaled_plant_constant(design, plant_stiffness(softest))
@@ -59,7 +59,7 @@ def test_members_are_reproducible_from_the_seed(tmp_path):
 
 
 @pytest.mark.parametrize('variant', [['--paper-variant'], []])
-def test_certify_family_refuses_a_controller_the_softest_member_breaks(tmp_path, plant_params, capsys, variant):
+def test_certify_family_refuses_a_controller_the_weakest_member_breaks(tmp_path, plant_params, capsys, variant):
     """A controller with margin 0.1 on the nominal plant (rho = 0.9): certified for every member of a family whose
     springs soften to 0.9x (0.9 > 0.81), refused for one that reaches 0.7x -- although it holds on the nominal plant."""
     controller = tmp_path / 'c.yaml'
@@ -97,7 +97,7 @@ def test_certify_family_refuses_a_controller_the_softest_member_breaks(tmp_path,
     ('{plant}\nscale:\n  masses: [1.0, 1.0e5]\n  k_linear: [1.0, 1.0e5]', None),    # within every range: valid
     ('plant: missing.yaml', 'plant:'),
     ('plant: family.yaml', 'names the family file itself'),
-    ('plant: {mjcf}', 'MJCF plant'),
+    ('plant: {mjcf}\nscale:\n  k_cubic: [1.0, 2.0]', "unknown field(s) ['k_cubic'] for an MJCF plant"),
 ])
 def test_malformed_family_files_are_refused_with_one_line(tmp_path, body, message, capsys):
     path = family_file(tmp_path, body.format(plant=nominal_plant_line(),
@@ -121,10 +121,10 @@ def test_a_controller_certified_for_the_family_keeps_w_non_increasing_on_100_mem
     path = family_file(tmp_path, f'{nominal_plant_line()}\nseed: 11\nscale:\n  masses: [0.5, 2.0]\n'
                                  '  k_linear: [0.8, 2.0]\n  k_cubic: [0.0, 3.0]')
     family = load_family(path)
-    eta_family = plant_eta(softest_member(family))
+    eta_family = plant_eta(weakest_member(family))
     params = controllers.init_controller('ninode', {'n': 3, **SMALL, **DG}, 2, eta_family)
     assert controllers.certificate(params, eta_family).holds
-    chains = stacked_chains(sample_members(family, 100))
+    chains = stacked_plants(sample_members(family, 100))
     q0, v0 = jax.numpy.array([1.0, 2.0, 3.0]), jax.numpy.zeros(3)
     run = jax.jit(jax.vmap(lambda chain: certified_loop.dissipative_rollout(params, chain, q0, v0, 1500, 0.002),
                            in_axes=(ChainArrays(0, 0, 0, 0, None),)))

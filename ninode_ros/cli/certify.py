@@ -1,6 +1,8 @@
 """`ninode certify CONTROLLER.yaml --plant PLANT.yaml | --family FAMILY.yaml`: print the controller's certificate
 against the plant, or against every member of a plant family (plant_sim.family: the certificate against the family's
-softest member, whose stiffness matrix is the Loewner minimum of the family's, holds for every member).
+weakest member -- for a chain the softest, whose stiffness matrix is the Loewner minimum of the family's; for an MJCF
+family the corner of softest springs and heaviest bodies, whose proved bounds are below every member's -- holds for
+every member).
 
 Exit status: 0 when the certificate holds (for every member of the family); 1 when it does not (or the controller
 family has none); 2 when a file is unreadable or malformed.
@@ -14,7 +16,7 @@ from ninode_ros.model.certificate import certificate, describe
 from ninode_ros.model.jax_config import configure_jax
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.family import load_family, softest_member
+from plant_sim.family import load_family, weakest_member, weakest_member_description
 from plant_sim.imperfections import NONE, ImperfectionError
 from plant_sim.plant_file import load_imperfections, load_plant
 
@@ -34,7 +36,7 @@ def run(args) -> int:
 
     try:
         family = load_family(args.family) if args.family else None
-        chain = softest_member(family) if family else load_plant(args.plant)
+        chain = weakest_member(family) if family else load_plant(args.plant)
         imperfections = NONE if family else load_imperfections(args.plant, chain)
         params, metadata = load_controller(args.controller)
     except (PlantDescriptionError, ControllerFileError, ImperfectionError) as e:
@@ -52,10 +54,10 @@ def run(args) -> int:
         print(f'plant:      {args.plant} (content hash {chain.content_hash()[:16]}; '
               f'{"the" if same_plant else "not the"} plant the controller was saved with)')
     else:
-        k_low, k_high = family.scale['k_linear']
-        print(f'family:     {args.family} (nominal plant {family.plant_file}; k_linear x [{k_low:g}, {k_high:g}]; '
-              'checked against its softest member, k_linear x '
-              f'{k_low:g}: every member\'s eta and eta_S are at least that member\'s)')
+        ranges = '; '.join(f'{name} x [{low:g}, {high:g}]' for name, (low, high) in family.scale.items()
+                           if (low, high) != (1.0, 1.0))
+        print(f'family:     {args.family} (nominal plant {family.plant_file}; {ranges or "no ranges"}; checked '
+              f'against its weakest member, {weakest_member_description(family)})')
     if cert is None:
         print(f'eta = {eta:.6f}')
         print(f'no certificate: a {params.kind} controller has no stability guarantee')

@@ -37,7 +37,7 @@ from ninode_ros.training.robustness import (
     robustness_markdown,
     robustness_report,
 )
-from plant_sim.chain import ChainDescription, PlantDescriptionError
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import MAX_SAMPLES, load_family, sample_members
 from plant_sim.imperfections import HiddenMode, ImperfectionError, check_hidden_mode_step
 from plant_sim.plant_file import load_imperfections, load_plant
@@ -107,9 +107,6 @@ def run_imperfections(args) -> int:
     """--plant: the imperfection sweep of every controller on the plant, written to args.out."""
     try:
         plant = load_plant(args.plant)
-        if not isinstance(plant, ChainDescription):
-            return fail(f'{args.plant}: the imperfection sweep runs on chains; MJCF plants get imperfections in the '
-                        'plant node only')
         own = load_imperfections(args.plant, plant)
         controllers = [(path, load_controller(path, plant)[0]) for path in args.controller]
     except (PlantDescriptionError, ControllerFileError, ImperfectionError) as e:

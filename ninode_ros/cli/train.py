@@ -14,7 +14,7 @@ certified K as the design stiffness) unless --paper-variant asks for the paper's
 --family FAMILY.yaml in place of --plant trains for a plant family (plant_sim.family; engine.FamilyTraining): every
 step on a fresh batch of --family-batch members drawn from the family's seed and the step, the cost their mean
 (--family-cvar a: the mean of the worst fraction a), the controller designed for and certified against the family's
-softest member (so for every member), the initial state the nominal plant's. The file records the certificate
+weakest member (so for every member), the initial state the nominal plant's. The file records the certificate
 against that member; J is reported on the nominal plant.
 """
 from __future__ import annotations
@@ -32,7 +32,7 @@ from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
-from plant_sim.family import load_family, softest_member
+from plant_sim.family import load_family, weakest_member
 from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
 from plant_sim.plant_file import load_plant
 
@@ -105,7 +105,7 @@ def run(args) -> int:
         except PlantDescriptionError as e:
             print(f'ninode train: {e}', file=sys.stderr)
             return 2
-        chain, certified_plant = family.nominal, softest_member(family)
+        chain, certified_plant = family.nominal, weakest_member(family)
     else:
         chain = certified_plant = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)

@@ -17,10 +17,10 @@ optimiser state and clipping) in one vmapped computation: on a CPU the per-step 
 overhead-bound, so P of them cost far less than P times one. `train` is the population of one.
 
 Training for a plant family (`FamilyTraining`, `ninode train --family`): each step rolls every initial state out on
-a fresh batch of members (FamilyTraining.batch_at_step(step), a ChainArrays with a leading member axis, vmapped), and
+a fresh batch of members (FamilyTraining.batch_at_step(step), plant arrays with a leading member axis, vmapped), and
 the loss is the mean over members of the member's mean normalised cost -- or, with TrainConfig.member_cvar = a in
 (0, 1), the mean over the worst fraction a of the batch (a CVaR). The normalisers are the nominal plant's. Every
-iterate is certified against the family's softest member, which certifies it for every member (plant_sim.family).
+iterate is certified against the family's weakest member, which certifies it for every member (plant_sim.family).
 
 Reproducibility: the computation is deterministic (a family's batches are drawn from its seed and the step number),
 so a run is fixed by the initial params (seeded), the initial states and the TrainConfig. Checkpoints (npz: params,
@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from ninode_ros.model import certificate, controllers, ninode, objective
 from ninode_ros.training import closed_loop
+from plant_sim.batches import member_axes
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
@@ -195,23 +196,21 @@ def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray
                                        config.reading) for q0, v0 in zip(q0s, v0s)])
 
 
-MEMBER_AXES = ChainArrays(0, 0, 0, 0, None)     # vmap axes of a batch of family members (one timestep)
-
-
 class FamilyTraining(NamedTuple):
-    """Training for a plant family: batch_at_step(k) -> the members of step k (ChainArrays with a leading member
-    axis, the same count every step); softest: the family's softest member (ChainArrays), what every iterate is
-    certified against."""
+    """Training for a plant family: batch_at_step(k) -> the members of step k (plant_sim.batches.stacked_plants: a
+    leading member axis, the same count every step); weakest: the family's weakest member
+    (plant_sim.family.weakest_member, as plant arrays), what every iterate is certified against."""
 
     batch_at_step: object
-    softest: ChainArrays
+    weakest: object
 
 
 def rollout_costs(params, chain: ChainArrays, q0s, v0s, config: TrainConfig):
     """Raw J for each initial state (shape (B,)) under `params`, the same closed_loop.rollout and cost; for a batch
-    of members (chain fields with a leading member axis) shape (members, B)."""
-    if isinstance(chain, ChainArrays) and np.ndim(chain.masses) == 2:    # a batch of family members
-        return jax.vmap(lambda member: rollout_costs(params, member, q0s, v0s, config), in_axes=(MEMBER_AXES,))(chain)
+    of members (plant_sim.batches.stacked_plants) shape (members, B)."""
+    axes = member_axes(chain)
+    if axes is not None:                                                 # a batch of family members
+        return jax.vmap(lambda member: rollout_costs(params, member, q0s, v0s, config), in_axes=(axes,))(chain)
     traj = jax.vmap(lambda q0, v0: closed_loop.rollout(params, chain, q0, v0, config.horizon,
                                                        checkpoint_every=config.remat_block))(q0s, v0s)
     return objective.cost(traj, diagonal_masses(chain), config.q_weight, config.r_weight, config.reading)
@@ -353,7 +352,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
 
     family: train on its members instead of `chain` (module docstring); `chain` is then the nominal plant (the
     normalisers), the final evaluation runs on family.batch_at_step(config.steps) and the certificate check against
-    family.softest.
+    family.weakest.
 
     stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
     interruption would; a later call with resume=True and the same arguments continues to config.steps.
@@ -423,7 +422,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     best_loss = jnp.where(better, final_loss, state.best_loss)
 
     members = unstack(best_params, size)
-    check_certificates(members, chain if family is None else family.softest)
+    check_certificates(members, chain if family is None else family.weakest)
     for i, history in enumerate(histories):
         losses = np.asarray(history['loss'] + [float(final_loss[i])])
         finite = np.where(np.isfinite(losses), losses, np.inf)

@@ -5,7 +5,7 @@ the initial states and the TrainConfig): the kind, the plant (or a plant family)
 controller config overrides and the training values. `run_job` builds the seeded initial controller, trains it
 (checkpointing into checkpoint_dir when given, resuming from it with resume=True), evaluates it from every initial
 state on the nominal plant, and checks its certificate against the plant it is designed for (the plant, or the
-family's softest member, which certifies it for every member: plant_sim.family). Nothing is written but the
+family's weakest member, which certifies it for every member: plant_sim.family). Nothing is written but the
 checkpoints; the caller saves the controller (`controller_metadata` is what its file records).
 """
 from __future__ import annotations
@@ -18,9 +18,9 @@ import numpy as np
 from ninode_ros.model import controllers
 from ninode_ros.model.certificate import Certificate
 from ninode_ros.training import engine
-from ninode_ros.training.robustness import stacked_chains
+from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
-from plant_sim.family import PlantFamily, sample_members, softest_member
+from plant_sim.family import PlantFamily, sample_members, weakest_member
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,8 +42,8 @@ class TrainingJob:
 
     @property
     def certified_plant(self):
-        """The plant the certificate is checked against: the family's softest member, else the plant."""
-        return self.plant if self.family is None else softest_member(self.family)
+        """The plant the certificate is checked against: the family's weakest member, else the plant."""
+        return self.plant if self.family is None else weakest_member(self.family)
 
     def config(self) -> engine.TrainConfig:
         """The TrainConfig (ValueError naming the field for a bad value)."""
@@ -81,9 +81,9 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
     if job.family is not None:
         family = job.family
         family_training = engine.FamilyTraining(
-            batch_at_step=lambda step: stacked_chains(sample_members(family, job.family_batch,
+            batch_at_step=lambda step: stacked_plants(sample_members(family, job.family_batch,
                                                                      seed=(family.seed, step))),
-            softest=plant_arrays(certified))
+            weakest=plant_arrays(certified))
     resumed = engine.checkpoint_step(checkpoint_dir) if resume and checkpoint_dir is not None else 0
     start = time.perf_counter()
     params, history = engine.train(params, arrays, (job.q0s, job.v0s), config, checkpoint_dir=checkpoint_dir,
@@ -110,5 +110,5 @@ def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, fa
     if job.family is not None:
         metadata.update({'family': str(family_file or job.family.plant_file), 'family_batch': int(job.family_batch),
                          'family_cvar': float(config.member_cvar),
-                         'certified_against': 'softest member of the family'})
+                         'certified_against': 'weakest member of the family'})
     return metadata

@@ -1,8 +1,8 @@
 """A controller on many members of a plant family at once: the closed loops vmapped over plants, and what they did.
 
 `family_metrics(params, members, q0, v0, n_steps)` runs `closed_loop.rollout` -- the one rollout of training, the
-experiment and replay -- for every member (chains stacked into one ChainArrays and vmapped, in batches of
-BATCH_MEMBERS so memory stays ~ BATCH_MEMBERS x n_steps states), and returns per member:
+experiment and replay -- for every member (chains or MJCF members, stacked by plant_sim.batches.stacked_plants and
+vmapped, in batches of BATCH_MEMBERS so memory stays ~ BATCH_MEMBERS x n_steps states), and returns per member:
 
 * J (objective.cost, the training cost) and |q(T)| / |q0| (objective.q_final_ratio);
 * the fitted convergence rate: minus the least-squares slope of log max|q| over consecutive 1 s windows (1/s;
@@ -34,33 +34,23 @@ from ninode_ros.model import objective
 from ninode_ros.model.certified_loop import lyapunov
 from ninode_ros.training.closed_loop import imperfect_rollout_jit, rollout
 from plant_sim import imperfections as imp
-from plant_sim.dynamics import ChainArrays, plant_arrays, plant_eta, plant_stiffness
-from plant_sim.family import softest_member
+from plant_sim.batches import member_axes, stacked_plants
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
+from plant_sim.family import weakest_member
 
 BATCH_MEMBERS = 100
 RATE_WINDOW_S = 1.0
 
 
-def stacked_chains(members) -> ChainArrays:
-    """The members (ChainDescriptions of one size and timestep) as one ChainArrays with a leading member axis."""
-    arrays = [plant_arrays(m) for m in members]
-    timesteps = {a.timestep for a in arrays}
-    if len(timesteps) != 1:
-        raise ValueError(f'stacked_chains: the members have different timesteps {sorted(timesteps)}')
-    return ChainArrays(*(np.stack([getattr(a, f) for a in arrays]) for f in ('masses', 'k_linear', 'k_cubic',
-                                                                             'damping')), timesteps.pop())
-
-
 @partial(jax.jit, static_argnames=('n_steps', 'window'))
-def _batch_metrics(params, chains: ChainArrays, q0, v0, n_steps: int, window: int):
-    def one(masses, k_linear, k_cubic, damping):
-        chain = ChainArrays(masses, k_linear, k_cubic, damping, chains.timestep)
-        traj = rollout(params, chain, q0, v0, n_steps)
+def _batch_metrics(params, plants, q0, v0, n_steps: int, window: int):
+    def one(plant):
+        traj = rollout(params, plant, q0, v0, n_steps)
         j = objective.cost(traj)
         ratio = objective.q_final_ratio(traj, q0)
         windows = n_steps // window
         peaks = jnp.max(jnp.linalg.norm(traj.q[:windows * window], axis=-1).reshape(windows, window), axis=1)
-        t = (jnp.arange(windows) + 0.5) * window * chains.timestep
+        t = (jnp.arange(windows) + 0.5) * window * plants.timestep
         log_peaks = jnp.log(jnp.maximum(peaks, 1e-300))
         slope = jnp.sum((t - t.mean()) * (log_peaks - log_peaks.mean())) / jnp.sum((t - t.mean()) ** 2)
         if params.kind in certificate_module.UNCERTIFIED_KINDS:
@@ -70,11 +60,11 @@ def _batch_metrics(params, chains: ChainArrays, q0, v0, n_steps: int, window: in
             qs = jnp.concatenate([q0[None], traj.q])
             vs = jnp.concatenate([v0[None], traj.v])
             x2s = jnp.concatenate([x2_0[None], traj.x2])
-            w = jax.vmap(lambda q, v, x2: lyapunov(params, chain, q, v, x2))(qs, vs, x2s)
+            w = jax.vmap(lambda q, v, x2: lyapunov(params, plant, q, v, x2))(qs, vs, x2s)
             rise = jnp.max(jnp.diff(w)) / w[0]
         return j, ratio, -slope, rise
 
-    return jax.vmap(one)(chains.masses, chains.k_linear, chains.k_cubic, chains.damping)
+    return jax.vmap(one, in_axes=(member_axes(plants),))(plants)
 
 
 def family_metrics(params, members, q0, v0, n_steps: int) -> dict:
@@ -90,7 +80,7 @@ def family_metrics(params, members, q0, v0, n_steps: int) -> dict:
     for start in range(0, len(members), BATCH_MEMBERS):
         batch = members[start:start + BATCH_MEMBERS]
         padded = batch + [batch[-1]] * (BATCH_MEMBERS - len(batch)) if len(members) > BATCH_MEMBERS else batch
-        out = _batch_metrics(params, stacked_chains(padded), q0, v0, n_steps, window)
+        out = _batch_metrics(params, stacked_plants(padded), q0, v0, n_steps, window)
         parts.append([np.asarray(x)[:len(batch)] for x in out])
     j, ratio, rate, rise = (np.concatenate([p[k] for p in parts]) for k in range(4))
     etas = np.array([plant_eta(m) for m in members])
@@ -133,7 +123,7 @@ def robustness_report(family_label: str, family, results: dict, n_steps: int, sa
         controllers[name] = entry
     return {'family': family_label, 'nominal_plant': str(family.plant_file), 'seed': family.seed,
             'scale': {k: list(v) for k, v in family.scale.items()}, 'samples': samples,
-            'eta_family': plant_eta(softest_member(family)), 'duration_s': duration_s, 'n_steps': n_steps,
+            'eta_family': plant_eta(weakest_member(family)), 'duration_s': duration_s, 'n_steps': n_steps,
             'initial_positions': list(family.nominal.initial_positions), 'controllers': controllers}
 
 
@@ -177,13 +167,13 @@ THEOREM_COVERS = {
 
 
 def imperfection_sweep(params, plant, n_steps: int, hidden_mode, combined=None) -> list[dict]:
-    """The controller's closed loop (closed_loop.imperfect_rollout, the plant node's equations) on `plant` (a chain)
-    with one imperfection at a time: none; sensor noise NOISE_STDS (NOISE_SEEDS seeds each: J median and worst,
-    |q(T)|/|q0| worst); quantisation RESOLUTIONS; delay DELAYS; saturation at SATURATION_FRACTIONS of the nominal
-    loop's peak |force| per joint; `hidden_mode` (plant_sim.imperfections.HiddenMode); and, when given, the
-    `combined` Imperfections all at once (a plant file's: row 'all', value = its seed). One row per setting:
-    {'imperfection', 'value', 'J', 'J_worst', 'q_ratio', 'finite'}; J is the true cost (true states, delivered
-    forces)."""
+    """The controller's closed loop (closed_loop.imperfect_rollout, the plant node's equations) on `plant` (a chain
+    or an MJCF plant) with one imperfection at a time: none; sensor noise NOISE_STDS (NOISE_SEEDS seeds each: J
+    median and worst, |q(T)|/|q0| worst); quantisation RESOLUTIONS; delay DELAYS; saturation at SATURATION_FRACTIONS
+    of the nominal loop's peak |force| per joint; `hidden_mode` (plant_sim.imperfections.HiddenMode); and, when
+    given, the `combined` Imperfections all at once (a plant file's: row 'all', value = its seed). One row per
+    setting: {'imperfection', 'value', 'J', 'J_worst', 'q_ratio', 'finite'}; J is the true cost (true states,
+    delivered forces)."""
     arrays = plant_arrays(plant)
     q0, v0 = jnp.asarray(plant.initial_positions, float), jnp.asarray(plant.initial_velocities, float)
     n = plant.n

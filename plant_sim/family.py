@@ -69,6 +69,9 @@ POSITIVE_FIELDS = ('masses', 'k_linear')      # a zero factor would make a membe
 MAX_SCALE = 1e6
 MAX_SEED = 2**63 - 1
 MAX_SAMPLES = 1_000_000
+MAX_MEMBERS_BYTES = 4 << 30      # the members one sample may hold (plus what their closed loops need, in batches)
+MEMBER_OVERHEAD_BYTES = 2048     # per member: the dataclass, its dict and tuples (measured: 944 bytes for n = 3)
+BYTES_PER_ENTRY = 48             # per factor or initial-state entry (a Python float in a tuple: 32)
 
 
 class FamilyError(PlantDescriptionError):
@@ -77,29 +80,39 @@ class FamilyError(PlantDescriptionError):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class MjcfMember:
-    """A member of an MJCF family: the nominal compiled model with body masses and inertias, joint stiffnesses and
-    joint damping scaled (scaled_model), its proved constants (plant_sim.mjcf_bounds: eta > 0 and the certified K)
-    and the nominal initial state. What plant_sim.dynamics reads of an MJCF plant (model, eta, stiffness, timestep);
-    it has no model text, so it is simulated and certified, not written to a plant file. Its content hash names the
-    nominal model's text and the factors (member_hash)."""
+    """A member of an MJCF family: the nominal compiled model with body masses and inertias, joint and tendon
+    stiffnesses and joint damping scaled by `factors` (scaled_model), its proved eta (> 0) and the nominal initial
+    state. What plant_sim.dynamics reads of an MJCF plant: `model` (rebuilt from the shared nominal model on each
+    access, so a member holds its factors, not a model copy), `eta`, `stiffness` (the certified K of that model) and
+    `timestep`. It has no model text, so it is simulated and certified, not written to a plant file. Its content
+    hash names the nominal model's text and the factors (member_hash)."""
 
-    model: mujoco.MjModel
+    nominal_model: mujoco.MjModel
+    factors: dict
     eta: float
-    stiffness: np.ndarray
     initial_positions: tuple[float, ...]
     initial_velocities: tuple[float, ...]
     hash: str
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return scaled_model(self.nominal_model, self.factors['masses'], self.factors['joint_stiffness'],
+                            self.factors['tendon_stiffness'], self.factors['joint_damping'])
+
+    @property
+    def stiffness(self) -> np.ndarray:
+        return certified_stiffness(self.model)
 
     def content_hash(self) -> str:
         return self.hash
 
     @property
     def n(self) -> int:
-        return self.model.njnt
+        return self.nominal_model.njnt
 
     @property
     def timestep(self) -> float:
-        return float(self.model.opt.timestep)
+        return float(self.nominal_model.opt.timestep)
 
 
 def scaled_model(model: mujoco.MjModel, mass_factors, stiffness_factors, tendon_factors,
@@ -186,11 +199,11 @@ class PlantFamily:
         """The member with each scaled field = nominal x factors[field] (an array of field_size(field) factors): a
         ChainDescription, or an MjcfMember (MjcfBoundError if its eta bound is not positive)."""
         if self.is_mjcf:
+            factors = {name: np.array(factors[name], float) for name in MJCF_SCALED_FIELDS}
             model = scaled_model(self.nominal.model, factors['masses'], factors['joint_stiffness'],
                                  factors['tendon_stiffness'], factors['joint_damping'])
-            return MjcfMember(model, check_certifiable(model), certified_stiffness(model),
-                              self.nominal.initial_positions, self.nominal.initial_velocities,
-                              member_hash(self.nominal.content_hash(), factors))
+            return MjcfMember(self.nominal.model, factors, check_certifiable(model), self.nominal.initial_positions,
+                              self.nominal.initial_velocities, member_hash(self.nominal.content_hash(), factors))
         fields = {name: tuple(float(x) for x in np.asarray(getattr(self.nominal, name)) * np.asarray(factors[name]))
                   for name in SCALED_FIELDS}
         return dataclasses.replace(self.nominal, **fields)
@@ -301,12 +314,31 @@ def weakest_member_description(family: PlantFamily, short: bool = False) -> str:
     return factors if short else f'{factors}: every member\'s eta and eta_S are at least that member\'s'
 
 
+def member_bytes(family: PlantFamily) -> int:
+    """An upper estimate of the memory one sampled member holds: its factors and initial state as Python objects
+    (a chain member's are tuples of floats, about 32 bytes per entry) plus a fixed overhead (MEMBER_OVERHEAD_BYTES;
+    an MJCF member holds no model copy)."""
+    entries = sum(family.field_size(name) for name in family.fields) + 2 * family.n
+    return MEMBER_OVERHEAD_BYTES + BYTES_PER_ENTRY * entries
+
+
+def check_sample_count(family: PlantFamily, count: int) -> None:
+    """FamilyError (one line) when `count` members would not fit MAX_MEMBERS_BYTES, naming the largest count that
+    does: callers check before they start work that the sample would stop (training, a long sweep)."""
+    need = count * member_bytes(family)
+    if need > MAX_MEMBERS_BYTES:
+        fits = MAX_MEMBERS_BYTES // member_bytes(family)
+        raise FamilyError(f'{count} samples of this family (n = {family.n}) would hold about {need / 2**30:.1f} GiB '
+                          f'of members; at most {fits} fit the {MAX_MEMBERS_BYTES / 2**30:g} GiB this tool allows')
+
+
 def sample_members(family: PlantFamily, count: int, seed=None) -> list:
     """`count` members drawn independently: each entry of each scaled field = nominal x U[low, high], from
     numpy's Generator(seed) (the family's seed when None; a tuple of integers, e.g. (family seed, training step),
     seeds one stream per tuple). Same seed, same members."""
     if isinstance(count, bool) or not isinstance(count, int) or not 0 <= count <= MAX_SAMPLES:
         raise FamilyError(f'samples = {clip(repr(count), 40)}: expected an integer in [0, {MAX_SAMPLES}]')
+    check_sample_count(family, count)
     rng = np.random.default_rng(family.seed if seed is None else seed)
     members = []
     for _ in range(count):

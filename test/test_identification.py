@@ -14,7 +14,7 @@ from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_step
 from plant_sim.mujoco_plant import MujocoPlant
 
-from support import record_session
+from support import PARAMS, record_session
 
 
 def perturbed_chain(seed, spread=0.3, damping=(0.0, 0.0, 0.0)):
@@ -109,17 +109,22 @@ def test_unusable_data_is_refused_with_the_reason():
 PERTURBATION = {'masses': (1.25, 0.8, 1.1), 'k_linear': (0.75, 1.3, 0.9), 'k_cubic': (1.2, 0.7, 1.28)}
 
 
-@pytest.fixture(scope='module')
-def perturbed_session(tmp_path_factory):
-    """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant whose masses and springs differ
-    from the paper's by up to 30 %."""
+@pytest.fixture(scope='module', params=['perturbed', 'family_member'])
+def perturbed_session(request, tmp_path_factory):
+    """A 2 s lockstep session (`ninode session`) of a linear NI controller on a plant that is not the paper's:
+    'perturbed', masses and springs (cubic ones too) off by up to 30 %; 'family_member', a member drawn from the
+    committed family file params/family_3mass.yaml (masses x [0.5, 2], springs x [1, 2]), saved as a plant file."""
     from ninode_ros import cli
     from plant_sim.chain import save_chain
+    from plant_sim.family import load_family, sample_members
 
     folder = tmp_path_factory.mktemp('identification')
     base = paper_chain(1.0)
-    plant = dataclasses.replace(base, **{name: tuple(x * f for x, f in zip(getattr(base, name), factors))
-                                         for name, factors in PERTURBATION.items()})
+    if request.param == 'perturbed':
+        plant = dataclasses.replace(base, **{name: tuple(x * f for x, f in zip(getattr(base, name), factors))
+                                             for name, factors in PERTURBATION.items()})
+    else:
+        plant = sample_members(load_family(PARAMS / 'family_3mass.yaml'), 1, seed=(0, 2026))[0]
     plant_file = folder / 'plant_perturbed.yaml'
     save_chain(plant, plant_file)
     controller = folder / 'linear_ni.yaml'
@@ -139,8 +144,12 @@ def test_identifies_the_recorded_plant_within_2_percent(perturbed_session):
     assert result.n_transitions == 1000
     assert result.max_relative_error() < 0.02, format_identification(result, record.chain)
     assert result.max_relative_error() < 1e-9                  # in fact exact: the model is MuJoCo's step
-    nominal = identify_sessions([record], reference=paper_chain(1.0))
-    assert nominal.max_relative_error(['masses', 'k_linear', 'k_cubic']) == pytest.approx(0.3, rel=1e-6)
+    base = paper_chain(1.0)
+    off_nominal = max(abs(x / b - 1.0) for name in ('masses', 'k_linear', 'k_cubic')
+                      for x, b in zip(getattr(perturbed_session['plant'], name), getattr(base, name)))
+    assert off_nominal > 0.05                                  # the plant is not the nominal one
+    nominal = identify_sessions([record], reference=base)
+    assert nominal.max_relative_error(['masses', 'k_linear', 'k_cubic']) == pytest.approx(off_nominal, rel=1e-6)
 
 
 def test_fine_tuning_on_the_identified_plant_lowers_the_cost(perturbed_session, capsys):

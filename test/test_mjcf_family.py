@@ -198,3 +198,27 @@ def test_train_certify_and_report_an_arm_family(tmp_path, capsys):
     params, _ = load_controller(trained)
     family = load_family(ARM_FAMILY)
     assert certificate.certificate(params, report['eta_family'], plant_stiffness(weakest_member(family))).holds
+
+
+def test_a_member_holds_its_factors_not_a_model_copy():
+    """The member's model is rebuilt from the shared nominal model on each access, the same every time."""
+    family = load_family(ARM_FAMILY)
+    member = sample_members(family, 1)[0]
+    assert member.nominal_model is family.nominal.model
+    assert model_differences(member.model, member.model) == []
+    assert member.eta == eta_bound(member.model)
+    assert np.array_equal(member.stiffness, plant_stiffness(member))
+
+
+def test_a_sample_larger_than_memory_allows_is_refused_before_anything_runs(tmp_path, capsys):
+    """1e6 members of the 100-mass chain (as MJCF) would hold ~29 GiB: `experiment family` refuses it in one line
+    before training, and writes nothing; `sample_members` refuses it too."""
+    path = family_file(tmp_path, 'masses: [0.5, 2.0]', plant=REPO / 'params' / 'plant_chain_100mass_linear.yaml')
+    family = load_family(path)
+    with pytest.raises(FamilyError, match='at most 139446 fit'):
+        sample_members(family, 1_000_000)
+    out = tmp_path / 'experiment'
+    assert main(['experiment', 'family', '--family', str(path), '--samples', '1000000', '--out', str(out)]) == 2
+    err = capsys.readouterr().err
+    assert 'would hold about 28.7 GiB of members' in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -81,7 +81,10 @@ def run(args) -> int:
         if params.config.n != family.n:
             return fail(f'{path}: a controller for n = {params.config.n} masses, the family has {family.n}')
     n_steps = round(args.duration / family.nominal.timestep)
-    members = sample_members(family, args.samples)
+    try:
+        members = sample_members(family, args.samples)
+    except PlantDescriptionError as e:       # FamilyError: more members than fit in memory
+        return fail(f'--samples {args.samples}: {e}')
     q0, v0 = np.asarray(family.nominal.initial_positions), np.asarray(family.nominal.initial_velocities)
     try:
         results = {str(path): family_metrics(params, members, q0, v0, n_steps) for path, params in controllers}

@@ -28,7 +28,7 @@ from ninode_ros.sweeps.driver import SweepOutcome, run_sweep
 from ninode_ros.sweeps.spec import SweepSpec, load_spec
 from ninode_ros.training.experiment import TRAINED_KINDS
 from ninode_ros.training.robustness import family_metrics, robustness_markdown, robustness_report, summary
-from plant_sim.family import PlantFamily, load_family, sample_members
+from plant_sim.family import PlantFamily, check_sample_count, load_family, sample_members
 
 SWEEP_DIR = 'sweep'
 CONVERGED_RATIO = 1e-2        # |q(T)| / |q0| every certified member must reach (the family issue's target)
@@ -88,6 +88,7 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
     SweepInterrupted on Ctrl-C (finished trials are kept), RayUnavailable for an unreachable cluster, FamilyError
     for a family file that cannot be used, RuntimeError when a trial failed (its error is in the sweep folder)."""
     family = load_family(family_file)          # a file that cannot be used is refused before anything is written
+    check_sample_count(family, plan.samples)   # and so is a held-out sample that would not fit in memory
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = write_specs(family_file, family, out_dir, plan)

@@ -72,6 +72,9 @@ MAX_SAMPLES = 1_000_000
 MAX_MEMBERS_BYTES = 4 << 30      # the members one sample may hold (plus what their closed loops need, in batches)
 MEMBER_OVERHEAD_BYTES = 2048     # per member: the dataclass, its dict and tuples (measured: 944 bytes for n = 3)
 BYTES_PER_ENTRY = 48             # per factor or initial-state entry (a Python float in a tuple: 32)
+# The corner every certificate of a family is checked against (weakest_member): field -> 0 (low end) / 1 (high end).
+WEAKEST_CHAIN_CORNER = {'k_linear': 0}
+WEAKEST_MJCF_CORNER = {'joint_stiffness': 0, 'tendon_stiffness': 0, 'masses': 1}
 
 
 class FamilyError(PlantDescriptionError):
@@ -298,20 +301,18 @@ def weakest_member(family: PlantFamily):
     low and every mass high (damping nominal), whose proved eta and K are at most every member's (module
     docstring)."""
     if family.is_mjcf:
-        return family.member(family.factors_at({'joint_stiffness': 0, 'tendon_stiffness': 0, 'masses': 1}))
-    return family.member(family.factors_at({'k_linear': 0}))
+        return family.member(family.factors_at(WEAKEST_MJCF_CORNER))
+    return family.member(family.factors_at(WEAKEST_CHAIN_CORNER))
 
 
 def weakest_member_description(family: PlantFamily, short: bool = False) -> str:
     """Which member the family's certificate is checked against (its factors), and, unless short, why that member
     covers the rest; one line."""
-    if family.is_mjcf:
-        ends = (('joint_stiffness', 0), ('tendon_stiffness', 0), ('masses', 1))
-        factors = ', '.join(f'{name} x {family.scale[name][end]:g}' for name, end in ends
-                            if name != 'tendon_stiffness' or family.nominal.model.ntendon)
-        return factors if short else f'{factors}: every member\'s proved eta and K are at least that member\'s'
-    factors = f'k_linear x {family.scale["k_linear"][0]:g}'
-    return factors if short else f'{factors}: every member\'s eta and eta_S are at least that member\'s'
+    corner = WEAKEST_MJCF_CORNER if family.is_mjcf else WEAKEST_CHAIN_CORNER
+    factors = ', '.join(f'{name} x {family.scale[name][end]:g}' for name, end in corner.items()
+                        if family.field_size(name))          # an MJCF model without tendons has no tendon factor
+    why = 'proved eta and K' if family.is_mjcf else 'eta and eta_S'
+    return factors if short else f'{factors}: every member\'s {why} are at least that member\'s'
 
 
 def member_bytes(family: PlantFamily) -> int:

@@ -1,7 +1,7 @@
 """What makes a real plant differ from its model: sensor noise, quantisation, measurement delay, force saturation and
 an unmodelled (hidden) mode. Seeded, all off by default, the same functions in the plant node and the offline loop.
 
-Per step k, with q_k, v_k the true state (the plant node and `ninode_ros.training.closed_loop.imperfect_rollout`
+Per step k, with q_k, v_k the true state (the plant node and `ninode_ros.model.closed_loop.imperfect_rollout`
 alike):
 
     reading m_k   = quantised(q_k + noise_k)              noise_k ~ N(0, diag(noise_std^2)), row k of noise_rows

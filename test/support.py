@@ -25,7 +25,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from ninode_ros.files.controller_file import load_controller, save_controller
 from ninode_ros.interface import PLANT_REPORT_TOPIC
-from ninode_ros.model import certified_loop, controllers
+from ninode_ros.model import certified_loop, closed_loop, controllers
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.ros.env import LENT_DOMAIN_VARIABLE, MAX_DOMAIN_ID, Participant, claim_free_domain, node_executable
 from ninode_ros.ros.recorder_node import SessionWriter
@@ -39,7 +39,6 @@ from ninode_ros.sessions.reader import (
     read_raw_messages,
     read_session,
 )
-from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.mujoco_plant import MujocoPlant

@@ -7,25 +7,29 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.files.controller_file import load_controller
-from ninode_ros.model import controllers, objective
+from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.certified_loop import lyapunov
+from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions.analysis import (
+    W_MARGIN,
     W_TOLERANCE,
     analyze_session,
     convergence_fit,
     max_storage_increase,
+    offline_storage_rise,
     session_cost,
     stamp_gaps,
+    storage_tolerance,
     storage_trace,
     tick_timing,
 )
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import AnalysisError
-from ninode_ros.training import closed_loop
 from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import plant_arrays, plant_eta
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
+from plant_sim.plant_file import load_plant
 
-from support import PLANT, rewrite
+from support import PARAMS, PLANT, rewrite
 
 REPORT_FIELDS = ('J', 'q_final_ratio', 'convergence_rate', 'W_max_increase', 'late_ticks', 'dropped_messages',
                  'messages', 'duration_s')
@@ -125,6 +129,34 @@ def test_storage_rise_separates_integration_error_from_energy_injection():
 
     assert max_storage_increase(run(0.0)) <= W_TOLERANCE
     assert max_storage_increase(run(2.0)) > 4 * W_TOLERANCE
+
+
+def test_the_w_tolerance_of_an_mjcf_arm_is_its_offline_loop_and_still_catches_energy_injection():
+    """On the 3-link arm (M(q), Euler not symplectic) the sampled W of a certified loop rises by more than the chain's
+    5 %: the tolerance is the offline loop's own rise + W_MARGIN, which the certified loop meets and a loop with energy
+    pumped in (a force along the velocity) exceeds."""
+    arm = load_plant(PARAMS / 'plant_arm_3link.yaml')
+    arrays = plant_arrays(arm)
+    config = {'n': arm.n, **STIFFNESS_SCALED}
+    params = controllers.init_controller('ninode', config, 0, plant_eta(arm), plant_stiffness(arm))
+    q0, v0 = np.array(arm.initial_positions), np.zeros(arm.n)
+    x20 = controllers.initial_state(params)
+    steps = 1000
+
+    def rise(pump):
+        def policy(x2, q, v):
+            x2_next, force = controllers.step(params, x2, q, None, arm.timestep)
+            return x2_next, force + pump * v
+        traj = closed_loop.simulate(policy, x20, arrays, q0, v0, steps)
+        return max_storage_increase(storage_trace(params, arrays, np.vstack([q0, traj.q]),
+                                                  np.vstack([v0, traj.v]), np.vstack([x20, traj.x2])))
+
+    offline = offline_storage_rise(params, arrays, q0, v0, steps)
+    assert offline > W_TOLERANCE                       # the fixed 5 % would flag a certified controller
+    assert rise(0.0) == pytest.approx(offline, rel=1e-12)
+    assert storage_tolerance(offline) == pytest.approx(offline + W_MARGIN)
+    assert rise(0.01) > 5 * storage_tolerance(offline)
+    assert storage_tolerance(0.0) == W_TOLERANCE
 
 
 def test_metrics_on_known_data():

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros.model import controllers, objective
-from ninode_ros.training import closed_loop, lqr, open_loop
+from ninode_ros.model import closed_loop, controllers, objective
+from ninode_ros.training import lqr, open_loop
 from plant_sim.dynamics import plant_arrays, plant_step, stiffness_matrix
 
 from support import ARRAYS, CHAIN, ETA

@@ -7,9 +7,9 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.files import controller_file
-from ninode_ros.model import objective
+from ninode_ros.model import closed_loop, objective
 from ninode_ros.model.certificate import check_certificate
-from ninode_ros.training import closed_loop, experiment
+from ninode_ros.training import experiment
 from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.plant_file import load_plant
 
@@ -144,6 +144,25 @@ def test_experiment_refuses_bad_plants_with_one_line_and_exit_2(tmp_path, capsys
     err = capsys.readouterr().err
     assert 'initial_positions are all zero' in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / 'b').exists()
+
+
+def test_a_loop_that_diverges_from_one_r_is_a_row_of_the_table_not_a_crash(tmp_path):
+    """From 8x the arm's initial swing the plant's Euler step diverges at h = 2 ms, uncontrolled and under a (barely
+    trained) certified linear NI alike: the run still ends, its row says J = inf, and the controller file is written
+    with a line saying it diverged (a controller file holds only finite numbers)."""
+    import dataclasses
+    plan = dataclasses.replace(experiment.QUICK_PLAN, r_values=(8.0,), trajectory_r=8.0, kinds=('linear_ni',),
+                               train_overrides=(('linear_ni', (('steps', 1), ('warmup_steps', 1))),),
+                               open_loop_iterations=2, horizon=500)
+    rows = experiment.run_experiment(plan, tmp_path, load_plant(ARM_FILE), progress=False, log=lambda *a: None,
+                                     plant_name=str(ARM_FILE))
+    assert not np.isfinite(by(rows, 'zero', 8.0)['J'])
+    row = by(rows, 'linear_ni', 8.0)
+    assert row['J'] == np.inf and row['certified'] is True
+    _, metadata = controller_file.load_controller(tmp_path / row['params_file'], plant=load_plant(ARM_FILE))
+    extra = metadata['extra']
+    assert extra['evaluation'].startswith('diverged: J = inf') and 'J' not in extra
+    assert '| 8 |' in (tmp_path / 'results.md').read_text()
 
 
 def test_splitting_a_population_into_tasks_does_not_change_what_a_member_learns(tmp_path):

@@ -19,10 +19,9 @@ import pytest
 
 from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller, save_controller
-from ninode_ros.model import controllers, objective
+from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import plant_step_problem, session_record
-from ninode_ros.training import closed_loop
 from plant_sim import imperfections as imp
 from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.plant_file import load_imperfections, load_plant

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ninode_ros.model import objective
-from ninode_ros.training import closed_loop, lqg, lqr
+from ninode_ros.model import closed_loop, objective
+from ninode_ros.training import lqg, lqr
 from plant_sim.dynamics import plant_arrays
 from plant_sim.plant_file import load_plant
 

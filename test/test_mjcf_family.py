@@ -13,7 +13,7 @@ import pytest
 from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller
 from ninode_ros.model import certificate, objective
-from ninode_ros.training.closed_loop import rollout
+from ninode_ros.model.closed_loop import rollout
 from ninode_ros.training.robustness import family_metrics
 from plant_sim.batches import member_axes, stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness

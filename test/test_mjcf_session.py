@@ -2,15 +2,16 @@
 the plant node (MuJoCo C), a certified stiffness-scaled NINODE, the recorder; the lockstep recording equals the offline
 rollout through plant_sim.tree (<= 1e-6), `ninode replay --verify` reproduces it, `ninode analyze` reports W from the
 model's energy, and a realtime session on the beam runs and verifies."""
+import json
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from ninode_ros.files.controller_file import load_controller, save_controller
-from ninode_ros.model import controllers, objective
+from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions.reader import read_session
-from ninode_ros.training import closed_loop
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 from plant_sim.plant_file import load_plant
 
@@ -65,7 +66,12 @@ def test_replay_verify_and_analyze_work_on_the_arm_recording(arm_recording, tmp_
     assert 'OK: the recorded commands are reproduced' in verify.stdout
     analyze = run_cli('analyze', recording, '--out', tmp_path / 'analysis')
     assert analyze.returncode == 0, analyze.stdout + analyze.stderr
-    assert (tmp_path / 'analysis' / 'report.json').exists()
+    summary = json.loads((tmp_path / 'analysis' / 'report.json').read_text())['sessions'][0]
+    # the arm's Euler step makes the sampled W rise by more than the chain's 5 %; the lockstep recording is the
+    # offline loop, so its rise is the offline loop's, and the certified controller is not flagged
+    assert summary['W_max_increase'] > 0.05
+    assert summary['W_max_increase'] == pytest.approx(summary['W_offline_rise'], rel=1e-9, abs=1e-12)
+    assert summary['W_within_tolerance'] and summary['W_tolerance'] > summary['W_max_increase']
 
 
 def test_a_realtime_session_on_the_beam_runs_and_verifies(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller
 from ninode_ros.model import certificate, objective
-from ninode_ros.training.closed_loop import rollout
+from ninode_ros.model.closed_loop import rollout
 from ninode_ros.training.robustness import family_metrics, summary
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 from plant_sim.family import load_family, sample_members

@@ -5,9 +5,9 @@ import pytest
 
 from ninode_ros import cli
 from ninode_ros.files import controller_file
-from ninode_ros.model import controllers, objective
+from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.certificate import check_certificate
-from ninode_ros.training import closed_loop, engine
+from ninode_ros.training import engine
 
 from support import ARRAYS, CHAIN, ETA, leaves_equal
 

@@ -1,4 +1,5 @@
-"""The certified controllers: layers, model families, the one controller interface, certificates, integrators.
+"""The certified controllers: layers, model families, the one controller interface, certificates, integrators, and
+the sampled-data closed loop with a plant_sim plant.
 
 Pure functions over parameter pytrees (JAX, float64); no ROS, no files. Imports nothing of the other subpackages.
 """
@@ -15,6 +16,8 @@ __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     'check_certificate': 'certificate', 'describe': 'certificate', 'CERTIFIED_FAMILIES': 'certificate',
     # the closed loop's storage function (certified_loop.py) and the cost J every comparison uses (objective.py)
     'lyapunov': 'certified_loop', 'Trajectory': 'objective', 'cost': 'objective', 'q_final_ratio': 'objective',
+    # the sampled-data closed loop the plant node runs, as one jitted scan (closed_loop.py)
+    'simulate': 'closed_loop', 'rollout': 'closed_loop',
     # float64 JAX for every entry point (jax_config.py)
     'configure_jax': 'jax_config',
 })

@@ -11,11 +11,19 @@ Per session (report.json `sessions[i]`):
   recomputed at every measurement from the recorded plant state and the recorded controller state (H1 with the
   recorded plant description; H2, C2 from the controller loaded from the session's parameter file), and its largest
   rise above its running minimum, max_j (W_j - min_{i<=j} W_i), relative to W_0. For a certified controller the
-  continuous-time W never increases; MuJoCo's semi-implicit Euler only conserves a modified energy, so the sampled W
-  oscillates by a bounded amount (docs/model.md §7.6: plant alone 1.7 % of the energy at r <= 1, 5 % at r = 4; closed
-  loop 0.6 % to 3.1 %). Hence `W_TOLERANCE` = 5 % of W_0, the bound docs/model.md §7.6 sets for MuJoCo/MJX
-  trajectories; a larger rise under a certified controller means energy entered the loop from outside the guarantee
-  (timing fault, wrong plant, a controller that is not the one certified).
+  continuous-time W never increases, but the sampled W of the plant's integrator does not have to: MuJoCo's
+  semi-implicit Euler only conserves a modified energy on the chain (docs/model.md §7.6: plant alone 1.7 % of the
+  energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to 3.1 %), and on an MJCF plant whose M(q) depends on the
+  configuration it is not symplectic at all (the 3-link arm's sampled W rises by about 25 % of W0 with a certified
+  controller, in lockstep, where the recording is the offline loop exactly). So the rise is judged against the same
+  loop without the ROS transport: W_offline_rise is the rise along `closed_loop.rollout` (the controller ticking once
+  per plant step, zero-order hold, the plant's own integrator) from the first recorded state over the same number
+  of steps, and W_tolerance = max(W_TOLERANCE, W_offline_rise + W_MARGIN): 5 % of W_0 at least, and otherwise what
+  the integrator itself produces plus 2.5 % of W_0 for what timing in realtime may add. A larger rise under a
+  certified controller means energy entered the loop from outside the guarantee (timing fault, wrong plant, a
+  controller that is not the one certified). W_within_tolerance = W_max_increase <= W_tolerance. Where the offline
+  loop's W is not finite (an uncertified controller that diverges), W_offline_rise is null and W_tolerance is
+  W_TOLERANCE.
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
   histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
   late ticks (period > LATE_FACTOR x nominal, nominal = the controller step h in realtime, the median period in
@@ -50,7 +58,7 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ninode_ros.model import controllers
+from ninode_ros.model import closed_loop, controllers
 from ninode_ros.model.certified_loop import lyapunov
 from ninode_ros.sessions.reader import SessionFileError, describe_rejected, read_session
 from ninode_ros.sessions.record import (  # noqa: F401 -- session_cost: the J of recorded arrays, a metric too
@@ -69,7 +77,8 @@ from ninode_ros.sessions.verify import ReplayError, verify_commands
 from ninode_ros.text import clip
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
-W_TOLERANCE = 0.05
+W_TOLERANCE = 0.05     # the least tolerance on W's rise, / W0
+W_MARGIN = 0.025       # added to the offline loop's own rise, / W0
 LATE_FACTOR = 1.5
 
 
@@ -109,6 +118,27 @@ def storage_trace(params, plant_arrays, q, v, x2) -> np.ndarray:
     if q.shape != v.shape or q.shape[0] != x2.shape[0]:
         raise AnalysisError(f'storage_trace: q {q.shape}, v {v.shape} and x2 {x2.shape} do not pair row by row')
     return np.asarray(_storage_trace(params, plant_arrays, q, v, x2))
+
+
+def offline_storage_rise(params, plant_arrays, q0, v0, n_steps: int) -> float:
+    """max_storage_increase of W along the sampled-data loop the nodes run, without the transport: `closed_loop.rollout`
+    (the controller ticking once per plant step, zero-order hold, the plant's own integrator) from (q0, v0, x2 = 0)
+    over n_steps. This is the rise the integrator alone produces on this plant and controller from that state: a
+    lockstep recording that reproduces the loop has exactly this rise. AnalysisError if the loop's W is not finite."""
+    q0, v0 = np.asarray(q0, float), np.asarray(v0, float)
+    x20 = np.asarray(controllers.initial_state(params), float)
+    if n_steps < 1:
+        return 0.0
+    traj = closed_loop.rollout_jit(params, plant_arrays, q0, v0, int(n_steps))
+    w = storage_trace(params, plant_arrays, np.vstack([q0, traj.q]), np.vstack([v0, traj.v]),
+                      np.vstack([x20, traj.x2]))
+    return max_storage_increase(w)
+
+
+def storage_tolerance(offline_rise: float) -> float:
+    """The largest rise of W (/ W0) a session may show under a certified controller: max(W_TOLERANCE, offline_rise +
+    W_MARGIN), offline_rise from `offline_storage_rise` on the same plant, controller, first state and length."""
+    return max(W_TOLERANCE, float(offline_rise) + W_MARGIN)
 
 
 def stamp_gaps(stamp_ns, timestep: float) -> int:
@@ -198,7 +228,8 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
     fit = convergence_fit(record.t, record.q)
 
     w = w_t = None
-    w_increase = None
+    w_increase = w_offline = None
+    w_tolerance = W_TOLERANCE
     certified = None
     verification = None
     verification_problem = None
@@ -214,9 +245,15 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
             cert = controllers.certificate(controller.params, *_plant_constants(chain))
             certified = bool(cert is not None and cert.holds)
         rows, x2 = controller_states_at_measurements(record, controllers.initial_state(controller.params))
-        w = storage_trace(controller.params, plant_arrays(chain), record.q[rows], record.v[rows], x2)
+        arrays = plant_arrays(chain)
+        w = storage_trace(controller.params, arrays, record.q[rows], record.v[rows], x2)
         w_t = record.t[rows]
         w_increase = max_storage_increase(w)
+        try:
+            w_offline = offline_storage_rise(controller.params, arrays, record.q[0], record.v[0], len(rows) - 1)
+            w_tolerance = storage_tolerance(w_offline)
+        except AnalysisError:       # the offline loop diverged (an uncertified controller): the least tolerance
+            w_offline = None
 
     zero = np.all(record.forces == 0.0, axis=1)
     computed = int(np.sum(~zero))
@@ -260,8 +297,9 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
         'verification_failures': None if verification is None else list(verification.failures),
         'verification_problem': verification_problem,
         'zero_force_ticks': int(np.sum(zero & running)), 'idle_ticks': int(np.sum(~running)),
-        'W_max_increase': w_increase, 'W_tolerance': W_TOLERANCE,
-        'W_within_tolerance': None if w_increase is None else bool(w_increase <= W_TOLERANCE),
+        'W_max_increase': w_increase, 'W_offline_rise': w_offline,
+        'W_tolerance': None if w_increase is None else w_tolerance,
+        'W_within_tolerance': None if w_increase is None else bool(w_increase <= w_tolerance),
         'W0': None if w is None else float(w[0]), 'W_final': None if w is None else float(w[-1]),
         'late_ticks': timing['late_ticks'], 'dropped_messages': int(dropped), 'messages': record.messages,
         'duration_s': float(record.t[-1] - record.t[0]), 'wall_duration_s': record.wall_duration_s,
@@ -358,9 +396,11 @@ def write_plots(analyses: list[SessionAnalysis], out: Path) -> list[str]:
         fig, ax = plt.subplots(figsize=(7, 4))
         for j, a in enumerate(analyses):
             if a.w is not None:
-                ax.plot(a.w_t, a.w / a.w[0], label=f'{_label(a, j)} (max rise {a.summary["W_max_increase"]:.2%})',
-                        lw=1)
-        ax.axhline(1.0 + W_TOLERANCE, color='red', ls=':', label=f'W0 (1 + {W_TOLERANCE:.0%}) tolerance')
+                tolerance = a.summary['W_tolerance']
+                line, = ax.plot(a.w_t, a.w / a.w[0], lw=1,
+                                label=f'{_label(a, j)} (max rise {a.summary["W_max_increase"]:.2%})')
+                ax.axhline(1.0 + tolerance, color=line.get_color(), ls=':',
+                           label=f'W0 (1 + {tolerance:.1%}): its tolerance')
         ax.set_xlabel('sim time (s)')
         ax.set_ylabel('W / W0')
         ax.legend(fontsize=7)
@@ -406,7 +446,8 @@ REPORT_ROWS = [  # (row title -- no "|", it would split the markdown table --, r
     ('commands reproduced (<= 1e-9)', 'commands_reproduced'), ('J (Q = I, R = 0.1 I)', 'J'),
     ('norm(q_final) / norm(q_0)', 'q_final_ratio'), ('convergence rate (1/s)', 'convergence_rate'), ('W0', 'W0'),
     ('W final', 'W_final'), ('W max rise / W0', 'W_max_increase'),
-    (f'W rise <= {W_TOLERANCE:.0%} of W0', 'W_within_tolerance'), ('duration (sim s)', 'duration_s'),
+    ('W max rise of the offline loop / W0', 'W_offline_rise'), ('W tolerance / W0', 'W_tolerance'),
+    ('W rise within tolerance', 'W_within_tolerance'), ('duration (sim s)', 'duration_s'),
     ('wall duration (s)', 'wall_duration_s'), ('messages', 'messages'), ('measurements', 'measurements'),
     ('commands', 'commands'), ('dropped messages', 'dropped_messages'),
     ('skipped messages (inconsistent with the session)', 'rejected_total'),
@@ -437,9 +478,11 @@ def report_markdown(analyses: list[SessionAnalysis], plots: list[str]) -> str:
               '(x = (q, qdot), Q = I, R = 0.1 I).',
               '* W = H1 + H2 - q^T C2 is recomputed from the recorded plant and controller states with the controller '
               'file. "W max rise" is max_j (W_j - min_{i<=j} W_i) / W0. For a certified controller W cannot grow in '
-              f'continuous time; MuJoCo\'s semi-implicit Euler makes the sampled W oscillate by a few % of W0 '
-              f'(docs/model.md §7.5), so a rise above {W_TOLERANCE:.0%} of W0 is flagged as growth beyond integration '
-              'error.',
+              'continuous time, but the plant integrator\'s sampled W can (docs/model.md §7.6). "W max rise of the '
+              'offline loop" is the same rise along the loop simulated without ROS (closed_loop.rollout) from the '
+              'first recorded state over as many steps; the tolerance is the larger of '
+              f'{W_TOLERANCE:.0%} of W0 and that rise + {W_MARGIN:.1%} of W0. A larger rise is flagged as energy '
+              'entering the loop from outside the guarantee.',
               f'* Late tick: a tick period longer than {LATE_FACTOR} x nominal (the controller step in realtime mode, '
               'the median period in lockstep mode). Latency: controller publish time - publish time of the measurement '
               'it answered (source timestamps). Dropped: measurement stamp gaps + missing commands + missing '
@@ -475,7 +518,8 @@ def write_report(analyses: list[SessionAnalysis], out) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(analyses, out)
-    document = {'w_tolerance': W_TOLERANCE, 'late_factor': LATE_FACTOR, 'q_weight': Q_WEIGHT, 'r_weight': R_WEIGHT,
+    document = {'w_tolerance_least': W_TOLERANCE, 'w_margin': W_MARGIN, 'late_factor': LATE_FACTOR,
+                'q_weight': Q_WEIGHT, 'r_weight': R_WEIGHT,
                 'sessions': [a.summary for a in analyses], 'plots': plots}
     (out / 'report.json').write_text(json.dumps(document, indent=2, allow_nan=True) + '\n')
     (out / 'report.md').write_text(report_markdown(analyses, plots))

@@ -5,7 +5,6 @@ from ninode_ros._lazy import lazy_exports
 
 __all__, __getattr__, __dir__ = lazy_exports(__name__, {
     'TrainConfig': 'engine', 'train': 'engine', 'train_population': 'engine', 'evaluate': 'engine',
-    'simulate': 'closed_loop', 'rollout': 'closed_loop',
     'Plan': 'experiment', 'run_experiment': 'experiment',
     'fine_tune_from_sessions': 'offline', 'OfflineTrainingError': 'offline',
     'identify_sessions': 'identification', 'identify_chain': 'identification',

@@ -43,8 +43,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from ninode_ros.model import certificate, controllers, ninode, objective
-from ninode_ros.training import closed_loop
+from ninode_ros.model import certificate, closed_loop, controllers, ninode, objective
 from plant_sim.batches import member_axes
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 

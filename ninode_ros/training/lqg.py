@@ -36,9 +36,9 @@ import numpy as np
 import scipy.linalg
 
 from ninode_ros.model import objective
+from ninode_ros.model.closed_loop import simulate
 from ninode_ros.model.objective import Trajectory
 from ninode_ros.training import lqr
-from ninode_ros.training.closed_loop import simulate
 
 DEFAULT_PROCESS_NOISE = 1.0
 DEFAULT_MEASUREMENT_NOISE = 1e-4

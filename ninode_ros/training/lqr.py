@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from ninode_ros.model.closed_loop import simulate
 from ninode_ros.model.objective import Trajectory
-from ninode_ros.training.closed_loop import simulate
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_step
 
 

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ninode_ros.model.closed_loop import open_loop_trajectory
 from ninode_ros.model.objective import cost
-from ninode_ros.training.closed_loop import open_loop_trajectory
 from ninode_ros.training.lqr import lqr_rollout_jit, solve_lqr
 from plant_sim.dynamics import diagonal_masses
 

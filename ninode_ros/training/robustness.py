@@ -32,7 +32,7 @@ import numpy as np
 from ninode_ros.model import certificate as certificate_module
 from ninode_ros.model import objective
 from ninode_ros.model.certified_loop import lyapunov
-from ninode_ros.training.closed_loop import imperfect_rollout_jit, rollout
+from ninode_ros.model.closed_loop import imperfect_rollout_jit, rollout
 from plant_sim import imperfections as imp
 from plant_sim.batches import member_axes, stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness

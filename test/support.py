@@ -133,10 +133,13 @@ def generated_controller(folder: Path, kind: str) -> Path:
 
 
 # -------------------------------------------------------------------------------------------------- node processes
-def start_plant(ros_env, params_file, *overrides):
+def start_plant(ros_env, params_file, *overrides, remaps=()):
+    """The plant node with these `-p` overrides and `-r` remaps (name:=new_name)."""
     cmd = [str(node_executable('plant', env=ros_env)), '--ros-args', '--params-file', str(params_file)]
     for o in overrides:
         cmd += ['-p', o]
+    for remap in remaps:
+        cmd += ['-r', remap]
     return subprocess.Popen(cmd, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 

@@ -12,9 +12,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool
 
 from ninode_ros.files.controller_file import save_controller
-from ninode_ros.interface import PLANT_REPORT_TOPIC
+from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, PLANT_REPORT_TOPIC, SET_PAUSE_SERVICE
 from ninode_ros.model import controllers
 from ninode_ros.ros.env import Participant, stop_process
 from plant_sim.chain import load_chain
@@ -24,6 +26,7 @@ from plant_sim.plant_report import PlantReport
 from support import (
     PROCESS_TIMEOUT,
     QOS,
+    REPORT_QOS,
     offline,
     plant_summary,
     stamp_ns,
@@ -33,7 +36,7 @@ from support import (
     summary_of,
 )
 
-N_STEPS = 600      # ~1.5 s of lockstep each: the two runs overlap although the controllers start apart
+N_STEPS = 600      # ~0.5-1.5 s of lockstep each; both plants start paused and are resumed together
 INITIAL = {'a': None, 'b': [-1.0, 0.5, 2.0]}      # session b: another initial state (same plant hash)
 
 
@@ -65,13 +68,25 @@ def test_two_sessions_share_a_domain_without_crosstalk(ros_env, tmp_path, plant_
         states = {'a': [], 'b': [], 'other': []}
         probe.node.create_subscription(
             JointState, '/joint_states', lambda m: states.get(m.header.frame_id, states['other']).append(m), QOS)
+        ready = set()
+        probe.node.create_subscription(String, CONTROLLER_REPORT_TOPIC,
+                                       lambda m: ready.add(json.loads(m.data)['session_id']), REPORT_QOS)
         recorder = start_recorder(ros_env, tmp_path, output, 'session_id:=a')
         ctrls = {sid: start_controller(ros_env, controller_file, 'mode:=lockstep', f'session_id:={sid}',
                                        plant=plant_params) for sid in INITIAL}
+        # both plants start paused (each its own set_pause service) and step only once both controllers are ready:
+        # the two runs overlap however far apart the controllers become ready, so each side sees the other's messages
         plants = {sid: start_plant(ros_env, plant_params, 'mode:=lockstep', f'max_steps:={N_STEPS}',
-                                   f'session_id:={sid}',
-                                   *([f'chain.initial_positions:={q0}'] if q0 else [])) for sid, q0 in INITIAL.items()}
+                                   f'session_id:={sid}', 'start_paused:=true',
+                                   *([f'chain.initial_positions:={q0}'] if q0 else []),
+                                   remaps=[f'{SET_PAUSE_SERVICE}:=/plant_{sid}/set_pause'])
+                  for sid, q0 in INITIAL.items()}
         try:
+            probe.wait_for(lambda: ready >= set(INITIAL) or any(p.poll() is not None for p in (*ctrls.values(),
+                                                                                               *plants.values())),
+                           240, 'both controllers ready')
+            for sid in INITIAL:
+                assert probe.call(SetBool, f'/plant_{sid}/set_pause', SetBool.Request(data=False)).success, sid
             probe.wait_for(lambda: all(p.poll() is not None for p in plants.values())
                            or any(c.poll() is not None for c in ctrls.values()), 240, 'both lockstep runs')
             assert [p.wait(30) for p in plants.values()] == [0, 0], [p.stdout.read() for p in plants.values()]

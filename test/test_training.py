@@ -8,8 +8,10 @@ from ninode_ros.files import controller_file
 from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import engine
+from ninode_ros.training.job import evaluation_metadata
+from plant_sim.plant_file import load_plant
 
-from support import ARRAYS, CHAIN, ETA, leaves_equal
+from support import ARRAYS, CHAIN, ETA, PARAMS, leaves_equal
 
 SHORT = dict(horizon=400, warmup_steps=2, learning_rate=0.05)
 
@@ -95,6 +97,30 @@ def test_ninode_train_command_writes_a_certified_parameter_file(tmp_path, plant_
     assert cli.main(argv + ['--out', str(again), '--resume']) == 0
     assert controller_file.content_hash(controller_file.load_controller(again)[0]) == metadata['content_hash']
     assert controllers.certificate(params, ETA).holds
+
+
+def test_an_evaluation_that_diverged_is_one_line_not_a_non_finite_number():
+    assert evaluation_metadata(2.0, 1e-3) == {'J': 2.0, 'q_final_ratio': 1e-3}
+    assert evaluation_metadata([2.0, 3.0], [1e-3, 2e-3]) == {'J': [2.0, 3.0], 'q_final_ratio': [1e-3, 2e-3]}
+    assert evaluation_metadata([2.0, np.inf], [1e-3, np.nan]) == {
+        'evaluation': 'diverged: J = [2.0, inf], |q(T)|/|q0| = [0.001, nan]'}
+    assert evaluation_metadata(np.nan, 1.0) == {'evaluation': 'diverged: J = nan, |q(T)|/|q0| = 1.0'}
+
+
+@pytest.mark.slow
+def test_ninode_train_whose_loop_diverges_still_writes_the_controller(tmp_path, capsys):
+    """From 8x the arm's initial swing MuJoCo's Euler step diverges at h = 2 ms under a barely trained controller:
+    `ninode train` used to end with "metadata.J: nan is not finite" and lose the training; now the file is written,
+    certified, and says what diverged."""
+    out = tmp_path / 'arm.yaml'
+    arm = load_plant(PARAMS / 'plant_arm_3link.yaml')
+    argv = ['train', '--plant', str(PARAMS / 'plant_arm_3link.yaml'), '--kind', 'linear_ni', '--r', '8',
+            '--steps', '1', '--horizon', '500', '--quiet', '--out', str(out)]
+    assert cli.main(argv) == 0
+    params, metadata = controller_file.load_controller(out, plant=arm)
+    assert metadata['certificate'].holds and 'J' not in metadata['extra']
+    assert metadata['extra']['evaluation'].startswith('diverged: J = [')
+    assert 'wrote' in capsys.readouterr().out
 
 
 def test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length():

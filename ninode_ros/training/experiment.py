@@ -43,6 +43,7 @@ from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
 from ninode_ros.training import engine, lqg, lqr, open_loop
+from ninode_ros.training.job import evaluation_metadata
 from plant_sim.chain import ChainDescription, PlantDescriptionError, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
@@ -252,16 +253,6 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     timings['total_seconds'] = time.perf_counter() - started
     write_outputs(out_dir, rows, timings, plan, chain, trajectories, direction)
     return rows
-
-
-def evaluation_metadata(j, ratio) -> dict:
-    """What a trained controller's file records about its evaluation at its r: J and q_final_ratio when both are
-    finite; otherwise (every initialisation's loop diverged from this r: the plant's integrator can, far from the
-    origin, even under a certified controller) a line saying so, so that the file is still written and the run goes
-    on (a controller file holds only finite numbers)."""
-    if np.isfinite(j) and np.isfinite(ratio):
-        return {'J': float(j), 'q_final_ratio': float(ratio)}
-    return {'evaluation': f'diverged: J = {float(j)}, |q(T)|/|q0| = {float(ratio)} from this r'}
 
 
 def train_members(initial, arrays, states, config, progress: bool, description: str):

@@ -96,6 +96,21 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
                      seconds, resumed)
 
 
+def evaluation_metadata(j, ratio) -> dict:
+    """What a trained controller's file records about its evaluation: J and q_final_ratio (a number, or a list with
+    one entry per initial state) when every value is finite; otherwise (a loop diverged: the plant's integrator can,
+    far from the origin, even under a certified controller) one line saying which values, so that the file is still
+    written and the training is not lost (a controller file holds only finite numbers)."""
+    scalar = np.ndim(j) == 0
+    j_values, ratio_values = (np.ravel(np.asarray(values, float)) for values in (j, ratio))
+    if np.all(np.isfinite(j_values)) and np.all(np.isfinite(ratio_values)):
+        if scalar:
+            return {'J': float(j_values[0]), 'q_final_ratio': float(ratio_values[0])}
+        return {'J': j_values.tolist(), 'q_final_ratio': ratio_values.tolist()}
+    j_shown, ratio_shown = ((float(v[0]) if scalar else v.tolist()) for v in (j_values, ratio_values))
+    return {'evaluation': f'diverged: J = {j_shown}, |q(T)|/|q0| = {ratio_shown}'}
+
+
 def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, family_file=None) -> dict:
     """What a trained controller's file records about its training (controller_file metadata values); family_file:
     the family file's name as the user gave it."""
@@ -106,7 +121,7 @@ def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, fa
                 'best_step': int(result.history['best_step']),
                 'initial_positions': [float(x) for x in np.ravel(job.q0s)],
                 'initial_velocities': [float(x) for x in np.ravel(job.v0s)],
-                'J': [float(j) for j in result.J], 'q_final_ratio': [float(r) for r in result.q_final_ratio]}
+                **evaluation_metadata(result.J, result.q_final_ratio)}
     if job.family is not None:
         metadata.update({'family': str(family_file or job.family.plant_file), 'family_batch': int(job.family_batch),
                          'family_cvar': float(config.member_cvar),

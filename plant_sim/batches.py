@@ -3,9 +3,10 @@
 `stacked_plants(members)` stacks the plant arrays (plant_sim.dynamics.plant_arrays) of members of one plant family:
 every array that can differ between members gets a leading member axis; the timestep (and an MJCF tree's static
 structure) must be the same for all and stays unbatched. `member_axes(plants)` is the `in_axes` of jax.vmap over
-such a batch, or None when `plants` is one plant, not a batch. For an MJCF batch the certificate constants (eta, K)
-of the stacked pytree are the smallest eta and NaN for K: they are read per member (plant_sim.dynamics.plant_eta on
-the members themselves), never from a batch.
+such a batch, or None when `plants` is one plant, not a batch. `with_first_member(plant, batch)` puts one more plant
+in front of a batch (training puts the nominal plant there, engine.family_batch). For an MJCF batch the certificate
+constants (eta, K) of the stacked pytree are the smallest eta and NaN for K: they are read per member
+(plant_sim.dynamics.plant_eta on the members themselves), never from a batch.
 """
 from __future__ import annotations
 
@@ -37,6 +38,24 @@ def stacked_plants(members):
     tree = first._replace(**fields)
     n = first.jnt_stiffness.shape[0]
     return MjcfArrays(tree, min(float(a.eta) for a in arrays), np.full((n, n), np.nan), timesteps.pop())
+
+
+def with_first_member(first, batch):
+    """The batch `batch` (from stacked_plants) with the plant arrays `first` (one plant of the same kind, size,
+    timestep and tree structure) prepended as member 0; ValueError otherwise."""
+    if float(first.timestep) != float(batch.timestep):
+        raise ValueError(f'with_first_member: timestep {float(first.timestep)} against the batch\'s '
+                         f'{float(batch.timestep)}')
+    if isinstance(batch, ChainArrays) and isinstance(first, ChainArrays):
+        return ChainArrays(*(np.concatenate([np.asarray(getattr(first, f))[None], np.asarray(getattr(batch, f))])
+                             for f in ('masses', 'k_linear', 'k_cubic', 'damping')), batch.timestep)
+    if not (isinstance(batch, MjcfArrays) and isinstance(first, MjcfArrays)) or \
+            first.tree.structure != batch.tree.structure:
+        raise ValueError('with_first_member: the plant is not of the batch\'s kind and tree structure')
+    fields = {name: np.concatenate([np.asarray(getattr(first.tree, name))[None], np.asarray(getattr(batch.tree, name))])
+              for name in batch.tree._fields if name not in ('timestep', 'structure')}
+    return MjcfArrays(batch.tree._replace(**fields), min(float(first.eta), float(batch.eta)), batch.stiffness,
+                      batch.timestep)
 
 
 def member_axes(plants):

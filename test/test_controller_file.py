@@ -22,7 +22,7 @@ from ninode_ros.files.controller_file import (
 from ninode_ros.model import controllers
 from plant_sim.chain import load_chain
 
-from support import CHAIN, ETA, SMALL, leaves_equal, randomized
+from support import CHAIN, ETA, REPO, SMALL, leaves_equal, randomized
 
 CONFIGS = {'ninode': SMALL, 'linear_ni': {}, 'ppf': {}, 'lstm': {'hidden': 8}}
 
@@ -249,3 +249,15 @@ def test_saving_refuses_non_finite_weights(tmp_path):
         save_controller(tmp_path / 'x.yaml', params)
     with pytest.raises(ControllerFileError, match='metadata.note'):
         save_controller(tmp_path / 'y.yaml', random_controller('ppf'), metadata={'note': None})
+
+
+def test_loading_a_controller_with_jax_in_float32_says_so_instead_of_a_hash_mismatch():
+    """Without configure_jax() the weights would round to float32 and the content hash would not match: the error
+    must name the cause (it used to say the file was changed after it was written)."""
+    script = ('from ninode_ros.files.controller_file import load_controller\n'
+              "load_controller('params/ninode_3mass_r1.yaml')\n")
+    result = subprocess.run([sys.executable, '-c', script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith('RuntimeError: load_controller(params/ninode_3mass_r1.yaml): JAX is in float32'), last
+    assert 'content_hash' not in result.stderr

@@ -28,9 +28,10 @@ def experiment(out, *extra):
 @pytest.mark.slow
 def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it(tmp_path):
     out = tmp_path / 'family'
-    result = experiment(out, '--workers', 2, '--stiffness-scaled')
+    result = experiment(out, '--workers', 2, '--stiffness-scaled', '--family-nominal-weight', 0.5)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((out / 'report.json').read_text())
+    assert report['plan']['nominal_weight'] == 0.5 and 'nominal plant weight 0.5' in (out / 'report.md').read_text()
     labels = list(report['controllers'])
     assert labels == ['ninode (nominal-trained, seed 0)', 'linear_ni (nominal-trained, seed 0)',
                       'ninode (family-trained, seed 0)']
@@ -39,7 +40,8 @@ def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it
     # the family-trained file is certified for every member (its softest), and `ninode certify --family` agrees
     family = load_family(FAMILY)
     family_file = out / report['controllers']['ninode (family-trained, seed 0)']['params_file']
-    load_controller(family_file, plant=weakest_member(family))
+    _, metadata = load_controller(family_file, plant=weakest_member(family))
+    assert metadata['extra']['family_nominal_weight'] == 0.5
     certify = run_cli('certify', family_file, '--family', FAMILY)
     assert certify.returncode == 0, certify.stdout + certify.stderr
 
@@ -65,7 +67,7 @@ def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it
     markdown = (out / 'report.md').read_text()
     assert '## Targets' in markdown and ('met' in markdown) and (out / 'robustness.png').stat().st_size > 10_000
 
-    again = experiment(out, '--workers', 2, '--stiffness-scaled')
+    again = experiment(out, '--workers', 2, '--stiffness-scaled', '--family-nominal-weight', 0.5)
     assert again.returncode == 0, again.stdout + again.stderr
     assert '3 trials: 3 finished earlier (kept), 0 to run' in again.stdout
     assert json.loads((out / 'report.json').read_text()) == report
@@ -79,6 +81,8 @@ def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it
     ('family', ('--family', FAMILY, '--samples', 0), '--samples 0: expected 1 to'),
     ('family', ('--family', FAMILY, '--family-batch', 10 ** 9), '--family-batch 1000000000: expected 1 to'),
     ('family', ('--family', FAMILY, '--seeds', 1, 1), 'a seed is listed twice'),
+    ('family', ('--family', FAMILY, '--family-nominal-weight', 2), '--family-nominal-weight 2.0: expected 0 to 1'),
+    ('paper', ('--family-nominal-weight', 0.5), '--family-nominal-weight is not an option of `paper`'),
     ('family', ('--family', FAMILY, '--kinds', 'lstm'), 'the kinds include ninode'),
     ('family', ('--family', PARAMS / 'plant_3mass.yaml'), 'plant_3mass.yaml'),
 ])

@@ -1,12 +1,15 @@
 """Training for a plant family (engine.FamilyTraining, `ninode train --family`): the loss over a batch of members is
 the mean (or CVaR) of each member's own loss, and the trained controller is certified for the whole family."""
+import dataclasses
+
 import numpy as np
 import pytest
 
 from ninode_ros.cli import main
-from ninode_ros.files.controller_file import load_controller
+from ninode_ros.files.controller_file import load_controller, save_controller
+from ninode_ros.model import controllers
 from ninode_ros.training import engine
-from plant_sim.batches import stacked_plants
+from plant_sim.batches import stacked_plants, with_first_member
 from plant_sim.dynamics import plant_arrays
 from plant_sim.family import load_family, sample_members
 
@@ -29,6 +32,72 @@ def test_the_batch_loss_is_the_risk_of_the_members_own_losses(cvar):
     expected = own_losses.mean() if cvar == 0.0 else np.sort(own_losses)[-2:].mean()
     assert float(loss) == pytest.approx(expected, rel=1e-12)
     np.testing.assert_allclose(np.asarray(costs), np.mean([np.asarray(c) for _, c in own], axis=0), rtol=1e-12)
+
+
+def test_a_nominal_weight_puts_the_nominal_plant_first_and_weighs_it_apart():
+    """nominal_weight = w: every batch is the nominal plant, then the drawn members; loss = w * the nominal's loss
+    + (1 - w) * the risk over the drawn members (each computed alone), J = the drawn members' mean."""
+    family = load_family(FAMILY)
+    members = sample_members(family, 3, seed=(family.seed, 5))
+    params, _ = load_controller(REPO / 'params' / 'ninode_scaled_3mass_r1.yaml')
+    config = engine.TrainConfig(horizon=200, nominal_weight=0.8, member_cvar=0.5)
+    nominal = plant_arrays(family.nominal)
+    training = engine.FamilyTraining(batch_at_step=lambda step: stacked_plants(
+        sample_members(family, 3, seed=(family.seed, step))), weakest=nominal)
+    batch = engine.family_batch(training, nominal, 5, config)
+    assert batch.masses.shape == (4, 3)
+    np.testing.assert_array_equal(batch.masses[0], nominal.masses)
+    np.testing.assert_array_equal(batch.k_linear[1:], stacked_plants(members).k_linear)
+    without = dataclasses.replace(config, nominal_weight=0.0)
+    assert engine.family_batch(training, nominal, 5, without).masses.shape[0] == 3
+    q0s, v0s, norms = np.array([[1.0, 2.0, 3.0]]), np.zeros((1, 3)), np.array([2.0])
+    loss, costs = engine.loss_and_costs(params, batch, q0s, v0s, norms, config)
+    alone = dataclasses.replace(config, nominal_weight=0.0, member_cvar=0.0)
+    nominal_loss = float(engine.loss_and_costs(params, nominal, q0s, v0s, norms, alone)[0])
+    drawn = [engine.loss_and_costs(params, plant_arrays(m), q0s, v0s, norms, alone) for m in members]
+    drawn_losses = np.array([float(member_loss) for member_loss, _ in drawn])
+    assert float(loss) == pytest.approx(0.8 * nominal_loss + 0.2 * np.sort(drawn_losses)[-2:].mean(), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(costs), np.mean([np.asarray(c) for _, c in drawn], axis=0), rtol=1e-12)
+    with pytest.raises(ValueError, match='nominal_weight'):
+        engine.TrainConfig(nominal_weight=1.5)
+    with pytest.raises(ValueError, match='timestep'):
+        with_first_member(nominal._replace(timestep=0.001), stacked_plants(members))
+
+
+def test_train_family_from_a_nominal_controller_keeps_its_architecture_and_records_where_it_started(tmp_path, capsys):
+    out = tmp_path / 'tuned.yaml'
+    start = REPO / 'params' / 'ninode_scaled_3mass_r1.yaml'
+    assert main(['train', '--family', str(FAMILY), '--kind', 'ninode', '--init', str(start), '--steps', '2',
+                 '--horizon', '200', '--lr', '0.001', '--family-batch', '2', '--family-nominal-weight', '0.8',
+                 '--out', str(out), '--quiet']) == 0
+    capsys.readouterr()
+    params, metadata = load_controller(out)
+    initial, _ = load_controller(start)
+    assert params.config == initial.config and metadata['certificate'].holds
+    extra = metadata['extra']
+    assert extra['initialised_from'].startswith(str(start)) and extra['family_nominal_weight'] == 0.8
+    assert main(['certify', str(out), '--family', str(FAMILY)]) == 0
+
+
+def test_an_initial_controller_that_cannot_start_the_training_is_refused_before_it_runs(tmp_path, capsys):
+    """--init with another kind, or a controller not certified against the plant (designed for stiffer springs):
+    one line, exit 2, nothing trained or written."""
+    stiff = controllers.init_controller('linear_ni', {'n': 3}, 0, 100.0 * 2.579)
+    save_controller(tmp_path / 'stiff.yaml', stiff)
+    assert not controllers.certificate(stiff, 2.579).holds
+    base = ['train', '--plant', str(REPO / 'params' / 'plant_3mass.yaml'), '--steps', '1', '--horizon', '10',
+            '--out', str(tmp_path / 'c.yaml'), '--quiet']
+    cases = [(['--kind', 'ppf', '--init', str(tmp_path / 'stiff.yaml')], 'is a linear_ni'),
+             (['--kind', 'linear_ni', '--init', str(tmp_path / 'stiff.yaml')], 'not certified against the plant'),
+             (['--kind', 'linear_ni', '--init', str(tmp_path / 'missing.yaml')], 'missing.yaml'),
+             (['--kind', 'ninode', '--init', str(REPO / 'params' / 'ninode_scaled_3mass_r1.yaml'), '--paper-variant'],
+              '--init keeps'),
+             (['--kind', 'ninode', '--family-nominal-weight', '0.5'], 'are for --family')]
+    for extra, message in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (extra, err)
+    assert not (tmp_path / 'c.yaml').exists()
 
 
 def test_member_risk_is_the_mean_of_the_worst_fraction():

@@ -99,6 +99,7 @@ def test_a_trial_key_changes_with_the_plant_file_content_not_its_name(tmp_path):
     ({'training': {'normaliser': 'max'}}, "normaliser = 'max'"),
     ({'training': {'sgd': 1}}, "unknown training field 'sgd'"),
     ({'training': {'member_cvar': 0.5}}, 'member_cvar: only for families'),
+    ({'training': {'nominal_weight': 0.5}}, 'nominal_weight: only for families'),
     ({'training': {'steps': []}}, 'training.steps: an empty list'),
     ({'training_per_kind': {'mpc': {}}}, 'training_per_kind: expected a mapping'),
     ({'ninode_variant': 'fast'}, "ninode_variant = 'fast'"),

@@ -26,6 +26,7 @@ from ninode_ros.sweeps.family_experiment import (
     run_family_experiment,
 )
 from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_STEPS
+from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
 from plant_sim.family import MAX_SAMPLES
 from plant_sim.plant_file import load_plant
@@ -65,11 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='held-out members the controllers are measured on (default 1000; --quick 100)')
     family.add_argument('--family-batch', type=int, default=None,
                         help='members per gradient step of the family-trained NINODE (default 8; --quick 4)')
+    family.add_argument('--family-nominal-weight', type=float, default=None,
+                        help='weight in [0, 1] of the nominal plant in every batch of the family-trained NINODE '
+                        f'(default {DEFAULT_NOMINAL_WEIGHT}; 0: the drawn members alone)')
     family.add_argument('--seeds', type=int, nargs='+', default=None,
                         help='one controller per kind and seed, each reported (default 0)')
 
 
-FAMILY_ONLY = ('family', 'samples', 'family_batch', 'seeds')
+FAMILY_ONLY = ('family', 'samples', 'family_batch', 'seeds', 'family_nominal_weight')
 NOT_FOR_FAMILY = ('plant', 'r', 'open_loop_iterations')
 
 
@@ -157,6 +161,10 @@ def run_family(args) -> int:
         if value is not None and not low <= value <= high:
             print(f'ninode experiment: error: {flag} {value}: expected {low} to {high}', file=sys.stderr)
             return 2
+    weight = args.family_nominal_weight
+    if weight is not None and not 0.0 <= weight <= 1.0:
+        print(f'ninode experiment: error: --family-nominal-weight {weight}: expected 0 to 1', file=sys.stderr)
+        return 2
     if args.kinds is not None and 'ninode' not in args.kinds:
         print(f'ninode experiment: error: --kinds {" ".join(args.kinds)}: `family` compares NINODEs, so the kinds '
               'include ninode', file=sys.stderr)
@@ -169,7 +177,7 @@ def run_family(args) -> int:
     changes = {'kinds': None if args.kinds is None else tuple(args.kinds), 'steps': args.steps,
                'horizon': args.horizon, 'family_batch': args.family_batch, 'samples': args.samples,
                'seeds': None if args.seeds is None else tuple(args.seeds),
-               'variant': 'stiffness_scaled' if args.stiffness_scaled else 'paper'}
+               'variant': 'stiffness_scaled' if args.stiffness_scaled else 'paper', 'nominal_weight': weight}
     plan = dataclasses.replace(plan, **{k: v for k, v in changes.items() if v is not None})
     try:
         run_family_experiment(args.family, args.out, plan, address=args.address, workers=local_workers(args))

@@ -15,7 +15,13 @@ certified K as the design stiffness) unless --paper-variant asks for the paper's
 step on a fresh batch of --family-batch members drawn from the family's seed and the step, the cost their mean
 (--family-cvar a: the mean of the worst fraction a), the controller designed for and certified against the family's
 weakest member (so for every member), the initial state the nominal plant's. The file records the certificate
-against that member; J is reported on the nominal plant.
+against that member; J is reported on the nominal plant. --family-nominal-weight w puts the nominal plant in every
+batch with weight w (the drawn members share 1 - w; default engine.DEFAULT_NOMINAL_WEIGHT, 0.8): a family design
+that keeps the nominal plant's performance.
+
+--init C.yaml starts from that controller's weights instead of a seeded initialisation (fine-tuning, e.g. a nominal
+design for a family); its kind must be --kind and it must be certified against the plant (or the family's weakest
+member) already: training keeps the certificate, it cannot create one.
 """
 from __future__ import annotations
 
@@ -48,8 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--family-cvar', type=float, default=0.0,
                         help='0: the mean cost over the batch (default); a in (0, 1): the mean of its worst fraction')
     parser.add_argument('--kind', choices=['ninode', 'linear_ni', 'ppf', 'lstm'], help='required unless --from-mcap')
+    parser.add_argument('--family-nominal-weight', type=float, default=None,
+                        help='weight w in [0, 1] of the nominal plant in every batch (the drawn members get 1 - w; '
+                        f'default {engine.DEFAULT_NOMINAL_WEIGHT}; 0: the drawn members alone)')
     parser.add_argument('--init', type=Path, default=None,
-                        help='with --from-mcap: the controller to start from (default: the one the first session ran)')
+                        help='the controller file to start from (fine-tuning; its kind and architecture are kept); '
+                        'with --from-mcap default: the one the first session ran')
     parser.add_argument('--r', type=float, nargs='+', default=None,
                         help='initial-state scale(s): q0 = r (1, 2, ..., n); default: the plant file\'s initial state')
     parser.add_argument('--config', default=None, help='YAML with optional `controller:` and `training:` mappings')
@@ -110,9 +120,25 @@ def run(args) -> int:
         chain = certified_plant = load_plant(args.plant)
     controller_overrides, training_overrides = load_train_config_file(args.config)
     if family is not None:
-        training_overrides = {**training_overrides, 'member_cvar': args.family_cvar}
+        weight = engine.DEFAULT_NOMINAL_WEIGHT if args.family_nominal_weight is None else args.family_nominal_weight
+        training_overrides = {**training_overrides, 'member_cvar': args.family_cvar, 'nominal_weight': weight}
+    elif args.family_nominal_weight is not None or args.family_cvar:
+        print('ninode train: --family-cvar and --family-nominal-weight are for --family', file=sys.stderr)
+        return 2
+    initial_params = None
+    if args.init is not None:
+        if controller_overrides or args.stiffness_scaled or args.paper_variant:
+            print('ninode train: --init keeps the file\'s architecture and variant: no `controller:` in --config, '
+                  'no --stiffness-scaled / --paper-variant', file=sys.stderr)
+            return 2
+        try:
+            initial_params, _ = controller_file.load_controller(args.init)
+        except (controller_file.ControllerFileError, OSError) as e:
+            print(f'ninode train: --init {args.init}: {str(e).splitlines()[0][:300]}', file=sys.stderr)
+            return 2
     try:
-        controller_overrides = {**controller_overrides, **variant_config(args, args.kind)}
+        if initial_params is None:
+            controller_overrides = {**controller_overrides, **variant_config(args, args.kind)}
     except ValueError as e:
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
@@ -127,15 +153,19 @@ def run(args) -> int:
         q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
         v0s = np.zeros_like(q0s)
     training_job = job.TrainingJob(args.kind, chain, q0s, v0s, args.seed, controller_overrides, train_values,
-                                   family, args.family_batch)
+                                   family, args.family_batch, initial_params)
     try:
         training_job.config()
+        if initial_params is not None:
+            job.check_initial_params(training_job, initial_params)
     except ValueError as e:
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
     result = job.run_job(training_job, checkpoint_dir=args.checkpoint_dir, resume=args.resume,
                          progress=not args.quiet)
     metadata = job.controller_metadata(training_job, result, 'ninode train', family_file=args.family)
+    if initial_params is not None:
+        metadata['initialised_from'] = f'{args.init} ({controller_file.content_hash(initial_params)[:12]})'
     if args.r is not None:
         metadata['r'] = [float(r) for r in args.r]
     controller_file.save_controller(args.out, result.params, plant=certified_plant, metadata=metadata)

@@ -40,6 +40,7 @@ import yaml
 from ninode_ros.interface import CONTROLLER_NODE
 from ninode_ros.model import controllers, ninode
 from ninode_ros.model.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
+from ninode_ros.model.jax_config import require_float64
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.parameter_file import MAX_FILE_BYTES, ParameterFileError, nested, read_parameters
 from plant_sim.plant_file import PlantDescription
@@ -311,8 +312,10 @@ def load_controller(path, plant: PlantDescription | None = None):
 
     Refuses (ControllerFileError naming the key) a missing or mistyped key, a weight of the wrong shape or with NaN/inf,
     a content hash or stored certificate that does not match the weights, and, when `plant` is given, a controller for
-    another n or whose certificate does not hold against the plant.
+    another n or whose certificate does not hold against the plant. RuntimeError when JAX is not in float64
+    (jax_config.configure_jax), where the weights would round.
     """
+    require_float64(f'load_controller({path})')
     section = controller_section(path)
     version = _get(section, 'format_version', 'controller', int, path)
     if version not in FAMILY_KEY:

@@ -12,6 +12,14 @@ def configure_jax() -> None:
     jax.config.update('jax_cpu_enable_async_dispatch', False)
 
 
+def require_float64(what: str) -> None:
+    """RuntimeError naming `what` unless configure_jax() (float64) is in effect: in float32 a controller's weights
+    round, and its content hash would not match (a misleading "the file was changed")."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(f'{what}: JAX is in float32; call ninode_ros.model.jax_config.configure_jax() first '
+                           '(controllers are float64)')
+
+
 def use_compilation_cache(folder) -> None:
     """Keep compiled XLA programs in `folder` (JAX's persistent cache) and reuse them in any later process with
     the same programs: a sweep's workers compile each training step once between them (a one-trial run measured 34 s

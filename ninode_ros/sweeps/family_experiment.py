@@ -26,6 +26,7 @@ from ninode_ros.files.controller_file import load_controller
 from ninode_ros.sessions.plots import plot_robustness
 from ninode_ros.sweeps.driver import SweepOutcome, run_sweep
 from ninode_ros.sweeps.spec import SweepSpec, load_spec
+from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT
 from ninode_ros.training.experiment import TRAINED_KINDS
 from ninode_ros.training.robustness import family_metrics, robustness_markdown, robustness_report, summary
 from plant_sim.family import PlantFamily, check_sample_count, load_family, sample_members
@@ -41,7 +42,8 @@ class FamilyExperimentPlan:
     """kinds: trained on the nominal plant (ninode is also trained on the family); steps, horizon: the training's
     (None: each kind's default); family_batch: members per gradient step for the family-trained NINODE; seeds: one
     controller per kind and seed (no selection among them: every one is reported); samples, duration_s: the
-    held-out evaluation; variant: the NINODE's, 'stiffness_scaled' or 'paper'."""
+    held-out evaluation; variant: the NINODE's, 'stiffness_scaled' or 'paper'; nominal_weight: the family-trained
+    NINODE's weight of the nominal plant in every batch (engine.TrainConfig.nominal_weight)."""
 
     kinds: tuple = TRAINED_KINDS
     steps: int | None = None
@@ -51,6 +53,7 @@ class FamilyExperimentPlan:
     samples: int = 1000
     duration_s: float = 10.0
     variant: str = 'stiffness_scaled'
+    nominal_weight: float = DEFAULT_NOMINAL_WEIGHT
 
 
 QUICK_FAMILY_PLAN = FamilyExperimentPlan(steps=10, horizon=1000, family_batch=4, samples=100)
@@ -65,6 +68,8 @@ def write_specs(family_file, family: PlantFamily, out_dir, plan: FamilyExperimen
     nominal = {'plants': [str(Path(family.plant_file).resolve())], 'kinds': list(plan.kinds), **common}
     trained_on_family = {'families': [str(family_file)], 'kinds': ['ninode'], 'family_batch': plan.family_batch,
                          **common}
+    if plan.nominal_weight:
+        trained_on_family['training'] = {**training, 'nominal_weight': plan.nominal_weight}
     trials = []
     for name, doc in (('spec_nominal.yaml', nominal), ('spec_family.yaml', trained_on_family)):
         path = Path(out_dir) / name
@@ -178,7 +183,8 @@ def family_markdown(report: dict, family: PlantFamily) -> str:
     lines = [f'# Nominal-trained against family-trained, on {report["samples"]} held-out members of '
              f'{report["family"]}', '',
              f'Training: {", ".join(plan["kinds"])} on the nominal plant {report["nominal_plant"]}, and ninode on the '
-             f'family ({plan["family_batch"]} members per step); steps {plan["steps"] or default}, '
+             f'family ({plan["family_batch"]} members per step, nominal plant weight {plan["nominal_weight"]:g}); '
+             f'steps {plan["steps"] or default}, '
              f'horizon {plan["horizon"] or default}, seeds {plan["seeds"]}, NINODE variant {plan["variant"]}'
              + (' (certified against eta_S and K)' if plan['variant'] == 'stiffness_scaled' else '') + '. '
              f'Evaluation: {report["duration_s"]:g} s from q0 = {report["initial_positions"]} on members drawn from '

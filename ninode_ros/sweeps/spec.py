@@ -123,6 +123,8 @@ def _train_value(path, where: str, name: str, value):
     """A TrainConfig field's value checked for its type and a sane range (the config checks the rest)."""
     if name == 'member_cvar':
         return _number(path, where, value, 0.0, 0.999)
+    if name == 'nominal_weight':
+        return _number(path, where, value, 0.0, 1.0)
     if name not in TRAIN_FIELDS:
         _fail(path, f'{where}: unknown training field {clip(repr(name), 40)}; known: {", ".join(sorted(TRAIN_FIELDS))}')
     kind = TRAIN_FIELDS[name]
@@ -185,9 +187,9 @@ def load_spec(path) -> SweepSpec:
     if not isinstance(per_kind_doc, dict) or set(per_kind_doc) - set(TRAINED_KINDS):
         _fail(where, f'training_per_kind: expected a mapping from {", ".join(TRAINED_KINDS)} to training fields')
     per_kind = {k: _training_axes(where, f'training_per_kind.{k}', v) for k, v in per_kind_doc.items()}
-    if 'member_cvar' in common or any('member_cvar' in v for v in per_kind.values()):
-        if not families:
-            _fail(where, 'training.member_cvar: only for families')
+    for family_field in ('member_cvar', 'nominal_weight'):
+        if (family_field in common or any(family_field in v for v in per_kind.values())) and not families:
+            _fail(where, f'training.{family_field}: only for families')
 
     sources = [(p, None, _plant_hash(where, 'plants', p), label) for p, label in plants]
     sources += [(None, f, _plant_hash(where, 'families', f, family=True), label) for f, label in families]

@@ -19,8 +19,11 @@ overhead-bound, so P of them cost far less than P times one. `train` is the popu
 Training for a plant family (`FamilyTraining`, `ninode train --family`): each step rolls every initial state out on
 a fresh batch of members (FamilyTraining.batch_at_step(step), plant arrays with a leading member axis, vmapped), and
 the loss is the mean over members of the member's mean normalised cost -- or, with TrainConfig.member_cvar = a in
-(0, 1), the mean over the worst fraction a of the batch (a CVaR). The normalisers are the nominal plant's. Every
-iterate is certified against the family's weakest member, which certifies it for every member (plant_sim.family).
+(0, 1), the mean over the worst fraction a of the batch (a CVaR). With TrainConfig.nominal_weight = w > 0 the
+nominal plant is put in front of every batch (member 0) and the loss is w * its loss + (1 - w) * the risk over the
+drawn members: the family's gain need not cost the nominal plant's performance. The normalisers are the nominal
+plant's. Every iterate is certified against the family's weakest member, which certifies it for every member
+(plant_sim.family).
 
 Reproducibility: the computation is deterministic (a family's batches are drawn from its seed and the step number),
 so a run is fixed by the initial params (seeded), the initial states and the TrainConfig. Checkpoints (npz: params,
@@ -44,11 +47,18 @@ import optax
 from tqdm import tqdm
 
 from ninode_ros.model import certificate, closed_loop, controllers, ninode, objective
-from plant_sim.batches import member_axes
+from plant_sim.batches import member_axes, with_first_member
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
 CHECKPOINT_NAME = 'checkpoint.npz'
+
+
+# What `ninode train --family` and `ninode experiment family` give the nominal plant unless told otherwise
+# (TrainConfig.nominal_weight): at 0.8 the family design on the 3-mass family met both targets, 0.38x the
+# nominal design's 95th-percentile J and 1.02x its J on the nominal plant (results/README.md, family_3mass); at 0 its
+# nominal J was 2.38x.
+DEFAULT_NOMINAL_WEIGHT = 0.8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +69,9 @@ class TrainConfig:
     (objective.cost);
     remat_block: rematerialise the rollout in blocks of this many steps (0: store everything); checkpoint_every:
     gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given); member_cvar: with a
-    plant family, 0 = the mean cost over the batch of members, a in (0, 1) = the mean over its worst fraction a."""
+    plant family, 0 = the mean cost over the batch of members, a in (0, 1) = the mean over its worst fraction a;
+    nominal_weight: with a plant family, the weight w in [0, 1] of the nominal plant's loss (the drawn members get
+    1 - w; module docstring)."""
 
     steps: int = 500
     learning_rate: float = 1e-2
@@ -74,6 +86,7 @@ class TrainConfig:
     remat_block: int = 0
     checkpoint_every: int = 0
     member_cvar: float = 0.0
+    nominal_weight: float = 0.0
 
     def __post_init__(self):
         if self.steps < 0 or self.horizon < 1 or self.warmup_steps < 0:
@@ -85,6 +98,8 @@ class TrainConfig:
         if not 0.0 <= self.member_cvar < 1.0:
             raise ValueError(f'train config: member_cvar = {self.member_cvar!r}; needs 0 <= member_cvar < 1 (0: the '
                              'mean over the members)')
+        if not 0.0 <= self.nominal_weight <= 1.0:
+            raise ValueError(f'train config: nominal_weight = {self.nominal_weight!r}; needs 0 <= nominal_weight <= 1')
         if self.reading not in objective.READINGS:
             raise ValueError(f'train config: reading = {self.reading!r}; allowed {list(objective.READINGS)}')
 
@@ -195,6 +210,13 @@ def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray
                                        config.reading) for q0, v0 in zip(q0s, v0s)])
 
 
+def family_batch(family, chain, step: int, config: TrainConfig):
+    """The plants of training step `step`: family.batch_at_step(step), with the nominal plant `chain` in front
+    (member 0) when config.nominal_weight > 0 (loss_and_costs weighs it apart)."""
+    batch = family.batch_at_step(step)
+    return with_first_member(chain, batch) if config.nominal_weight > 0 else batch
+
+
 class FamilyTraining(NamedTuple):
     """Training for a plant family: batch_at_step(k) -> the members of step k (plant_sim.batches.stacked_plants: a
     leading member axis, the same count every step); weakest: the family's weakest member
@@ -225,11 +247,17 @@ def member_risk(member_losses, cvar: float):
 
 def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
     """(loss, J per initial state). For a batch of members: loss = member_risk of each member's mean normalised cost,
-    J = the mean over the members."""
+    J = the mean over the members; with config.nominal_weight = w > 0 member 0 is the nominal plant (family_batch),
+    loss = w * its loss + (1 - w) * the risk over the others and J = the mean over the others."""
     costs = rollout_costs(params, chain, q0s, v0s, config)
-    if costs.ndim == 2:
+    if costs.ndim == 1:
+        return jnp.mean(costs / norms), costs
+    if config.nominal_weight == 0.0:
         return member_risk(jnp.mean(costs / norms, axis=1), config.member_cvar), jnp.mean(costs, axis=0)
-    return jnp.mean(costs / norms), costs
+    nominal, drawn = costs[0], costs[1:]                   # family_batch put the nominal plant first
+    drawn_risk = member_risk(jnp.mean(drawn / norms, axis=1), config.member_cvar) if drawn.shape[0] else 0.0
+    w = config.nominal_weight
+    return w * jnp.mean(nominal / norms) + (1.0 - w) * drawn_risk, jnp.mean(drawn, axis=0)
 
 
 class MemberState(NamedTuple):
@@ -392,7 +420,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
                initial=start_step, total=config.steps)
     for step in bar:
         scales = np.asarray(state.step_scale)
-        plants = chain if family is None else family.batch_at_step(step)
+        plants = chain if family is None else family_batch(family, chain, step, config)
         state, loss, costs, grad_norm, finite = population_step(state, plants, q0s, v0s, norms, config)
         loss, costs, grad_norm, finite = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm), np.asarray(finite)
         elapsed = seconds_before + time.perf_counter() - started
@@ -413,7 +441,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
         _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
 
     # The last iterate has not been evaluated yet: one more evaluation decides between it and the best so far.
-    plants = chain if family is None else family.batch_at_step(config.steps)
+    plants = chain if family is None else family_batch(family, chain, config.steps, config)
     final_loss, final_costs = population_loss(state.params, plants, q0s, v0s, norms, config)
     better = jnp.isfinite(final_loss) & (final_loss < state.best_loss)
     best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),

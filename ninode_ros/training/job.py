@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from ninode_ros.model import controllers
-from ninode_ros.model.certificate import Certificate
+from ninode_ros.model.certificate import Certificate, describe
 from ninode_ros.training import engine
 from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
@@ -28,7 +28,9 @@ class TrainingJob:
     """kind: 'ninode' | 'linear_ni' | 'ppf' | 'lstm'; plant: the nominal plant description (J, normalisers, and the
     certificate unless family is given); q0s, v0s: (B, n) initial states, one controller trained on all of them;
     controller_overrides: merged over engine.DEFAULT_CONTROLLER_CONFIGS[kind]; train_values: merged over
-    engine.DEFAULT_TRAIN_CONFIGS[kind]; family: train on family_batch members per step (engine.FamilyTraining)."""
+    engine.DEFAULT_TRAIN_CONFIGS[kind]; family: train on family_batch members per step (engine.FamilyTraining);
+    initial_params: start from these weights (a controller of this kind, certified against certified_plant) instead
+    of a seeded initialisation; controller_overrides and seed are then unused."""
 
     kind: str
     plant: object
@@ -39,6 +41,7 @@ class TrainingJob:
     train_values: dict = dataclasses.field(default_factory=dict)
     family: PlantFamily | None = None
     family_batch: int = 8
+    initial_params: controllers.ControllerParams | None = None
 
     @property
     def certified_plant(self):
@@ -66,6 +69,19 @@ class JobResult:
     resumed_from_step: int
 
 
+def check_initial_params(job: TrainingJob, params) -> None:
+    """ValueError (one line) unless `params` can start `job`: its kind and size, and for a certified kind a
+    certificate against job.certified_plant (training keeps it; one that does not hold would fail only at the end)."""
+    if params.kind != job.kind or params.config.n != job.plant.n:
+        raise ValueError(f'the initial controller is a {params.kind} for n = {params.config.n}; this training is a '
+                         f'{job.kind} for n = {job.plant.n}')
+    certified = job.certified_plant
+    cert = controllers.certificate(params, plant_eta(certified), plant_stiffness(certified))
+    if cert is not None and not cert.holds:
+        where = 'the family\'s weakest member' if job.family is not None else 'the plant'
+        raise ValueError(f'the initial controller is not certified against {where}: {describe(cert)}')
+
+
 def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progress: bool = True,
             description: str | None = None) -> JobResult:
     """Train job's controller. Guarantees: the same job gives the same params bit for bit, fresh or resumed from any
@@ -73,9 +89,13 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
     CertificateError otherwise). ValueError naming the field for a bad training value."""
     config = job.config()
     certified = job.certified_plant
-    controller_config = engine.controller_config(job.kind, job.plant.n, job.controller_overrides)
-    params = engine.initial_controller(job.kind, controller_config, job.seed, plant_eta(certified),
-                                       stiffness=plant_stiffness(certified))
+    params = job.initial_params
+    if params is None:
+        controller_config = engine.controller_config(job.kind, job.plant.n, job.controller_overrides)
+        params = engine.initial_controller(job.kind, controller_config, job.seed, plant_eta(certified),
+                                           stiffness=plant_stiffness(certified))
+    else:
+        check_initial_params(job, params)
     arrays = plant_arrays(job.plant)
     family_training = None
     if job.family is not None:
@@ -125,5 +145,6 @@ def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, fa
     if job.family is not None:
         metadata.update({'family': str(family_file or job.family.plant_file), 'family_batch': int(job.family_batch),
                          'family_cvar': float(config.member_cvar),
+                         'family_nominal_weight': float(config.nominal_weight),
                          'certified_against': 'weakest member of the family'})
     return metadata

@@ -3,8 +3,9 @@
 `stacked_plants(members)` stacks the plant arrays (plant_sim.dynamics.plant_arrays) of members of one plant family:
 every array that can differ between members gets a leading member axis; the timestep (and an MJCF tree's static
 structure) must be the same for all and stays unbatched. `member_axes(plants)` is the `in_axes` of jax.vmap over
-such a batch, or None when `plants` is one plant, not a batch. `with_first_member(plant, batch)` puts one more plant
-in front of a batch (training puts the nominal plant there, engine.family_batch). For an MJCF batch the certificate
+such a batch, or None when `plants` is one plant, not a batch. A member may also be given as its plant arrays
+already (training puts the nominal plant's arrays in front of the drawn members, engine.family_batch). For an MJCF batch
+the certificate
 constants (eta, K) of the stacked pytree are the smallest eta and NaN for K: they are read per member
 (plant_sim.dynamics.plant_eta on the members themselves), never from a batch.
 """
@@ -18,11 +19,14 @@ CHAIN_MEMBER_AXES = ChainArrays(0, 0, 0, 0, None)
 
 
 def stacked_plants(members):
-    """The members (ChainDescriptions, MjcfDescriptions or family.MjcfMembers of one size, timestep and, for MJCF,
-    one tree structure) as one ChainArrays / MjcfArrays with a leading member axis; ValueError otherwise."""
+    """The members (ChainDescriptions, MjcfDescriptions, family.MjcfMembers or their plant arrays, of one size,
+    timestep and, for MJCF, one tree structure) as one ChainArrays / MjcfArrays with a leading member axis, in the
+    order given; ValueError otherwise (a mix of chain and MJCF members included)."""
     if not members:
         raise ValueError('stacked_plants: no members')
-    arrays = [plant_arrays(m) for m in members]
+    arrays = [m if isinstance(m, (ChainArrays, MjcfArrays)) else plant_arrays(m) for m in members]
+    if len({type(a) for a in arrays}) != 1:
+        raise ValueError('stacked_plants: the members mix chain and MJCF plants')
     timesteps = {float(a.timestep) for a in arrays}
     if len(timesteps) != 1:
         raise ValueError(f'stacked_plants: the members have different timesteps {sorted(timesteps)}')
@@ -38,24 +42,6 @@ def stacked_plants(members):
     tree = first._replace(**fields)
     n = first.jnt_stiffness.shape[0]
     return MjcfArrays(tree, min(float(a.eta) for a in arrays), np.full((n, n), np.nan), timesteps.pop())
-
-
-def with_first_member(first, batch):
-    """The batch `batch` (from stacked_plants) with the plant arrays `first` (one plant of the same kind, size,
-    timestep and tree structure) prepended as member 0; ValueError otherwise."""
-    if float(first.timestep) != float(batch.timestep):
-        raise ValueError(f'with_first_member: timestep {float(first.timestep)} against the batch\'s '
-                         f'{float(batch.timestep)}')
-    if isinstance(batch, ChainArrays) and isinstance(first, ChainArrays):
-        return ChainArrays(*(np.concatenate([np.asarray(getattr(first, f))[None], np.asarray(getattr(batch, f))])
-                             for f in ('masses', 'k_linear', 'k_cubic', 'damping')), batch.timestep)
-    if not (isinstance(batch, MjcfArrays) and isinstance(first, MjcfArrays)) or \
-            first.tree.structure != batch.tree.structure:
-        raise ValueError('with_first_member: the plant is not of the batch\'s kind and tree structure')
-    fields = {name: np.concatenate([np.asarray(getattr(first.tree, name))[None], np.asarray(getattr(batch.tree, name))])
-              for name in batch.tree._fields if name not in ('timestep', 'structure')}
-    return MjcfArrays(batch.tree._replace(**fields), min(float(first.eta), float(batch.eta)), batch.stiffness,
-                      batch.timestep)
 
 
 def member_axes(plants):

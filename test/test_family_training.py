@@ -9,7 +9,7 @@ from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller, save_controller
 from ninode_ros.model import controllers
 from ninode_ros.training import engine
-from plant_sim.batches import stacked_plants, with_first_member
+from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays
 from plant_sim.family import load_family, sample_members
 
@@ -42,8 +42,8 @@ def test_a_nominal_weight_puts_the_nominal_plant_first_and_weighs_it_apart():
     params, _ = load_controller(REPO / 'params' / 'ninode_scaled_3mass_r1.yaml')
     config = engine.TrainConfig(horizon=200, nominal_weight=0.8, member_cvar=0.5)
     nominal = plant_arrays(family.nominal)
-    training = engine.FamilyTraining(batch_at_step=lambda step: stacked_plants(
-        sample_members(family, 3, seed=(family.seed, step))), weakest=nominal)
+    training = engine.FamilyTraining(members_at_step=lambda step: sample_members(family, 3, seed=(family.seed, step)),
+                                     weakest=nominal)
     batch = engine.family_batch(training, nominal, 5, config)
     assert batch.masses.shape == (4, 3)
     np.testing.assert_array_equal(batch.masses[0], nominal.masses)
@@ -61,7 +61,7 @@ def test_a_nominal_weight_puts_the_nominal_plant_first_and_weighs_it_apart():
     with pytest.raises(ValueError, match='nominal_weight'):
         engine.TrainConfig(nominal_weight=1.5)
     with pytest.raises(ValueError, match='timestep'):
-        with_first_member(nominal._replace(timestep=0.001), stacked_plants(members))
+        stacked_plants([nominal._replace(timestep=0.001)] + members)
 
 
 def test_train_family_from_a_nominal_controller_keeps_its_architecture_and_records_where_it_started(tmp_path, capsys):

@@ -102,6 +102,12 @@ def test_the_vmapped_members_are_each_members_own_rollout():
     members = sample_members(family, 3)
     batch = stacked_plants(members)
     assert member_axes(batch) is not None and member_axes(plant_arrays(members[0])) is None
+    nominal = plant_arrays(family.nominal)
+    given_as_arrays = stacked_plants([nominal] + members[1:])            # training's nominal-first batch
+    np.testing.assert_array_equal(given_as_arrays.tree.jnt_stiffness[1:], batch.tree.jnt_stiffness[1:])
+    np.testing.assert_array_equal(given_as_arrays.tree.jnt_stiffness[0], nominal.tree.jnt_stiffness)
+    with pytest.raises(ValueError, match='mix chain and MJCF'):
+        stacked_plants([load_family(REPO / 'params' / 'family_3mass.yaml').nominal] + members)
     q0, v0 = np.array(family.nominal.initial_positions) * 0.2, np.zeros(3)
     metrics = family_metrics(params, members, q0, v0, 1000)
     for k, member in enumerate(members):

@@ -1,4 +1,6 @@
 """Training: it lowers J, members of a population are independent, checkpoint/resume is exact, `ninode train` works."""
+import re
+
 import jax
 import numpy as np
 import pytest
@@ -136,3 +138,30 @@ def test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length():
         assert history['step_scale'][k + 1] == 0.5 * history['step_scale'][k]
     assert np.isfinite(history['best_loss']) and history['best_loss'] < history['loss'][0]
     assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(trained))
+
+
+@pytest.mark.parametrize('kind,controller,match', [
+    ('ninode', '{hidden_width: 8}', r'unknown field\(s\) \[.hidden_width.\]'),
+    ('ninode', '{m: 10000000000}', r'config\.m = 10000000000: at most 100000'),
+    ('ninode', '{m: 50000}', r'weights, at most 2000000'),
+    ('ninode', '{jr_hidden: [3000, 3000]}', r'weights, at most 2000000'),
+    ('ninode', '{depth: 100000}', r'depth = 100000 must be in 1\.\.32'),
+    ('ninode', '{dg_iterations: 5000, integrator: discrete_gradient}', r'dg_iterations = 5000 must be in 1\.\.200'),
+    ('ninode', '{widths: [' + ', '.join(['4'] * 40) + ']}', r'widths: 40 layers, at most 32'),
+    ('lstm', '{hidden: 100000}', r'weights, at most 2000000'),
+    ('linear_ni', '{m: 1.5}', r'config\.m: expected an integer'),
+])
+def test_ninode_train_refuses_an_absurd_controller_config_in_one_line(tmp_path, plant_params, capsys, kind,
+                                                                        controller, match):
+    """A `controller:` section that would exhaust memory, unroll a graph for hours or is malformed: exit 2 and one
+    line naming the field, before any training (nothing is written)."""
+    config = tmp_path / 'config.yaml'
+    config.write_text(f'controller: {controller}\n')
+    out = tmp_path / 'c.yaml'
+    argv = ['train', '--plant', str(plant_params), '--kind', kind, '--steps', '1', '--config', str(config),
+            '--out', str(out), '--quiet']
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith('ninode train: ')
+    assert re.search(match, err), err
+    assert not out.exists()

@@ -155,14 +155,11 @@ def run(args) -> int:
     training_job = job.TrainingJob(args.kind, chain, q0s, v0s, args.seed, controller_overrides, train_values,
                                    family, args.family_batch, initial_params)
     try:
-        training_job.config()
-        if initial_params is not None:
-            job.check_initial_params(training_job, initial_params)
-    except ValueError as e:
+        result = job.run_job(training_job, checkpoint_dir=args.checkpoint_dir, resume=args.resume,
+                             progress=not args.quiet)
+    except job.JobError as e:                  # raised before any training: a bad value or initial controller
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
-    result = job.run_job(training_job, checkpoint_dir=args.checkpoint_dir, resume=args.resume,
-                         progress=not args.quiet)
     metadata = job.controller_metadata(training_job, result, 'ninode train', family_file=args.family)
     if initial_params is not None:
         metadata['initialised_from'] = f'{args.init} ({controller_file.content_hash(initial_params)[:12]})'

@@ -16,6 +16,9 @@ from ninode_ros.model import monlipnet
 from ninode_ros.model.cayley import init_orthogonal, orthogonal_matrix
 
 
+MAX_DEPTH = 32
+
+
 @dataclasses.dataclass(frozen=True)
 class BiLipConfig:
     """dim m, MonLipNet sub-layer widths (shared by every MonLip layer), depth D (number of MonLip layers),
@@ -30,8 +33,8 @@ class BiLipConfig:
 
     def __post_init__(self):
         object.__setattr__(self, 'widths', tuple(int(w) for w in self.widths))
-        if self.depth < 1:
-            raise ValueError(f'bilipnet: depth = {self.depth} must be >= 1')
+        if not 1 <= self.depth <= MAX_DEPTH:
+            raise ValueError(f'bilipnet: depth = {self.depth} must be in 1..{MAX_DEPTH} (each layer is unrolled)')
         if not (math.isfinite(self.lower) and math.isfinite(self.upper) and 0.0 < self.lower < self.upper):
             raise ValueError(f'bilipnet: bounds lower = {self.lower}, upper = {self.upper} must satisfy '
                              '0 < lower < upper')

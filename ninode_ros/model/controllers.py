@@ -26,6 +26,11 @@ FAMILIES = {'ninode': ninode, 'linear_ni': linear_ni, 'ppf': ppf, 'lstm': lstm}
 CONFIG_TYPES = {'ninode': ninode.NinodeConfig, 'linear_ni': linear_ni.LinearNIConfig, 'ppf': ppf.PPFConfig,
                 'lstm': lstm.LSTMConfig}
 KINDS = tuple(FAMILIES)
+# Bounds on a config's sizes, so that a finite but absurd value in a file or --config is refused with one line
+# instead of exhausting memory or unrolling a graph for hours (the paper's NINODE has 4 643 weights).
+MAX_CONFIG_INTEGER = 100_000          # any integer field (sizes, counts)
+MAX_CONFIG_LIST = 32                  # the length of a list of layer widths (each entry is a layer, unrolled)
+MAX_CONTROLLER_WEIGHTS = 2_000_000    # the number of weights the config implies (counted without allocating them)
 
 
 class _KindConfigPytree:
@@ -101,6 +106,8 @@ def _convert(kind: str, name: str, value, annotation, strict: bool):
         element = typing.get_args(annotation)[0]
         if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
             raise ValueError(f'{where}: expected a list, got {value!r}')
+        if element is int and len(value) > MAX_CONFIG_LIST:
+            raise ValueError(f'{where}: {len(value)} layers, at most {MAX_CONFIG_LIST}')
         return tuple(_convert(kind, f'{name}[{i}]', v, element, strict) for i, v in enumerate(value))
     if annotation is bool:
         if not isinstance(value, bool):
@@ -109,6 +116,8 @@ def _convert(kind: str, name: str, value, annotation, strict: bool):
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f'{where}: expected an integer, got {value!r}')
+        if value > MAX_CONFIG_INTEGER:
+            raise ValueError(f'{where} = {value}: at most {MAX_CONFIG_INTEGER}')
         return value
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (float, int)) or (strict and not isinstance(value, float)):
@@ -166,7 +175,19 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffne
     if missing:
         raise ValueError(f'{kind} config: missing field(s) {missing}')
     converted = {name: _convert(kind, name, value, hints[name], strict) for name, value in values.items()}
-    return cls(**converted)
+    config = cls(**converted)
+    weights = weight_count(kind, config)
+    if weights > MAX_CONTROLLER_WEIGHTS:
+        raise ValueError(f'{kind} config: {weights} weights, at most {MAX_CONTROLLER_WEIGHTS} (smaller m, widths or '
+                         'hidden sizes)')
+    return config
+
+
+def weight_count(kind: str, config) -> int:
+    """The number of weights a controller of this kind and config has, from the shapes init would give (traced
+    abstractly: nothing is allocated, so an absurd config costs nothing to count)."""
+    shapes = jax.eval_shape(lambda: _family(kind).init(jax.random.PRNGKey(0), config))
+    return sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(shapes))
 
 
 def init_controller(kind: str, config: dict, key, eta: float | None, stiffness=None) -> ControllerParams:

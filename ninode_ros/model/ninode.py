@@ -60,6 +60,9 @@ def check_integrator(integrator: str, kind: str, allowed=INTEGRATORS) -> None:
         raise ValueError(f'{kind} config: integrator = {integrator!r}; allowed: {list(allowed)}')
 
 
+MAX_DG_ITERATIONS = 200      # fixed-point sweeps per step of the discrete-gradient integrator (the default is 12)
+
+
 @dataclasses.dataclass(frozen=True)
 class NinodeConfig:
     """Everything that fixes the NINODE's structure and certified bounds (the weights are separate).
@@ -117,8 +120,8 @@ class NinodeConfig:
             raise ValueError(f'ninode config: z_dim = {self.z_dim} must be >= 0')
         if not 0 <= self.jr_rank <= self.m:
             raise ValueError(f'ninode config: jr_rank = {self.jr_rank} must be 0 (full) or in 1..m = {self.m}')
-        if self.dg_iterations < 1:
-            raise ValueError(f'ninode config: dg_iterations = {self.dg_iterations} must be >= 1')
+        if not 1 <= self.dg_iterations <= MAX_DG_ITERATIONS:
+            raise ValueError(f'ninode config: dg_iterations = {self.dg_iterations} must be in 1..{MAX_DG_ITERATIONS}')
         check_integrator(self.integrator, 'ninode')
         activation_function(self.activation)
         self.g_config(), self.c_config(), self.jr_config()   # validate the sub-network shapes

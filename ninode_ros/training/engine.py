@@ -17,7 +17,7 @@ optimiser state and clipping) in one vmapped computation: on a CPU the per-step 
 overhead-bound, so P of them cost far less than P times one. `train` is the population of one.
 
 Training for a plant family (`FamilyTraining`, `ninode train --family`): each step rolls every initial state out on
-a fresh batch of members (FamilyTraining.batch_at_step(step), plant arrays with a leading member axis, vmapped), and
+a fresh batch of members (FamilyTraining.members_at_step(step), stacked with a leading member axis, vmapped), and
 the loss is the mean over members of the member's mean normalised cost -- or, with TrainConfig.member_cvar = a in
 (0, 1), the mean over the worst fraction a of the batch (a CVaR). With TrainConfig.nominal_weight = w > 0 the
 nominal plant is put in front of every batch (member 0) and the loss is w * its loss + (1 - w) * the risk over the
@@ -47,7 +47,7 @@ import optax
 from tqdm import tqdm
 
 from ninode_ros.model import certificate, closed_loop, controllers, ninode, objective
-from plant_sim.batches import member_axes, with_first_member
+from plant_sim.batches import member_axes, stacked_plants
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
@@ -211,18 +211,19 @@ def normalisers(chain: ChainArrays, q0s, v0s, config: TrainConfig) -> np.ndarray
 
 
 def family_batch(family, chain, step: int, config: TrainConfig):
-    """The plants of training step `step`: family.batch_at_step(step), with the nominal plant `chain` in front
-    (member 0) when config.nominal_weight > 0 (loss_and_costs weighs it apart)."""
-    batch = family.batch_at_step(step)
-    return with_first_member(chain, batch) if config.nominal_weight > 0 else batch
+    """The plants of training step `step` as one batch (plant_sim.batches.stacked_plants): the members
+    family.members_at_step(step), with the nominal plant `chain` in front (member 0) when config.nominal_weight > 0
+    (loss_and_costs weighs it apart)."""
+    members = list(family.members_at_step(step))
+    return stacked_plants([chain] + members if config.nominal_weight > 0 else members)
 
 
 class FamilyTraining(NamedTuple):
-    """Training for a plant family: batch_at_step(k) -> the members of step k (plant_sim.batches.stacked_plants: a
-    leading member axis, the same count every step); weakest: the family's weakest member
+    """Training for a plant family: members_at_step(k) -> the members drawn for step k (a list of plants or plant
+    arrays of one structure, the same count every step); weakest: the family's weakest member
     (plant_sim.family.weakest_member, as plant arrays), what every iterate is certified against."""
 
-    batch_at_step: object
+    members_at_step: object
     weakest: object
 
 
@@ -255,8 +256,8 @@ def loss_and_costs(params, chain, q0s, v0s, norms, config: TrainConfig):
     if config.nominal_weight == 0.0:
         return member_risk(jnp.mean(costs / norms, axis=1), config.member_cvar), jnp.mean(costs, axis=0)
     nominal, drawn = costs[0], costs[1:]                   # family_batch put the nominal plant first
-    drawn_risk = member_risk(jnp.mean(drawn / norms, axis=1), config.member_cvar) if drawn.shape[0] else 0.0
     w = config.nominal_weight
+    drawn_risk = member_risk(jnp.mean(drawn / norms, axis=1), config.member_cvar)
     return w * jnp.mean(nominal / norms) + (1.0 - w) * drawn_risk, jnp.mean(drawn, axis=0)
 
 
@@ -378,8 +379,8 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
 
     family: train on its members instead of `chain` (module docstring); `chain` is then the nominal plant (the
-    normalisers), the final evaluation runs on family.batch_at_step(config.steps) and the certificate check against
-    family.weakest.
+    normalisers), the final evaluation runs on family_batch(family, chain, config.steps, config) and the
+    certificate check against family.weakest.
 
     stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
     interruption would; a later call with resume=True and the same arguments continues to config.steps.

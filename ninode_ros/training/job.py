@@ -18,7 +18,6 @@ import numpy as np
 from ninode_ros.model import controllers
 from ninode_ros.model.certificate import Certificate, describe
 from ninode_ros.training import engine
-from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 from plant_sim.family import PlantFamily, sample_members, weakest_member
 
@@ -53,6 +52,11 @@ class TrainingJob:
         return engine.TrainConfig.from_dict({**engine.train_config_values(self.kind), **self.train_values})
 
 
+class JobError(ValueError):
+    """A training job that cannot start (a bad training value or initial controller): one line, raised by run_job
+    before any training, so a caller can report it as bad input without catching errors from training itself."""
+
+
 @dataclasses.dataclass(frozen=True)
 class JobResult:
     """params: the best controller seen; history: engine.train_population's; J, q_final_ratio: per initial state on
@@ -70,30 +74,37 @@ class JobResult:
 
 
 def check_initial_params(job: TrainingJob, params) -> None:
-    """ValueError (one line) unless `params` can start `job`: its kind and size, and for a certified kind a
+    """JobError (one line) unless `params` can start `job`: its kind and size, and for a certified kind a
     certificate against job.certified_plant (training keeps it; one that does not hold would fail only at the end)."""
     if params.kind != job.kind or params.config.n != job.plant.n:
-        raise ValueError(f'the initial controller is a {params.kind} for n = {params.config.n}; this training is a '
+        raise JobError(f'the initial controller is a {params.kind} for n = {params.config.n}; this training is a '
                          f'{job.kind} for n = {job.plant.n}')
     certified = job.certified_plant
     cert = controllers.certificate(params, plant_eta(certified), plant_stiffness(certified))
     if cert is not None and not cert.holds:
         where = 'the family\'s weakest member' if job.family is not None else 'the plant'
-        raise ValueError(f'the initial controller is not certified against {where}: {describe(cert)}')
+        raise JobError(f'the initial controller is not certified against {where}: {describe(cert)}')
 
 
 def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progress: bool = True,
             description: str | None = None) -> JobResult:
     """Train job's controller. Guarantees: the same job gives the same params bit for bit, fresh or resumed from any
     of its checkpoints; a certified kind's result is certified against job.certified_plant (engine.train raises
-    CertificateError otherwise). ValueError naming the field for a bad training value."""
-    config = job.config()
+    CertificateError otherwise). JobError, before any training, for a bad training value (naming the field) or an
+    initial controller that cannot start the job (check_initial_params)."""
+    try:
+        config = job.config()
+    except ValueError as e:
+        raise JobError(str(e)) from e
     certified = job.certified_plant
     params = job.initial_params
     if params is None:
-        controller_config = engine.controller_config(job.kind, job.plant.n, job.controller_overrides)
-        params = engine.initial_controller(job.kind, controller_config, job.seed, plant_eta(certified),
-                                           stiffness=plant_stiffness(certified))
+        try:                                   # a bad `controller:` field surfaces here, before any training
+            controller_config = engine.controller_config(job.kind, job.plant.n, job.controller_overrides)
+            params = engine.initial_controller(job.kind, controller_config, job.seed, plant_eta(certified),
+                                               stiffness=plant_stiffness(certified))
+        except ValueError as e:
+            raise JobError(str(e)) from e
     else:
         check_initial_params(job, params)
     arrays = plant_arrays(job.plant)
@@ -101,8 +112,7 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
     if job.family is not None:
         family = job.family
         family_training = engine.FamilyTraining(
-            batch_at_step=lambda step: stacked_plants(sample_members(family, job.family_batch,
-                                                                     seed=(family.seed, step))),
+            members_at_step=lambda step: sample_members(family, job.family_batch, seed=(family.seed, step)),
             weakest=plant_arrays(certified))
     resumed = engine.checkpoint_step(checkpoint_dir) if resume and checkpoint_dir is not None else 0
     start = time.perf_counter()

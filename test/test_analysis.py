@@ -26,7 +26,7 @@ from ninode_ros.sessions.analysis import (
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import AnalysisError
 from plant_sim.chain import load_chain, paper_chain
-from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
+from plant_sim.dynamics import plant_arrays, plant_eta, plant_step, plant_stiffness
 from plant_sim.plant_file import load_plant
 
 from support import PARAMS, PLANT, rewrite
@@ -209,3 +209,35 @@ def test_a_stamp_set_back_is_flagged_and_the_rest_analysed(report, tmp_path, ame
     assert s['J'] == original['J'] and s['W_max_increase'] == original['W_max_increase']
     markdown = (out / 'report.md').read_text()
     assert 'stamps go backwards' in markdown and 'skipped' in markdown
+
+
+def test_the_offline_loop_ticks_at_the_sessions_own_controller_step():
+    """A realtime session at another rate_hz runs another loop: the offline W reference ticks the controller every
+    k plant steps (force held between ticks) or k times per plant step, and equals rollout at the plant's own step;
+    a step that is neither gives no offline reference (AnalysisError), never the plant-rate loop in its place."""
+    arm = load_plant(PARAMS / 'plant_arm_3link.yaml')
+    arrays = plant_arrays(arm)
+    params = controllers.init_controller('ninode', {'n': arm.n, **STIFFNESS_SCALED}, 0, plant_eta(arm),
+                                         plant_stiffness(arm))
+    q0, v0, h = np.array(arm.initial_positions), np.zeros(arm.n), arm.timestep
+    same = closed_loop.rollout_at_controller_step(params, arrays, q0, v0, 60, h)
+    plain = closed_loop.rollout(params, arrays, q0, v0, 60)
+    np.testing.assert_array_equal(np.asarray(same.q), np.asarray(plain.q))
+    held = closed_loop.rollout_at_controller_step(params, arrays, q0, v0, 60, 3 * h)
+    forces = np.asarray(held.force)
+    np.testing.assert_array_equal(forces[1::3], forces[0::3])          # one tick, held for three plant steps
+    np.testing.assert_array_equal(forces[2::3], forces[0::3])
+    x2, q, v, expected = controllers.initial_state(params), q0, v0, []
+    for k in range(60):                                                 # the same loop written out by hand
+        if k % 3 == 0:
+            x2, force = controllers.step(params, x2, q, None, 3 * h)
+        q, v = plant_step(arrays, q, v, force)
+        expected.append(np.asarray(q))
+    np.testing.assert_allclose(np.asarray(held.q), np.array(expected), rtol=1e-12, atol=1e-14)
+    fast = closed_loop.rollout_at_controller_step(params, arrays, q0, v0, 60, h / 2)
+    np.testing.assert_array_equal(np.asarray(fast.q), np.asarray(closed_loop.rollout(params, arrays, q0, v0, 60,
+                                                                                       substeps=2).q))
+    assert offline_storage_rise(params, arrays, q0, v0, 300, controller_h=h) == \
+        pytest.approx(offline_storage_rise(params, arrays, q0, v0, 300), rel=1e-12)
+    with pytest.raises(AnalysisError, match='not a whole multiple or fraction'):
+        offline_storage_rise(params, arrays, q0, v0, 300, controller_h=1.5 * h)

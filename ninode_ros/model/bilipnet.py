@@ -15,7 +15,6 @@ import jax.numpy as jnp
 from ninode_ros.model import monlipnet
 from ninode_ros.model.cayley import init_orthogonal, orthogonal_matrix
 
-
 MAX_DEPTH = 32
 
 

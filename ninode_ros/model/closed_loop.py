@@ -1,6 +1,7 @@
 """The sampled-data closed loop (controller + chain) and its quadratic cost: THE rollout used everywhere.
 
-Per step k (zero-order hold, controller period = plant timestep h):
+Per step k (zero-order hold, controller period = plant timestep h; `rollout_at_controller_step` for a controller
+that ticks at another whole multiple or fraction of it, as a node with its own rate_hz does):
     read q_k;  (x2_{k+1}, u_k) = step(params, x2_k, q_k, z, h);  (q, v)_{k+1} = plant_step(q_k, v_k, u_k)
 Cost (paper eq. (loss)):  J = sum_{k=0}^{N-1} x_{k+1}^T Q x_{k+1} + u_k^T R u_k  with x = (q, qdot) by default
 (Q = q_weight I, R = r_weight I), or x = (q, p), p = M qdot, with reading='qp'.
@@ -100,6 +101,56 @@ def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = 
 
 
 rollout_jit = jax.jit(rollout, static_argnames=('n_steps', 'h', 'checkpoint_every', 'substeps'))
+
+
+def controller_period_in_plant_steps(controller_h: float, plant_h: float) -> tuple[int, int]:
+    """(hold, substeps) of a controller with step controller_h on a plant with timestep plant_h: the controller
+    ticks once every `hold` plant steps (controller_h = hold * plant_h), or `substeps` times per plant step with q
+    held (controller_h = plant_h / substeps); one of them is 1. ValueError when neither ratio is a whole number (to
+    1e-9 relative): such a loop has no fixed sampled-data form."""
+    if not (controller_h > 0 and plant_h > 0):
+        raise ValueError(f'controller step {controller_h} s and plant timestep {plant_h} s must be positive')
+    for ratio, as_hold in ((controller_h / plant_h, True), (plant_h / controller_h, False)):
+        whole = round(ratio)
+        if whole >= 1 and abs(ratio - whole) <= 1e-9 * ratio:
+            return (whole, 1) if as_hold else (1, whole)
+    raise ValueError(f'the controller step {controller_h:g} s is not a whole multiple or fraction of the plant '
+                     f'timestep {plant_h:g} s')
+
+
+def held_rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float, hold: int, z=None) -> Trajectory:
+    """The closed loop over n_steps plant steps with a controller of step h that ticks once every `hold` plant steps
+    (at k = 0, hold, 2 hold, ...) and holds its force in between; hold = 1 is `rollout` with that h. Trajectory.x2
+    is the controller state after each plant step. Pure and jittable (n_steps, h, hold static)."""
+    q0 = jnp.asarray(q0, float)
+    if q0.shape != (params.config.n,):
+        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    tick = controller_policy(params, z, h, chain)
+
+    def held(state, q, v):
+        x2, force, phase = state
+        x2, force = jax.lax.cond(phase == 0, lambda: tick(x2, q, v), lambda: (x2, force))
+        return (x2, force, (phase + 1) % hold), force
+
+    state0 = (controllers.initial_state(params), jnp.zeros(params.config.n), jnp.asarray(0))
+    traj = simulate(held, state0, chain, q0, v0, n_steps)
+    return traj._replace(x2=traj.x2[0])
+
+
+held_rollout_jit = jax.jit(held_rollout, static_argnames=('n_steps', 'h', 'hold'))
+
+
+def rollout_at_controller_step(params, chain: ChainArrays, q0, v0, n_steps: int, controller_h: float,
+                               z=None) -> Trajectory:
+    """The closed loop over n_steps plant steps with the controller at its own step controller_h (a node running
+    at rate_hz = 1 / controller_h against the plant's timestep), compiled: it ticks once every `hold` plant steps
+    with its force held in between (held_rollout), or `substeps` times per plant step (rollout's substeps), as
+    controller_period_in_plant_steps says. With controller_h = the plant timestep it is `rollout`, step for step.
+    Needs a concrete chain (not inside jit). ValueError for a step that is neither."""
+    hold, substeps = controller_period_in_plant_steps(float(controller_h), float(chain.timestep))
+    if hold == 1:
+        return rollout_jit(params, chain, q0, v0, n_steps=int(n_steps), z=z, substeps=substeps)
+    return held_rollout_jit(params, chain, q0, v0, n_steps=int(n_steps), h=float(controller_h), hold=hold, z=z)
 
 
 @partial(jax.jit, static_argnames=('n_steps', 'h', 'checkpoint_every'))

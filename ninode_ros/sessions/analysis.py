@@ -16,13 +16,16 @@ Per session (report.json `sessions[i]`):
   energy at r <= 1, 5 % at r = 4; closed loop 0.6 % to 3.1 %), and on an MJCF plant whose M(q) depends on the
   configuration it is not symplectic at all (the 3-link arm's sampled W rises by about 25 % of W0 with a certified
   controller, in lockstep, where the recording is the offline loop exactly). So the rise is judged against the same
-  loop without the ROS transport: W_offline_rise is the rise along `closed_loop.rollout` (the controller ticking once
-  per plant step, zero-order hold, the plant's own integrator) from the first recorded state over the same number
-  of steps, and W_tolerance = max(W_TOLERANCE, W_offline_rise + W_MARGIN): 5 % of W_0 at least, and otherwise what
-  the integrator itself produces plus 2.5 % of W_0 for what timing in realtime may add. A larger rise under a
+  loop without the ROS transport: W_offline_rise is the rise along `closed_loop.rollout_at_controller_step` (the
+  controller ticking at the session's recorded step h -- once per plant step in lockstep, every k plant steps or k
+  times per plant step in a realtime session at another rate_hz -- zero-order hold, the plant's own integrator) from
+  the first recorded state over the same number of plant steps, and W_tolerance = max(W_TOLERANCE,
+  W_offline_rise + W_MARGIN): 5 % of W_0 at least, and otherwise what the integrator itself produces plus 2.5 % of
+  W_0 for what timing in realtime may add. A larger rise under a
   certified controller means energy entered the loop from outside the guarantee (timing fault, wrong plant, a
   controller that is not the one certified). W_within_tolerance = W_max_increase <= W_tolerance. Where the offline
-  loop's W is not finite (an uncertified controller that diverges), W_offline_rise is null and W_tolerance is
+  loop's W is not finite (an uncertified controller that diverges), or the recorded h is not a whole multiple or
+  fraction of the plant's timestep (no fixed loop to compare with), W_offline_rise is null and W_tolerance is
   W_TOLERANCE.
 * timing: tick periods (differences of the controller's publish times = source timestamps) and their jitter
   histogram; measurement-to-command latency (command publish time - publish time of the measurement it answered);
@@ -120,16 +123,22 @@ def storage_trace(params, plant_arrays, q, v, x2) -> np.ndarray:
     return np.asarray(_storage_trace(params, plant_arrays, q, v, x2))
 
 
-def offline_storage_rise(params, plant_arrays, q0, v0, n_steps: int) -> float:
-    """max_storage_increase of W along the sampled-data loop the nodes run, without the transport: `closed_loop.rollout`
-    (the controller ticking once per plant step, zero-order hold, the plant's own integrator) from (q0, v0, x2 = 0)
-    over n_steps. This is the rise the integrator alone produces on this plant and controller from that state: a
-    lockstep recording that reproduces the loop has exactly this rise. AnalysisError if the loop's W is not finite."""
+def offline_storage_rise(params, plant_arrays, q0, v0, n_steps: int, controller_h: float | None = None) -> float:
+    """max_storage_increase of W along the sampled-data loop the nodes run, without the transport:
+    `closed_loop.rollout_at_controller_step` (the controller ticking every controller_h, by default once per plant
+    step, zero-order hold, the plant's own integrator) from (q0, v0, x2 = 0) over n_steps plant steps. This is the
+    rise the integrator alone produces on this plant and controller from that state: a lockstep recording that
+    reproduces the loop has exactly this rise. AnalysisError if the loop's W is not finite, or if controller_h is not
+    a whole multiple or fraction of the plant's timestep (no fixed loop to compare with)."""
     q0, v0 = np.asarray(q0, float), np.asarray(v0, float)
     x20 = np.asarray(controllers.initial_state(params), float)
     if n_steps < 1:
         return 0.0
-    traj = closed_loop.rollout_jit(params, plant_arrays, q0, v0, int(n_steps))
+    controller_h = float(plant_arrays.timestep) if controller_h is None else float(controller_h)
+    try:
+        traj = closed_loop.rollout_at_controller_step(params, plant_arrays, q0, v0, int(n_steps), controller_h)
+    except ValueError as e:
+        raise AnalysisError(f'offline loop: {e}') from e
     w = storage_trace(params, plant_arrays, np.vstack([q0, traj.q]), np.vstack([v0, traj.v]),
                       np.vstack([x20, traj.x2]))
     return max_storage_increase(w)
@@ -250,7 +259,8 @@ def analyze_record(record: SessionRecord, controller: SessionController | None, 
         w_t = record.t[rows]
         w_increase = max_storage_increase(w)
         try:
-            w_offline = offline_storage_rise(controller.params, arrays, record.q[0], record.v[0], len(rows) - 1)
+            w_offline = offline_storage_rise(controller.params, arrays, record.q[0], record.v[0], len(rows) - 1,
+                                             controller_h=record.h)
             w_tolerance = storage_tolerance(w_offline)
         except AnalysisError:       # the offline loop diverged (an uncertified controller): the least tolerance
             w_offline = None

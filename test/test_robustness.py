@@ -9,6 +9,7 @@ from ninode_ros.cli import main
 from ninode_ros.files.controller_file import load_controller
 from ninode_ros.model import certificate, objective
 from ninode_ros.model.closed_loop import rollout
+from ninode_ros.text import refuse_constant
 from ninode_ros.training.robustness import family_metrics, summary
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 from plant_sim.family import load_family, sample_members
@@ -49,7 +50,7 @@ def test_members_outside_the_certificate_are_reported_apart(tmp_path, capsys):
     assert main(['robustness', '--controller', str(CONTROLLER), '--controller',
                  str(REPO / 'params' / 'lstm_3mass_r1.yaml'), '--family', str(path), '--samples', '40',
                  '--duration', '2', '--out', str(out)]) == 0
-    report = json.loads((out / 'report.json').read_text())
+    report = json.loads((out / 'report.json').read_text(), parse_constant=refuse_constant)   # strict JSON
     assert (out / 'report.md').exists() and (out / 'robustness.png').stat().st_size > 0
     params, _ = load_controller(CONTROLLER)
     members = sample_members(load_family(path), 40)
@@ -60,7 +61,7 @@ def test_members_outside_the_certificate_are_reported_apart(tmp_path, capsys):
     assert report['eta_family'] <= min(ninode['members']['eta'])
     assert ninode['J']['certified'] == summary(ninode['members']['J'], expected)
     lstm = report['controllers'][str(REPO / 'params' / 'lstm_3mass_r1.yaml')]
-    assert lstm['members_certified'] == 0 and all(np.isnan(lstm['members']['w_rise']))
+    assert lstm['members_certified'] == 0 and all(rise is None for rise in lstm['members']['w_rise'])   # no W
 
 
 @pytest.mark.parametrize('extra, message', [

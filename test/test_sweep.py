@@ -3,6 +3,7 @@ engine writes certified controllers and the experiment's rows; a worker killed m
 checkpoint and Ctrl-C of the driver followed by the same command finishes the sweep, with the rows of the
 uninterrupted run (J within 1e-9) and without redoing a finished trial."""
 import json
+import math
 import os
 import shutil
 import signal
@@ -17,9 +18,10 @@ import pytest
 import yaml
 
 from ninode_ros.files.controller_file import load_controller
-from ninode_ros.sweeps.driver import RESULT_NAME, TRIALS_DIR, RayUnavailable, check_reachable
+from ninode_ros.sweeps.driver import RESULT_NAME, TRIALS_DIR, RayUnavailable, check_reachable, finished_row
 from ninode_ros.sweeps.spec import MAX_TRIALS, SweepSpecError, load_spec
 from ninode_ros.sweeps.trial import attempts
+from ninode_ros.text import finite_json, refuse_constant
 from plant_sim.plant_file import load_plant
 
 from support import PARAMS, PLANT, REPO, run_cli
@@ -69,6 +71,24 @@ def test_the_grid_is_every_plant_kind_r_seed_and_listed_training_value(tmp_path)
     assert len({t.key() for t in spec.trials}) == len(spec.trials)
     assert {dict(t.train_values)['learning_rate'] for t in spec.trials} == {0.02, 0.04}
     assert all(dict(t.train_values)['steps'] == 12 for t in spec.trials)
+
+
+def test_a_diverged_trials_row_is_strict_json_and_reads_back_as_not_finite(tmp_path):
+    """A trial whose loop diverged has J = inf: its result.json holds null (any JSON parser reads it, the project's
+    own strict reader included), and a rerun reads the row back with J and |q(T)|/|q0| NaN, its other fields kept."""
+    trial = load_spec(write_spec(tmp_path)).trials[0]
+    row = {'key': trial.key(), 'J': math.inf, 'q_final_ratio': math.nan, 'certified': True, 'certificate_margin': 0.1,
+           'nested': [1.0, -math.inf, {'x': math.nan}]}
+    folder = tmp_path / 'out' / TRIALS_DIR / trial.name
+    folder.mkdir(parents=True)
+    (folder / RESULT_NAME).write_text(finite_json(row) + '\n')
+    on_disk = json.loads((folder / RESULT_NAME).read_text(), parse_constant=refuse_constant)
+    assert on_disk['J'] is None and on_disk['nested'] == [1.0, None, {'x': None}]
+    again = finished_row(tmp_path / 'out', trial)
+    assert math.isnan(again['J']) and math.isnan(again['q_final_ratio'])
+    assert again['certified'] is True and again['certificate_margin'] == 0.1
+    with pytest.raises(TypeError):
+        finite_json({'array': object()})
 
 
 def test_a_trial_key_changes_with_the_plant_file_content_not_its_name(tmp_path):

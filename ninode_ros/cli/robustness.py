@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 from ninode_ros.files.controller_file import ControllerFileError, load_controller
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.sessions.plots import plot_imperfections, plot_robustness
+from ninode_ros.text import finite_json
 from ninode_ros.training.robustness import (
     DEFAULT_HIDDEN_MODE,
     NOISE_SEEDS,
@@ -98,7 +98,7 @@ def run(args) -> int:
 def write_report(out: Path, report: dict, markdown: str, figure: str, plot) -> int:
     """DIR/report.json, DIR/report.md and DIR/<figure> (drawn by plot(path)); the markdown also printed."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
+    (out / 'report.json').write_text(finite_json(report) + '\n')
     (out / 'report.md').write_text(markdown)
     plot(out / figure)
     print(markdown, end='')

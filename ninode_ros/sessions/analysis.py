@@ -53,7 +53,6 @@ The pairing of measurements and commands is sessions.record's (`session_record`)
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
@@ -77,7 +76,7 @@ from ninode_ros.sessions.record import (  # noqa: F401 -- session_cost: the J of
     session_record,
 )
 from ninode_ros.sessions.verify import ReplayError, verify_commands
-from ninode_ros.text import clip
+from ninode_ros.text import clip, finite_json
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 W_TOLERANCE = 0.05     # the least tolerance on W's rise, / W0
@@ -531,6 +530,6 @@ def write_report(analyses: list[SessionAnalysis], out) -> dict:
     document = {'w_tolerance_least': W_TOLERANCE, 'w_margin': W_MARGIN, 'late_factor': LATE_FACTOR,
                 'q_weight': Q_WEIGHT, 'r_weight': R_WEIGHT,
                 'sessions': [a.summary for a in analyses], 'plots': plots}
-    (out / 'report.json').write_text(json.dumps(document, indent=2, allow_nan=True) + '\n')
+    (out / 'report.json').write_text(finite_json(document, indent=2) + '\n')
     (out / 'report.md').write_text(report_markdown(analyses, plots))
     return document

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import socket
 import time
@@ -38,7 +39,7 @@ from ninode_ros.sweeps import report
 from ninode_ros.sweeps.cores import claim_core
 from ninode_ros.sweeps.spec import SweepSpec, Trial
 from ninode_ros.sweeps.trial import CACHE_DIR, run_trial
-from ninode_ros.text import clip
+from ninode_ros.text import clip, finite_json
 
 TRIALS_DIR = 'trials'
 RESULT_NAME = 'result.json'
@@ -75,13 +76,16 @@ def trial_dir(out_dir, trial: Trial) -> Path:
 
 
 def finished_row(out_dir, trial: Trial) -> dict | None:
-    """The row of a trial an earlier run finished (its result.json, with this trial's key), else None."""
+    """The row of a trial an earlier run finished (its result.json, with this trial's key), else None. A J or
+    |q(T)|/|q0| that was not finite is written as null (finite_json) and read back as NaN."""
     path = trial_dir(out_dir, trial) / RESULT_NAME
     try:
         row = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return row if isinstance(row, dict) and row.get('key') == trial.key() else None
+    if not (isinstance(row, dict) and row.get('key') == trial.key()):
+        return None
+    return {**row, **{name: math.nan for name in ('J', 'q_final_ratio') if row.get(name) is None}}
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -188,7 +192,7 @@ def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int
     def write_results(force: bool = False) -> None:
         nonlocal last_write
         if force or time.monotonic() - last_write >= RESULTS_PERIOD_S:
-            _write_atomic(out_dir / 'results.json', json.dumps(_results_in_grid_order(spec, rows), indent=1) + '\n')
+            _write_atomic(out_dir / 'results.json', finite_json(_results_in_grid_order(spec, rows)) + '\n')
             last_write = time.monotonic()
 
     write_results(force=True)
@@ -212,7 +216,7 @@ def run_sweep(spec: SweepSpec, out_dir, address: str | None = None, workers: int
                             continue
                         row = output['row']
                         _write_atomic(out_dir / row['params_file'], output['controller'])
-                        _write_atomic(trial_dir(out_dir, trial) / RESULT_NAME, json.dumps(row, indent=1) + '\n')
+                        _write_atomic(trial_dir(out_dir, trial) / RESULT_NAME, finite_json(row) + '\n')
                         rows[trial.name] = row
                         write_results()
                         log(f'[{len(rows) + len(failed)}/{len(spec.trials)}] {trial.name}: J = {row["J"]:.6g}, '

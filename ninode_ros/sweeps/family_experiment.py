@@ -16,7 +16,6 @@ DIR/robustness.png.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ from ninode_ros.files.controller_file import load_controller
 from ninode_ros.sessions.plots import plot_robustness
 from ninode_ros.sweeps.driver import SweepOutcome, run_sweep
 from ninode_ros.sweeps.spec import SweepSpec, load_spec
+from ninode_ros.text import finite_json
 from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT
 from ninode_ros.training.experiment import TRAINED_KINDS
 from ninode_ros.training.robustness import family_metrics, robustness_markdown, robustness_report, summary
@@ -120,7 +120,7 @@ def run_family_experiment(family_file, out_dir, plan: FamilyExperimentPlan = Fam
         entry['diverged'] = diverged_count(results[label])
     report['comparison'] = comparisons(results, nominal_j, plan.seeds)
     report['targets'] = targets(report, results)
-    (out_dir / 'report.json').write_text(json.dumps(report, indent=1, allow_nan=True) + '\n')
+    (out_dir / 'report.json').write_text(finite_json(report) + '\n')
     (out_dir / 'report.md').write_text(family_markdown(report, family))
     plot_robustness(out_dir / 'robustness.png', results)
     return report

@@ -27,7 +27,6 @@ matrix) in place of the paper's; results/paper_stiffness_scaled/ holds that full
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import time
@@ -42,6 +41,7 @@ from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
+from ninode_ros.text import finite_json
 from ninode_ros.training import engine, lqg, lqr, open_loop
 from ninode_ros.training.job import evaluation_metadata
 from plant_sim.chain import ChainDescription, PlantDescriptionError, paper_chain
@@ -362,8 +362,8 @@ def results_markdown(rows, timings, plan: Plan) -> str:
 
 def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories, direction=None) -> None:
     """results.json, timings.json, results.md and the two figures; direction: the q0 of r = 1 (default (1, .., n))."""
-    (out_dir / 'results.json').write_text(json.dumps(rows, indent=1) + '\n')
-    (out_dir / 'timings.json').write_text(json.dumps(timings, indent=1) + '\n')
+    (out_dir / 'results.json').write_text(finite_json(rows) + '\n')
+    (out_dir / 'timings.json').write_text(finite_json(timings) + '\n')
     (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan))
     direction = engine.paper_direction(chain.n) if direction is None else np.asarray(direction, float)
     q0 = plan.trajectory_r * direction

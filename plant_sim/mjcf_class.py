@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from ninode_ros.text import clip
-from plant_sim.chain import PlantDescriptionError
+from plant_sim.chain import MAX_TIMESTEP, MIN_TIMESTEP, VALUE_RANGES, PlantDescriptionError
 from plant_sim.parameter_file import ParameterFileError, read_file_bytes
 
 MAX_MJCF_BYTES = 512 << 10   # 1000 joints take ~0.3 MiB; a plant report (at most 1 MiB) carries the text
@@ -44,6 +44,14 @@ REFUSED_DISABLE_FLAGS = {'mjDSBL_SPRING': 'springs', 'mjDSBL_ACTUATION': 'actuat
 # named `file` (XML allows blanks around '='), searched case-insensitively in the whole text.
 EXTERNAL_REFERENCES = {'<include': re.compile(r'<\s*include', re.IGNORECASE),
                        'file=': re.compile(r'\bfile\s*=', re.IGNORECASE)}
+# Finite but absurd physical values are refused, as for the chain (plant_sim.chain.VALUE_RANGES): a 1e300 spring or
+# mass, or a body 1e300 m away, describes no mechanical system and overflows the eta bound or the integrator.
+MASS_RANGE = (0.0, VALUE_RANGES['masses'][1])       # kg; a body may be massless (MuJoCo refuses a massless subtree)
+MAX_INERTIA = 1e9                                    # kg m^2, each principal inertia and each joint's armature
+MAX_STIFFNESS = VALUE_RANGES['k_linear'][1]          # N/m or N m/rad, joints and tendons
+MAX_DAMPING = VALUE_RANGES['damping'][1]
+MAX_LENGTH = 1e6                                     # m: body, centre-of-mass and joint positions, springrefs
+MAX_GRAVITY = 1e3                                    # m/s^2 (about 100 g)
 EQUILIBRIUM_RTOL = 1e-9      # |grad V(0)| allowed, relative to 1 + the scale of gravity's generalised forces
 
 
@@ -143,6 +151,7 @@ def check_class(model: mujoco.MjModel) -> None:
     _check_tendons(model)
     _check_actuators(model)
     _check_contacts(model)
+    _check_ranges(model)            # after the class checks (their messages are more specific), before any bound
     _check_equilibrium(model)
 
 
@@ -152,8 +161,8 @@ def _check_options(model) -> None:
         name = mujoco.mjtIntegrator(int(opt.integrator)).name
         raise MjcfClassError(f'integrator {name} is refused: only Euler and RK4 (implicit and discrete integrators '
                              'treat damping implicitly, which the JAX plant does not reproduce)')
-    if not 0 < opt.timestep <= 0.1:
-        raise MjcfClassError(f'timestep {float(opt.timestep)!r} is outside (0, 0.1]')
+    if not MIN_TIMESTEP <= opt.timestep <= MAX_TIMESTEP:
+        raise MjcfClassError(f'timestep {float(opt.timestep)!r} is outside [{MIN_TIMESTEP:g}, {MAX_TIMESTEP:g}] s')
     for flag, what in REFUSED_DISABLE_FLAGS.items():
         if opt.disableflags & int(getattr(mujoco.mjtDisableBit, flag)):
             raise MjcfClassError(f'{what} are disabled ({flag}): the certificate needs them as the model states them')
@@ -169,6 +178,32 @@ def _check_options(model) -> None:
                              f'{float(opt.viscosity)!r}, wind {np.asarray(opt.wind, float).tolist()} must be 0')
     if not np.all(np.isfinite(opt.gravity)):
         raise MjcfClassError(f'gravity {np.asarray(opt.gravity, float).tolist()} is not finite')
+
+
+def _check_ranges(model) -> None:
+    """MjcfClassError naming the first value (and its body, joint or tendon) outside the physical ranges above."""
+    gravity = np.asarray(model.opt.gravity, float)
+    if np.all(np.isfinite(gravity)) and np.max(np.abs(gravity)) > MAX_GRAVITY:
+        raise MjcfClassError(f'gravity {gravity.tolist()}: a component above {MAX_GRAVITY:g} m/s^2 in magnitude')
+    checks = [(b, body_name, 'mass', model.body_mass[b], MASS_RANGE) for b in range(1, model.nbody)]
+    checks += [(b, body_name, 'inertia', i, (0.0, MAX_INERTIA)) for b in range(1, model.nbody)
+               for i in model.body_inertia[b]]
+    checks += [(b, body_name, what, x, (-MAX_LENGTH, MAX_LENGTH)) for b in range(1, model.nbody)
+               for what, values in (('pos', model.body_pos[b]), ('centre of mass', model.body_ipos[b])) for x in values]
+    for j in range(model.njnt):
+        dof = model.jnt_dofadr[j]
+        checks += [(j, joint_name, 'stiffness', model.jnt_stiffness[j], (0.0, MAX_STIFFNESS)),
+                   (j, joint_name, 'damping', model.dof_damping[dof], (0.0, MAX_DAMPING)),
+                   (j, joint_name, 'armature', model.dof_armature[dof], (0.0, MAX_INERTIA)),
+                   (j, joint_name, 'springref', model.qpos_spring[model.jnt_qposadr[j]], (-MAX_LENGTH, MAX_LENGTH))]
+        checks += [(j, joint_name, 'pos', x, (-MAX_LENGTH, MAX_LENGTH)) for x in model.jnt_pos[j]]
+    for t in range(model.ntendon):
+        checks += [(t, tendon_name, 'stiffness', model.tendon_stiffness[t], (0.0, MAX_STIFFNESS)),
+                   (t, tendon_name, 'damping', model.tendon_damping[t], (0.0, MAX_DAMPING))]
+    for index, name_of, what, value, (low, high) in checks:
+        value = float(value)
+        if np.isfinite(value) and not low <= value <= high:      # non-finite values are named by the checks below
+            raise MjcfClassError(f'{name_of(model, index)} has {what} {value!r}: outside [{low:g}, {high:g}]')
 
 
 def _check_world(model) -> None:

@@ -126,6 +126,30 @@ OUT_OF_CLASS = {
                            r'so gravity is balanced or turn the model'),
     'springref off the hanging pose': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" springref="30"')),
                                        r'q = 0 is not an equilibrium'),
+    # finite but absurd values (the chain's ranges, plant_sim.chain.VALUE_RANGES)
+    'tiny timestep': (mjcf(option=OPTION.replace('0.002', '1e-300')), r'timestep 1e-300 is outside \[1e-06, 0\.1\] s'),
+    'huge gravity': (mjcf(option=OPTION.replace('integrator', 'gravity="0 0 -1e300" integrator')),
+                     r'gravity \[0\.0, 0\.0, -1e\+300\]: a component above 1000 m/s\^2'),
+    'huge mass': (mjcf(body=BODY.replace('mass="1"', 'mass="1e300"')),
+                  r"body 1 \('link'\) has mass 1e\+300: outside \[0, 1e\+09\]"),
+    'huge inertia': (mjcf(body=BODY.replace('diaginertia="0.01 0.01 0.01"', 'diaginertia="1e200 1e200 1e200"')),
+                     r"body 1 \('link'\) has inertia 1e\+200"),
+    'far centre of mass': (mjcf(body=BODY.replace('pos="0 0 -0.2"', 'pos="0 0 -1e200"')),
+                           r"body 1 \('link'\) has centre of mass -1e\+200: outside"),
+    'far body': (mjcf(body=BODY.replace('<body name="link">', '<body name="link" pos="1e300 0 0">')),
+                 r"body 1 \('link'\) has pos 1e\+300"),
+    'huge stiffness': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="1e300"')),
+                       r"joint 0 \('swing'\) has stiffness 1e\+300: outside \[0, 1e\+12\]"),
+    'huge damping': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" damping="1e300"')),
+                     r"joint 0 \('swing'\) has damping 1e\+300"),
+    'huge armature': (mjcf(body=BODY.replace('stiffness="10"', 'stiffness="10" armature="1e300"')),
+                      r"joint 0 \('swing'\) has armature 1e\+300"),
+    'far springref': (mjcf(option=OPTION.replace('contact="disable"', 'contact="disable" gravity="disable"'),
+                           body=SLIDER.replace('stiffness="5"', 'stiffness="5" springref="1e300"'),
+                           actuator='<actuator><motor joint="slide"/></actuator>'),
+                      r"joint 0 \('slide'\) has springref 1e\+300"),
+    'huge tendon stiffness': (mjcf(extra='<tendon><fixed name="t" stiffness="1e300"><joint joint="swing" coef="1"/>'
+                                         '</fixed></tendon>'), r"tendon 0 \('t'\) has stiffness 1e\+300"),
 }
 
 

@@ -241,3 +241,7 @@ def test_the_offline_loop_ticks_at_the_sessions_own_controller_step():
         pytest.approx(offline_storage_rise(params, arrays, q0, v0, 300), rel=1e-12)
     with pytest.raises(AnalysisError, match='not a whole multiple or fraction'):
         offline_storage_rise(params, arrays, q0, v0, 300, controller_h=1.5 * h)
+    with pytest.raises(AnalysisError, match='more than 1000 times shorter'):    # a recording's h = 1e-300: no hang
+        offline_storage_rise(params, arrays, q0, v0, 300, controller_h=1e-300)
+    with pytest.raises(AnalysisError, match='more than 1000 times longer'):
+        offline_storage_rise(params, arrays, q0, v0, 300, controller_h=1e6 * h)

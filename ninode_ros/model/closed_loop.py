@@ -13,6 +13,7 @@ scan over plant_step) and `cost`; the open-loop reference drives the same plant_
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from functools import partial
 
@@ -103,14 +104,21 @@ def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = 
 rollout_jit = jax.jit(rollout, static_argnames=('n_steps', 'h', 'checkpoint_every', 'substeps'))
 
 
+MAX_STEP_RATIO = 1000       # controller step / plant timestep (or its inverse) that rollout_at_controller_step takes
+
+
 def controller_period_in_plant_steps(controller_h: float, plant_h: float) -> tuple[int, int]:
     """(hold, substeps) of a controller with step controller_h on a plant with timestep plant_h: the controller
     ticks once every `hold` plant steps (controller_h = hold * plant_h), or `substeps` times per plant step with q
     held (controller_h = plant_h / substeps); one of them is 1. ValueError when neither ratio is a whole number (to
-    1e-9 relative): such a loop has no fixed sampled-data form."""
-    if not (controller_h > 0 and plant_h > 0):
-        raise ValueError(f'controller step {controller_h} s and plant timestep {plant_h} s must be positive')
+    1e-9 relative): such a loop has no fixed sampled-data form; ValueError too beyond MAX_STEP_RATIO either way (a
+    recording's h of 1e-300 s would ask for 1e297 controller steps per plant step)."""
+    if not (controller_h > 0 and plant_h > 0 and math.isfinite(controller_h) and math.isfinite(plant_h)):
+        raise ValueError(f'controller step {controller_h} s and plant timestep {plant_h} s must be positive and finite')
     for ratio, as_hold in ((controller_h / plant_h, True), (plant_h / controller_h, False)):
+        if ratio > MAX_STEP_RATIO:
+            raise ValueError(f'the controller step {controller_h:g} s is more than {MAX_STEP_RATIO} times '
+                             f'{"longer" if as_hold else "shorter"} than the plant timestep {plant_h:g} s')
         whole = round(ratio)
         if whole >= 1 and abs(ratio - whole) <= 1e-9 * ratio:
             return (whole, 1) if as_hold else (1, whole)

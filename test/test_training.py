@@ -165,3 +165,33 @@ def test_ninode_train_refuses_an_absurd_controller_config_in_one_line(tmp_path, 
     assert len(err.splitlines()) == 1 and err.startswith('ninode train: ')
     assert re.search(match, err), err
     assert not out.exists()
+
+
+@pytest.mark.parametrize('flags,match', [
+    (['--horizon', '1000000000'], r'horizon = 1000000000; needs an integer from 1 to 100000'),   # was killed (memory)
+    (['--steps', '1000000000000'], r'steps = 1000000000000; needs an integer from 0 to 100000'),
+    (['--lr', '1e300'], r'learning_rate = 1e\+300; needs 0 < learning_rate <= 10'),
+    (['--lr', 'nan'], r'learning_rate = nan'),
+    (['--r', '1e300'], r'--r \[1e\+300\]: every r must be from 1e-09 to 1e\+06'),
+    (['--r', 'nan'], r'--r \[nan\]'),
+    (['--seed', '99999999999999999999999'], r'--seed 99999999999999999999999: expected 0 to 2147483647'),  # traceback
+])
+def test_ninode_train_refuses_absurd_flags_in_one_line(tmp_path, plant_params, capsys, flags, match):
+    out = tmp_path / 'c.yaml'
+    assert cli.main(['train', '--plant', str(plant_params), '--kind', 'ppf', '--out', str(out), '--quiet'] + flags) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(match, err), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize('flags,match', [
+    (['--horizon', '1000000000'], r'--horizon 1000000000: expected 1 to 100000'),
+    (['--open-loop-iterations', '10000000000'], r'--open-loop-iterations 10000000000: expected 1 to 100000'),
+    (['--steps', '-1'], r'--steps -1: expected 0 to 100000'),
+    (['--r', '1e300'], r'every r must be from 1e-09 to 1e\+06'),
+])
+def test_ninode_experiment_refuses_absurd_flags_in_one_line(tmp_path, plant_params, capsys, flags, match):
+    argv = ['experiment', 'plant', '--plant', str(plant_params), '--quick', '--out', str(tmp_path / 'out')] + flags
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(match, err), err

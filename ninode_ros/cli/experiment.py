@@ -25,7 +25,7 @@ from ninode_ros.sweeps.family_experiment import (
     FamilyExperimentPlan,
     run_family_experiment,
 )
-from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_STEPS
+from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_STEPS, R_RANGE
 from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
 from plant_sim.family import MAX_SAMPLES
@@ -73,6 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='one controller per kind and seed, each reported (default 0)')
 
 
+MAX_OPEN_LOOP_ITERATIONS = 100_000    # L-BFGS iterations of the lower bound per r (the full plan takes 3000)
 FAMILY_ONLY = ('family', 'samples', 'family_batch', 'seeds', 'family_nominal_weight')
 NOT_FOR_FAMILY = ('plant', 'r', 'open_loop_iterations')
 
@@ -95,18 +96,15 @@ def run(args) -> int:
     if args.name == 'plant' and not args.plant:
         print('ninode experiment: error: `plant` needs --plant FILE (a plant parameter file)', file=sys.stderr)
         return 2
-    if args.horizon is not None and args.horizon < 1:
-        print(f'ninode experiment: error: --horizon {args.horizon}: must be at least 1', file=sys.stderr)
-        return 2
-    if args.open_loop_iterations is not None and args.open_loop_iterations < 1:
-        print(f'ninode experiment: error: --open-loop-iterations {args.open_loop_iterations}: must be at least 1',
+    checks = (('--open-loop-iterations', args.open_loop_iterations, 1, MAX_OPEN_LOOP_ITERATIONS),
+              ('--steps', args.steps, 0, MAX_STEPS), ('--horizon', args.horizon, 1, MAX_HORIZON))
+    for flag, value, low, high in checks:
+        if value is not None and not low <= value <= high:
+            print(f'ninode experiment: error: {flag} {value}: expected {low} to {high}', file=sys.stderr)
+            return 2
+    if args.r is not None and not all(R_RANGE[0] <= r <= R_RANGE[1] for r in args.r):
+        print(f'ninode experiment: error: --r {args.r}: every r must be from {R_RANGE[0]:g} to {R_RANGE[1]:g}',
               file=sys.stderr)
-        return 2
-    if args.steps is not None and args.steps < 0:
-        print(f'ninode experiment: error: --steps {args.steps}: must be at least 0', file=sys.stderr)
-        return 2
-    if args.r is not None and not all(r > 0 and r < float('inf') for r in args.r):
-        print(f'ninode experiment: error: --r {args.r}: every r must be positive and finite', file=sys.stderr)
         return 2
     configure_jax()
 

@@ -108,6 +108,13 @@ def run(args) -> int:
     if not 1 <= args.family_batch <= MAX_FAMILY_BATCH:
         print(f'ninode train: --family-batch {args.family_batch}: expected 1 to {MAX_FAMILY_BATCH}', file=sys.stderr)
         return 2
+    if not 0 <= args.seed <= engine.MAX_SEED:
+        print(f'ninode train: --seed {args.seed}: expected 0 to {engine.MAX_SEED}', file=sys.stderr)
+        return 2
+    low, high = engine.R_RANGE
+    if args.r is not None and not all(low <= r <= high for r in args.r):
+        print(f'ninode train: --r {args.r}: every r must be from {low:g} to {high:g}', file=sys.stderr)
+        return 2
     family = None
     if args.family:
         try:

@@ -42,9 +42,7 @@ from plant_sim.plant_file import load_plant
 
 MAX_SPEC_BYTES = 64 * 1024
 MAX_TRIALS = 10_000
-MAX_SEED = 2 ** 31 - 1
-MAX_STEPS = 100_000          # gradient steps of one trial
-MAX_HORIZON = 100_000        # rollout steps (200 s at 2 ms); memory grows with it
+MAX_SEED, MAX_STEPS, MAX_HORIZON, R_RANGE = engine.MAX_SEED, engine.MAX_STEPS, engine.MAX_HORIZON, engine.R_RANGE
 MAX_FAMILY_BATCH = 4096
 CHECKPOINT_EVERY = 20        # a trial's default gradient steps between checkpoints (what a retry redoes at most)
 VARIANTS = ('stiffness_scaled', 'paper')
@@ -176,7 +174,7 @@ def load_spec(path) -> SweepSpec:
     for kind in kinds:
         if kind not in TRAINED_KINDS:
             _fail(where, f'kinds: {clip(repr(kind), 40)} is not one of {", ".join(TRAINED_KINDS)}')
-    r_values = [_number(where, 'r', r, 1e-9, 1e6) for r in _list(where, doc, 'r', [1.0])]
+    r_values = [_number(where, 'r', r, *R_RANGE) for r in _list(where, doc, 'r', [1.0])]
     seeds = [_number(where, 'seeds', s, 0, MAX_SEED, integer=True) for s in _list(where, doc, 'seeds', [0])]
     variant = doc.get('ninode_variant', 'stiffness_scaled')
     if variant not in VARIANTS:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 import time
 from functools import partial
@@ -59,6 +60,14 @@ CHECKPOINT_NAME = 'checkpoint.npz'
 # nominal design's 95th-percentile J and 1.02x its J on the nominal plant (results/README.md, family_3mass); at 0 its
 # nominal J was 2.38x.
 DEFAULT_NOMINAL_WEIGHT = 0.8
+# Upper bounds for training values from files and flags (a finite but absurd value is refused, not run until memory
+# or patience runs out: a horizon of 10^9 steps was killed for memory). `ninode train`, `ninode experiment` and
+# sweep specs use the same ones.
+MAX_STEPS = 100_000          # gradient steps
+MAX_HORIZON = 100_000        # rollout steps (200 s at 2 ms); memory grows with it
+MAX_LEARNING_RATE = 10.0     # Adam's peak rate (the experiment's are 1e-2 to 5e-2)
+MAX_SEED = 2 ** 31 - 1
+R_RANGE = (1e-9, 1e6)        # the scale r of an initial state r * q0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,10 +98,20 @@ class TrainConfig:
     nominal_weight: float = 0.0
 
     def __post_init__(self):
-        if self.steps < 0 or self.horizon < 1 or self.warmup_steps < 0:
-            raise ValueError(f'train config: need steps >= 0, horizon >= 1, warmup_steps >= 0, got {self}')
-        if not (self.learning_rate > 0 and self.clip_norm > 0 and 0 < self.end_lr_fraction <= 1):
-            raise ValueError('train config: learning_rate, clip_norm > 0 and 0 < end_lr_fraction <= 1 required')
+        for name, low, high in (('steps', 0, MAX_STEPS), ('horizon', 1, MAX_HORIZON), ('warmup_steps', 0, MAX_STEPS),
+                                ('remat_block', 0, MAX_HORIZON), ('checkpoint_every', 0, MAX_STEPS)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not low <= value <= high:
+                raise ValueError(f'train config: {name} = {value!r}; needs an integer from {low} to {high}')
+        for name, low, high in (('learning_rate', 0.0, MAX_LEARNING_RATE), ('clip_norm', 0.0, 1e12),
+                                ('end_lr_fraction', 0.0, 1.0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not low < value <= high:
+                raise ValueError(f'train config: {name} = {value!r}; needs {low:g} < {name} <= {high:g}')
+        for name in ('q_weight', 'r_weight'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0.0 <= value <= 1e12:
+                raise ValueError(f'train config: {name} = {value!r}; needs 0 <= {name} <= 1e12')
         if self.normaliser not in NORMALISERS:
             raise ValueError(f'train config: normaliser = {self.normaliser!r}; allowed {list(NORMALISERS)}')
         if not 0.0 <= self.member_cvar < 1.0:

@@ -4,10 +4,9 @@
 every array that can differ between members gets a leading member axis; the timestep (and an MJCF tree's static
 structure) must be the same for all and stays unbatched. `member_axes(plants)` is the `in_axes` of jax.vmap over
 such a batch, or None when `plants` is one plant, not a batch. A member may also be given as its plant arrays
-already (training puts the nominal plant's arrays in front of the drawn members, engine.family_batch). For an MJCF batch
-the certificate
-constants (eta, K) of the stacked pytree are the smallest eta and NaN for K: they are read per member
-(plant_sim.dynamics.plant_eta on the members themselves), never from a batch.
+already (training puts the nominal plant's arrays in front of the drawn members, engine.family_batch). For an MJCF
+batch the certificate constants (eta, K) of the stacked pytree are the smallest eta and NaN for K: they are read per
+member (plant_sim.dynamics.plant_eta on the members themselves), never from a batch.
 """
 from __future__ import annotations
 

@@ -25,8 +25,8 @@ from ninode_ros.sweeps.family_experiment import (
     FamilyExperimentPlan,
     run_family_experiment,
 )
-from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_STEPS, R_RANGE
-from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT
+from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_STEPS
+from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT, r_values_problem
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
 from plant_sim.family import MAX_SAMPLES
 from plant_sim.plant_file import load_plant
@@ -96,15 +96,11 @@ def run(args) -> int:
     if args.name == 'plant' and not args.plant:
         print('ninode experiment: error: `plant` needs --plant FILE (a plant parameter file)', file=sys.stderr)
         return 2
-    checks = (('--open-loop-iterations', args.open_loop_iterations, 1, MAX_OPEN_LOOP_ITERATIONS),
-              ('--steps', args.steps, 0, MAX_STEPS), ('--horizon', args.horizon, 1, MAX_HORIZON))
-    for flag, value, low, high in checks:
-        if value is not None and not low <= value <= high:
-            print(f'ninode experiment: error: {flag} {value}: expected {low} to {high}', file=sys.stderr)
-            return 2
-    if args.r is not None and not all(R_RANGE[0] <= r <= R_RANGE[1] for r in args.r):
-        print(f'ninode experiment: error: --r {args.r}: every r must be from {R_RANGE[0]:g} to {R_RANGE[1]:g}',
-              file=sys.stderr)
+    problem = out_of_range((('--open-loop-iterations', args.open_loop_iterations, 1, MAX_OPEN_LOOP_ITERATIONS),
+                            ('--steps', args.steps, 0, MAX_STEPS), ('--horizon', args.horizon, 1, MAX_HORIZON)))
+    problem = problem or r_values_problem(args.r)
+    if problem:
+        print(f'ninode experiment: error: {problem}', file=sys.stderr)
         return 2
     configure_jax()
 
@@ -147,6 +143,15 @@ def local_workers(args) -> int | None:
     return 1 if args.workers is None and args.address is None else args.workers
 
 
+def out_of_range(checks) -> str | None:
+    """'FLAG VALUE: expected LOW to HIGH' for the first (flag, value, low, high) whose value is given and outside
+    [low, high], else None."""
+    for flag, value, low, high in checks:
+        if value is not None and not low <= value <= high:
+            return f'{flag} {value}: expected {low} to {high}'
+    return None
+
+
 def run_family(args) -> int:
     """`ninode experiment family`: the plan from the flags, the experiment, its report printed."""
     if not args.family:
@@ -155,10 +160,10 @@ def run_family(args) -> int:
     checks = (('--samples', args.samples, 1, MAX_SAMPLES), ('--family-batch', args.family_batch, 1, MAX_FAMILY_BATCH),
               ('--steps', args.steps, 0, MAX_STEPS), ('--horizon', args.horizon, 1, MAX_HORIZON))
     checks += tuple(('--seeds', seed, 0, MAX_SEED) for seed in args.seeds or ())
-    for flag, value, low, high in checks:
-        if value is not None and not low <= value <= high:
-            print(f'ninode experiment: error: {flag} {value}: expected {low} to {high}', file=sys.stderr)
-            return 2
+    problem = out_of_range(checks)
+    if problem:
+        print(f'ninode experiment: error: {problem}', file=sys.stderr)
+        return 2
     weight = args.family_nominal_weight
     if weight is not None and not 0.0 <= weight <= 1.0:
         print(f'ninode experiment: error: --family-nominal-weight {weight}: expected 0 to 1', file=sys.stderr)

@@ -111,9 +111,9 @@ def run(args) -> int:
     if not 0 <= args.seed <= engine.MAX_SEED:
         print(f'ninode train: --seed {args.seed}: expected 0 to {engine.MAX_SEED}', file=sys.stderr)
         return 2
-    low, high = engine.R_RANGE
-    if args.r is not None and not all(low <= r <= high for r in args.r):
-        print(f'ninode train: --r {args.r}: every r must be from {low:g} to {high:g}', file=sys.stderr)
+    problem = engine.r_values_problem(args.r)
+    if problem:
+        print(f'ninode train: {problem}', file=sys.stderr)
         return 2
     family = None
     if args.family:

@@ -85,6 +85,14 @@ def controller_policy(params, z=None, h: float | None = None, chain: ChainArrays
     return policy
 
 
+def initial_positions(params, q0) -> jnp.ndarray:
+    """q0 as a float array of the controller's size n; ValueError naming the shapes otherwise."""
+    q0 = jnp.asarray(q0, float)
+    if q0.shape != (params.config.n,):
+        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    return q0
+
+
 def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = None, z=None,
             checkpoint_every: int = 0, substeps: int = 1) -> Trajectory:
     """The closed loop of a controller (ControllerParams) and the chain from (q0, v0, x2_0 = 0) over n_steps.
@@ -94,9 +102,7 @@ def rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float | None = 
     substeps: see `controller_policy` (1 = the experiment's loop).
     """
 
-    q0 = jnp.asarray(q0, float)
-    if q0.shape != (params.config.n,):
-        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    q0 = initial_positions(params, q0)
     policy = controller_policy(params, z, h, chain, substeps)
     return simulate(policy, controllers.initial_state(params), chain, q0, v0, n_steps, checkpoint_every)
 
@@ -130,9 +136,7 @@ def held_rollout(params, chain: ChainArrays, q0, v0, n_steps: int, h: float, hol
     """The closed loop over n_steps plant steps with a controller of step h that ticks once every `hold` plant steps
     (at k = 0, hold, 2 hold, ...) and holds its force in between; hold = 1 is `rollout` with that h. Trajectory.x2
     is the controller state after each plant step. Pure and jittable (n_steps, h, hold static)."""
-    q0 = jnp.asarray(q0, float)
-    if q0.shape != (params.config.n,):
-        raise ValueError(f'rollout: q0 must have shape ({params.config.n},), got {q0.shape}')
+    q0 = initial_positions(params, q0)
     tick = controller_policy(params, z, h, chain)
 
     def held(state, q, v):

@@ -70,6 +70,15 @@ MAX_SEED = 2 ** 31 - 1
 R_RANGE = (1e-9, 1e6)        # the scale r of an initial state r * q0
 
 
+def r_values_problem(r_values) -> str | None:
+    """'--r [...]: every r must be from 1e-09 to 1e+06' when a value of r_values (None: not given) is outside
+    R_RANGE or not a number, else None."""
+    low, high = R_RANGE
+    if r_values is None or all(low <= r <= high for r in r_values):
+        return None
+    return f'--r {list(r_values)}: every r must be from {low:g} to {high:g}'
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """steps: gradient steps; learning_rate: peak Adam rate, reached after warmup_steps, then cosine decay to

@@ -78,7 +78,7 @@ def check_initial_params(job: TrainingJob, params) -> None:
     certificate against job.certified_plant (training keeps it; one that does not hold would fail only at the end)."""
     if params.kind != job.kind or params.config.n != job.plant.n:
         raise JobError(f'the initial controller is a {params.kind} for n = {params.config.n}; this training is a '
-                         f'{job.kind} for n = {job.plant.n}')
+                       f'{job.kind} for n = {job.plant.n}')
     certified = job.certified_plant
     cert = controllers.certificate(params, plant_eta(certified), plant_stiffness(certified))
     if cert is not None and not cert.holds:

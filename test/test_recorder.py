@@ -218,6 +218,7 @@ def test_sigint_closes_a_valid_empty_session(ros_env, tmp_path):
     (['topics:=["/x:nonexistent_msgs/msg/Thing"]'], 'nonexistent_msgs'),
     (['plant_params_file:=/nonexistent/plant.yaml'], '/nonexistent/plant.yaml: cannot read'),
     (['flush_period:=2.0'], 'flush_period'),
+    (['flush_period:=0.000000001'], 'flush_period = 1e-09 s: must be in [0.01, 1.0]'),
     ([], 'exists'),
 ])
 def test_bad_parameters_fail_before_recording(ros_env, tmp_path, params, problem):

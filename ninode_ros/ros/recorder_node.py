@@ -9,7 +9,7 @@ parameter (`recorder: error: ...`).
                           the controller report /ninode_controller/report:std_msgs/msg/String)
   plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
   controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
-  flush_period            s between forced chunk boundaries (default 0.5, at most 1.0)
+  flush_period            s between forced chunk boundaries (default 0.5, in [0.01, 1.0])
   queue_depth             subscription history depth (default 1000)
   session_id              the session to record (default '': every message). Non-empty: messages of
                           other sessions sharing the ROS domain are dropped and counted (per topic, in the closing
@@ -31,13 +31,16 @@ indexes) follow.
 
 Taking messages: the executor never dispatches the recorder's subscriptions one message at a time (TakenInBatches)
 and they have no QoS event handlers (an event handler's status condition wakes the executor for every message not
-taken at once: measured, it kept the recorder's thread 100 % busy at 500 Hz). A steady-clock timer takes everything
-pending every DRAIN_PERIOD s (and before each flush and at close), one C call per message, in arrival order per topic.
-log_time is the middleware's receive time, so a message that waits for the next take keeps its time. The recorder's
-CPU per session step: docs/performance.md (a taking thread of its own instead of the timer measured no cheaper).
+taken at once: measured, it kept the recorder's thread 100 % busy at 500 Hz). One steady-clock timer, ticking at most
+MAX_TICK_PERIOD s apart (a whole number of ticks per flush_period), does all the recorder's work, since each executor
+wake-up costs hundreds of microseconds: it discovers publishers, takes everything pending (one C call per message, in
+arrival order per topic) and, every flush_period, flushes. A subscription's queue (queue_depth, default 1000) must
+hold a tick's messages: 1000 is 10 kHz per topic. log_time is the middleware's receive time, so a message that waits
+for the next take keeps its time. The file format is written by sessions.mcap_file (one struct pack per message).
+The recorder's CPU per session step: docs/performance.md.
 
 Durability: chunks are zstd-compressed, and every `flush_period` seconds of wall time (a steady-clock timer, so a
-paused simulation does not stop it) the chunk in progress is closed -- mcap.Writer.flush(), the public API that
+paused simulation does not stop it) the chunk in progress is closed -- SessionWriter.flush(), which
 finishes the chunk, writes it and its message indexes and flushes the stream -- and the file is fsync'ed. After
 `kill -9` every chunk flushed before the kill is on disk and readable (sessions.reader.read_session recovers them);
 SIGINT/SIGTERM close a valid file with summary and statistics.
@@ -50,7 +53,7 @@ ninode.controller_z (JSON list) -- the keys ninode_ros.sessions.record reads to 
 A killed recording has no closing record: the report is still in the file, on its topic.
 
 QoS, as rosbag2 adapts it: a topic is subscribed once a publisher of the configured type appears (polled every
-0.1 s); the subscription is reliable if every publisher offers reliable, otherwise best effort (which matches both),
+tick); the subscription is reliable if every publisher offers reliable, otherwise best effort (which matches both),
 and transient_local only if every publisher offers it -- so a recorder that starts after the plant still gets the
 plant report (reliable + transient local, published once). A best-effort (or volatile) publisher appearing later on a
 reliable (or transient-local) subscription makes the recorder resubscribe best effort (volatile): a transient-local
@@ -65,6 +68,7 @@ import datetime
 import functools
 import importlib
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -92,10 +96,10 @@ from ninode_ros.sessions.controller_report import ControllerReportError, parse_c
 from ninode_ros.sessions.writer import SessionWriteError, SessionWriter
 
 DEFAULT_FLUSH_PERIOD = 0.5
-MAX_FLUSH_PERIOD = 1.0
+MIN_FLUSH_PERIOD, MAX_FLUSH_PERIOD = 0.01, 1.0
 DEFAULT_QUEUE_DEPTH = 1000
-DISCOVERY_PERIOD = 0.1
-DRAIN_PERIOD = 0.02               # s between batched takes of every subscription's pending messages
+MAX_TICK_PERIOD = 0.1            # s at most between the recorder's ticks: discovery and a batched take of every
+                                  # subscription's pending messages (the queues hold queue_depth messages each)
 RETIRE_PERIOD = 2.0               # s an old subscription stays after a resubscription (its pending messages)
 OVERLAP_MEMORY = 2 * RETIRE_PERIOD   # s the messages written during an overlap are remembered (duplicates)
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
@@ -108,8 +112,8 @@ RECORDER_PARAMETERS = (
     ParameterSpec('topics', list(DEFAULT_TOPICS), 'topics to record, "name:type"'),
     ParameterSpec('plant_params_file', '', 'plant parameter file described in the metadata'),
     ParameterSpec('controller_params_file', '', 'controller file described in the metadata'),
-    ParameterSpec('flush_period', DEFAULT_FLUSH_PERIOD, f's between forced chunk boundaries (at most '
-                  f'{MAX_FLUSH_PERIOD})'),
+    ParameterSpec('flush_period', DEFAULT_FLUSH_PERIOD, f's between forced chunk boundaries (in '
+                  f'[{MIN_FLUSH_PERIOD}, {MAX_FLUSH_PERIOD}])'),
     ParameterSpec('queue_depth', DEFAULT_QUEUE_DEPTH, 'subscription history depth'),
     ParameterSpec('session_id', '', "record only this session's joint states, arrays and reports"),
 )
@@ -144,6 +148,12 @@ def message_class(type_name: str):
         raise RecorderError(f'message type {type_name} is not installed ({e})') from None
 
 
+def tick_count(flush_period: float) -> int:
+    """Ticks per flush period: the fewest whole ticks of at most MAX_TICK_PERIOD s each (flushes stay exactly
+    flush_period apart)."""
+    return max(1, math.ceil(flush_period / MAX_TICK_PERIOD - 1e-9))
+
+
 class TakenInBatches(CallbackGroup):
     """The recorder's subscriptions: the executor never waits on or takes from them (Recorder.drain takes their
     pending messages in batches, from a timer). Anything else put in the group would run as in a reentrant one.
@@ -151,7 +161,7 @@ class TakenInBatches(CallbackGroup):
     Why (measured, docs/performance.md): with rclpy's default QoS event handlers a subscription's status condition
     woke the SingleThreadedExecutor for every message, and a wake costs 600-700 us of CPU on this VM: the recorder's
     thread was 100 % busy at 500 Hz, its queues overflowed and messages were lost. The subscriptions now have no event
-    handlers, and one timer tick every DRAIN_PERIOD takes everything pending with one C call per message."""
+    handlers, and the recorder's timer tick takes everything pending with one C call per message."""
 
     def can_execute(self, entity) -> bool:
         return not isinstance(entity, Subscription)
@@ -178,8 +188,8 @@ class Recorder(Node):
         self.controller_report = None   # the last valid controller report of the session (its JSON text)
         if len(self.session_id) > MAX_SESSION_ID_LENGTH:
             raise RecorderError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
-        if not 0 < flush_period <= MAX_FLUSH_PERIOD:
-            raise RecorderError(f'flush_period = {flush_period} s: must be in (0, {MAX_FLUSH_PERIOD}]')
+        if not MIN_FLUSH_PERIOD <= flush_period <= MAX_FLUSH_PERIOD:
+            raise RecorderError(f'flush_period = {flush_period} s: must be in [{MIN_FLUSH_PERIOD}, {MAX_FLUSH_PERIOD}]')
         if self.queue_depth < 1:
             raise RecorderError(f'queue_depth = {self.queue_depth}: must be >= 1')
         self.wanted: dict[str, str] = {}
@@ -212,10 +222,10 @@ class Recorder(Node):
                                                     # subscriptions of the channel may deliver one message
         self._warned_types: set[tuple[str, str]] = set()
         self.taken_in_batches = TakenInBatches()
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(DRAIN_PERIOD, self.drain, clock=steady)
-        self.create_timer(flush_period, self.flush, clock=steady)
-        self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
+        self.publishers_seen: dict[str, tuple] = {}   # name -> the publishers discover() last acted on
+        self.ticks_per_flush = tick_count(flush_period)
+        self.ticks = 0
+        self.create_timer(flush_period / self.ticks_per_flush, self.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {sorted(self.wanted)} to {self.session.path}')
         self.discover()
 
@@ -228,11 +238,26 @@ class Recorder(Node):
             k += 1
         return path
 
+    def tick(self) -> None:
+        """The recorder's one timer (one executor wake-up for all its work): discover, take everything pending, and
+        every ticks_per_flush-th tick end the chunk and fsync."""
+        self.discover()
+        self.ticks += 1
+        if self.ticks % self.ticks_per_flush:
+            self.drain()
+        else:
+            self.flush()
+
     def discover(self) -> None:
         """Subscribe to wanted topics whose publishers have appeared; widen reliable or transient-local
-        subscriptions when a publisher that offers less appears."""
+        subscriptions when a publisher that offers less appears. A topic whose publishers are the ones seen last
+        time (same endpoint GIDs and types) is skipped: nothing about it can have changed."""
         for name, type_name in self.wanted.items():
             infos = self.get_publishers_info_by_topic(name)
+            publishers = tuple(sorted((bytes(i.endpoint_gid), i.topic_type) for i in infos))
+            if self.publishers_seen.get(name) == publishers:
+                continue
+            self.publishers_seen[name] = publishers
             matching = [i for i in infos if i.topic_type == type_name]
             for other in {i.topic_type for i in infos} - {type_name}:
                 if (name, other) not in self._warned_types:

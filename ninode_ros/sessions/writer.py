@@ -10,9 +10,8 @@ import os
 import time
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
-
 from ninode_ros.sessions import schema as ms
+from ninode_ros.sessions.mcap_file import McapWriter
 
 CHUNK_SIZE = 1024 * 1024
 LIBRARY = 'ninode_ros recorder'
@@ -39,26 +38,22 @@ class SessionWriter:
         except OSError as e:
             raise SessionWriteError(f'output {self.path}: cannot create ({e.strerror})') from None
         self.custom_data = dict(custom_data)
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
-                             enable_data_crcs=True)     # DataEnd's CRC covers the metadata records too
-        self._writer.start(profile=ms.PROFILE, library=LIBRARY)
+        self._writer = McapWriter(self._file, profile=ms.PROFILE, library=LIBRARY, chunk_size=chunk_size)
         self._writer.add_metadata(ms.SESSION_METADATA_RECORD, self.custom_data)
         self._schemas: dict[str, int] = {}
         self.topics: dict[int, ms.TopicRecord] = {}
         self._offered: dict[int, list[dict]] = {}
         self._counts: dict[int, int] = {}
-        self._first_log_time: int | None = None
-        self._last_log_time: int | None = None
         self.closed = False
         self.flush()
 
     def add_topic(self, name: str, type_name: str, offered_qos: list[dict]) -> int:
         """Register the channel of a topic (and its type's schema once); returns the channel id."""
         if type_name not in self._schemas:
-            self._schemas[type_name] = self._writer.register_schema(
+            self._schemas[type_name] = self._writer.add_schema(
                 name=type_name, encoding=ms.SCHEMA_ENCODING, data=ms.message_definition(type_name).encode())
         type_hash = ms.type_hash(type_name)
-        channel_id = self._writer.register_channel(
+        channel_id = self._writer.add_channel(
             topic=name, message_encoding=ms.MESSAGE_ENCODING, schema_id=self._schemas[type_name],
             metadata={'offered_qos_profiles': ms.qos_dicts_yaml(offered_qos),
                       'topic_type_hash': type_hash})
@@ -75,14 +70,10 @@ class SessionWriter:
                 self._offered[channel_id].append(profile)
 
     def write(self, channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
+        """One message of the channel (sequence = its index on the channel: 0, 1, 2, ...)."""
         sequence = self._counts[channel_id]
-        self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
-                                 sequence=sequence)
+        self._writer.add_message(channel_id, sequence, log_time, publish_time, data)
         self._counts[channel_id] = sequence + 1
-        if self._first_log_time is None or log_time < self._first_log_time:
-            self._first_log_time = log_time
-        if self._last_log_time is None or log_time > self._last_log_time:
-            self._last_log_time = log_time
 
     def message_count(self, channel_id: int) -> int:
         return self._counts[channel_id]
@@ -93,8 +84,9 @@ class SessionWriter:
         os.fsync(self._file.fileno())
 
     def bag_metadata(self, end_ns: int) -> dict:
-        start = self._first_log_time if self._first_log_time is not None else int(self.custom_data[ms.KEY_START_NS])
-        duration = (self._last_log_time - start) if self._last_log_time is not None else 0
+        written = self._writer.message_count > 0
+        start = self._writer.message_start_time if written else int(self.custom_data[ms.KEY_START_NS])
+        duration = (self._writer.message_end_time - start) if written else 0
         custom = dict(self.custom_data, **{ms.KEY_END_NS: str(int(end_ns))})
         topics = [ms.TopicRecord(name=t.name, type=t.type, offered_qos_profiles=tuple(self._offered[cid]),
                                  type_description_hash=t.type_description_hash, message_count=self._counts[cid])

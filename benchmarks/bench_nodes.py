@@ -3,8 +3,10 @@
     .venv/bin/python benchmarks/bench_nodes.py [--controller params/<trained>.yaml] [--steps 5000] [--seconds 10]
                                                [--hosts-only] [--repeats 2]
 
+0. the ceiling: a bare rclpy ping-pong of the same message types and QoS between two processes (ping_pong.py), n
+   positions per message, before the lockstep runs and after them;
 1. lockstep steps/s: plant + controller, and plant + controller + recorder (the `ninode session` set-up), N steps;
-   wall time from unpausing the plant until it exits.
+   wall time from unpausing the plant until it exits; each also as a ratio to the mean of the two ceilings.
 2. controller tick compute time p50/p99: measured inside the node around the compiled step (the controller's exit
    summary), from the lockstep run.
 3. the recorder's CPU per step in a realtime session at the plant's rate (plant + controller + recorder);
@@ -15,7 +17,8 @@
 5. the same session on one host and on three (--separate-hosts: each node in a network namespace of its own,
    ros.virtual_hosts; root only): lockstep steps/s with the recorder and realtime 500 Hz on-time rate, the two
    set-ups alternated --repeats times so that both see the same machine. --hosts-only runs this part alone.
-Targets (issue 5): tick p99 <= 200 us; >= 99 % on time at 500 Hz; >= 99.9 % at 1 kHz with chrt; lockstep >= 1500/s.
+Targets: tick p99 <= 150 us; >= 99.5 % on time at 500 Hz (normal priority); >= 99.9 % at 1 kHz with chrt; lockstep
+>= 1500 steps/s, plant + controller >= 0.8 of the ceiling and plant + controller + recorder >= 0.7 of it.
 Without --controller a certified NINODE (random initialisation, default config) is generated for the paper's plant.
 """
 from __future__ import annotations
@@ -30,6 +33,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from ping_pong import ping_pong  # noqa: E402   (benchmarks/ping_pong.py)
 
 from ninode_ros.ros.env import claim_free_domain, default_domain_id, node_executable, ros_environment  # noqa: E402
 from ninode_ros.ros.session import (  # noqa: E402
@@ -128,25 +133,33 @@ def main() -> int:
         folder = Path(tmp)
         controller = args.controller or generated_controller(folder, args.plant)
         from plant_sim.chain import load_chain
-        h = load_chain(args.plant).timestep
+        h, n = load_chain(args.plant).timestep, load_chain(args.plant).n
         print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} '
               '(figures scale with the load other processes put on the machine)')
         if args.hosts_only:
             return separate_hosts(folder, args, controller, h, domain_id)
+        ping_pong_env = ros_environment(domain_id=domain_id, log_dir=folder / 'ping_pong')
+        ceilings = [ping_pong(ping_pong_env, n, args.steps)]
         rate, summary, cpu = run('lockstep', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id)
-        print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps)   [target >= 1500]; '
-              f'{cpu_text(cpu)}')
+        rate_rec, _, cpu_rec = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h,
+                                   domain_id, record=True)
+        ceilings.append(ping_pong(ping_pong_env, n, args.steps))
+        ceiling = (ceilings[0][0] + ceilings[1][0]) / 2
+        print(f'ceiling (ping-pong, n = {n}):         {ceiling:7.0f} round trips/s (before {ceilings[0][0]:.0f}, after '
+              f'{ceilings[1][0]:.0f}); CPU per round trip: ' + ', '.join(
+                  f'{side} {(ceilings[0][1][side] + ceilings[1][1][side]) / 2:.0f} us' for side in ('source', 'echo')))
+        print(f'lockstep plant+controller:           {rate:7.0f} steps/s ({args.steps} steps) = '
+              f'{rate / ceiling:.2f} of the ceiling   [target >= 1500 and >= 0.8]; {cpu_text(cpu)}')
         print(f'controller tick compute (lockstep):  p50 {1e6 * summary["compute_p50_s"]:5.0f} us, '
               f'p99 {1e6 * summary["compute_p99_s"]:5.0f} us, max {1e6 * summary["compute_max_s"]:5.0f} us '
-              f'[target p99 <= 200 us]')
-        rate, _, cpu = run('lockstep_rec', folder, args.plant, controller, 'lockstep', args.steps, h, domain_id,
-                           record=True)
-        print(f'lockstep plant+controller+recorder:  {rate:7.0f} steps/s; {cpu_text(cpu)}')
+              f'[target p99 <= 150 us]')
+        print(f'lockstep plant+controller+recorder:  {rate_rec:7.0f} steps/s = {rate_rec / ceiling:.2f} of the '
+              f'ceiling   [target >= 1500 and >= 0.7]; {cpu_text(cpu_rec)}')
         steps = round(args.seconds / h)
         _, s, cpu = run('rt_rec', folder, args.plant, controller, 'realtime', steps, h, domain_id, record=True)
         print(f'realtime {1 / h:4.0f} Hz + recorder:    on time {100 * s["on_time_fraction"]:7.3f} %; '
               f'{cpu_text(cpu)}   [target recorder <= 150 us]')
-        for hz, target in ((500, '>= 99 %'), (1000, '>= 99.9 % with chrt')):
+        for hz, target in ((500, '>= 99.5 % at normal priority'), (1000, '>= 99.9 % with chrt')):
             timestep = 1.0 / hz
             plant_file = args.plant if abs(timestep - h) < 1e-12 else plant_with_timestep(folder, args.plant, timestep)
             steps = round(args.seconds * hz)

@@ -173,7 +173,12 @@ def main() -> int:
                       f'{1e6 * s["compute_p99_s"]:.0f} us   [target {target}]')
         if not chrt_ok:
             print('chrt -f 50 not permitted here: realtime runs at normal priority only')
-        return separate_hosts(folder, args, controller, h, domain_id)
+        # part 5 in a fresh process: this one's earlier rclpy participants (parts 0-4, one host) leave it unable to
+        # see nodes on the virtual hosts (measured: its graph probe saw none of them within 300 s, twice, while
+        # --hosts-only in a new process connected at once)
+        return subprocess.run([sys.executable, __file__, '--hosts-only', '--plant', str(args.plant), '--controller',
+                               str(controller), '--steps', str(args.steps), '--seconds', str(args.seconds),
+                               '--repeats', str(args.repeats)]).returncode
 
 
 def separate_hosts(folder, args, controller, h, domain_id) -> int:

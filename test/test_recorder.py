@@ -22,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 
 from ninode_ros.interface import PLANT_REPORT_TOPIC
 from ninode_ros.ros.env import Participant, stop_process
-from ninode_ros.ros.recorder_node import adapted_qos
+from ninode_ros.ros.recorder_node import MAX_TICK_PERIOD, adapted_qos, tick_count
 from ninode_ros.sessions import schema as ms
 from ninode_ros.sessions.reader import read_session
 from plant_sim.chain import load_chain
@@ -317,3 +317,10 @@ def test_a_volatile_publisher_joining_a_transient_local_topic_is_recorded(ros_en
         data = [message.data for _, _, _, message in reader.iter_decoded_messages()]
     assert sorted(data) == sorted(['from the transient-local publisher', 'from the volatile publisher',
                                    'again from the transient-local publisher']), log
+
+
+@pytest.mark.parametrize('flush_period', [0.01, 0.05, 0.1, 0.1000001, 0.2, 0.33, 0.5, 0.999, 1.0])
+def test_the_recorders_ticks_divide_the_flush_period_into_the_fewest_ticks_of_at_most_the_tick_period(flush_period):
+    ticks = tick_count(flush_period)
+    assert flush_period / ticks <= MAX_TICK_PERIOD * (1 + 1e-9)            # discovery and takes often enough
+    assert ticks == 1 or flush_period / (ticks - 1) > MAX_TICK_PERIOD      # no more wake-ups than needed

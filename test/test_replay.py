@@ -156,6 +156,24 @@ def test_a_cut_recording_replays_and_verifies_up_to_the_cut(recorded, tmp_path, 
     assert 'OK: the recorded commands are reproduced (incomplete recording' in capsys.readouterr().out
 
 
+def test_every_chunk_boundary_of_a_lockstep_recording_keeps_each_commands_measurement(recorded, tmp_path):
+    """Cut after each chunk (what kill -9 leaves): no prefix holds more commands than measurements (the recorder's
+    drain repeats its passes until one takes nothing, so a state that arrived mid-pass is not left for the next chunk
+    while its command is in this one)."""
+    from mcap.reader import make_reader
+    data = recorded['lockstep'].read_bytes()
+    with open(recorded['lockstep'], 'rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 2
+    for k, chunk in enumerate(chunks[:-1]):
+        cut = tmp_path / f'cut_{k}.mcap'
+        cut.write_bytes(data[:chunk.chunk_start_offset + chunk.chunk_length + chunk.message_index_length])
+        with pytest.warns(UserWarning, match='incomplete session file'):
+            recording = load_recording(cut)
+        topics = [t for _, t, _ in recording.messages]
+        assert topics.count('/ninode_controller/commands') <= topics.count('/joint_states'), f'after chunk {k}'
+
+
 @pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
 def test_a_recording_cut_before_its_closing_record_knows_how_its_controller_ran(recorded, tmp_path, mode):
     """The closing rosbag2 record (which holds ninode.controller_mode/_h/_z) is what a killed recorder never writes;

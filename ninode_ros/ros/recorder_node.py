@@ -100,6 +100,7 @@ MIN_FLUSH_PERIOD, MAX_FLUSH_PERIOD = 0.01, 1.0
 DEFAULT_QUEUE_DEPTH = 1000
 MAX_TICK_PERIOD = 0.1            # s at most between the recorder's ticks: discovery and a batched take of every
                                   # subscription's pending messages (the queues hold queue_depth messages each)
+MAX_DRAIN_PASSES = 10             # passes of one drain over the subscriptions (until one takes nothing)
 RETIRE_PERIOD = 2.0               # s an old subscription stays after a resubscription (its pending messages)
 OVERLAP_MEMORY = 2 * RETIRE_PERIOD   # s the messages written during an overlap are remembered (duplicates)
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
@@ -295,15 +296,24 @@ class Recorder(Node):
 
     def drain(self) -> None:
         """Take and record every message pending on every subscription (current and retiring), oldest subscription
-        first, each one's messages in the order they arrived."""
-        for subscription in [s for _, s in self.retiring] + [s for s, _, _ in self.subscribed.values()]:
-            channel_id = self.channel_of[subscription]
-            with subscription.handle:
-                while True:
-                    taken = subscription.handle.take_message(subscription.msg_type, True)
-                    if taken is None:
-                        break
-                    self.on_message(channel_id, *taken)
+        first, each one's messages in the order they arrived. The passes over the subscriptions repeat until one
+        takes nothing (at most MAX_DRAIN_PASSES): a message that arrives during a pass, after its topic was taken, is
+        taken by the next one. So when a flush ends the chunk, a message that was answered (a state and the command
+        computed from it) is not left for the next chunk while its answer is in this one, and a recording cut at a
+        chunk boundary (kill -9, a full disk) does not hold a command whose measurement it lacks."""
+        for _ in range(MAX_DRAIN_PASSES):
+            taken_any = False
+            for subscription in [s for _, s in self.retiring] + [s for s, _, _ in self.subscribed.values()]:
+                channel_id = self.channel_of[subscription]
+                with subscription.handle:
+                    while True:
+                        taken = subscription.handle.take_message(subscription.msg_type, True)
+                        if taken is None:
+                            break
+                        taken_any = True
+                        self.on_message(channel_id, *taken)
+            if not taken_any:
+                return
 
     def flush(self) -> None:
         """Record what is pending, then end the chunk in progress and fsync (SessionWriter.flush)."""

@@ -133,7 +133,8 @@ def main() -> int:
         folder = Path(tmp)
         controller = args.controller or generated_controller(folder, args.plant)
         from plant_sim.chain import load_chain
-        h, n = load_chain(args.plant).timestep, load_chain(args.plant).n
+        chain = load_chain(args.plant)
+        h, n = chain.timestep, chain.n
         print(f'controller {controller.name}; {os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f} '
               '(figures scale with the load other processes put on the machine)')
         if args.hosts_only:

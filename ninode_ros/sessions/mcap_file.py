@@ -3,8 +3,8 @@
 The session writer's file format layer. It writes what the `mcap` package's Writer (version 1.6.0, the pinned one)
 writes with zstd chunks, data CRCs and every index -- the same records in the same order, byte for byte (a test
 compares them) -- at a fraction of the CPU per message: the recorder writes six messages per session step at 500 Hz,
-and mcap's Writer spent about 15 us on each (a Message object, a record builder, a message index object), more than
-the recorder's whole budget (docs/performance.md).
+and mcap's Writer spent about 5.5 us on each (a Message object, a record builder, a message index object), a fifth
+of the recorder's 150 us budget per step; this one spends about 2.3 us (docs/performance.md).
 
 Layout (the MCAP specification): magic, Header, then the data section: Metadata records as they are added, and
 chunks. Schemas and channels are written into the chunk in progress when they are registered, so a chunk that is on

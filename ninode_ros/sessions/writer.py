@@ -43,7 +43,6 @@ class SessionWriter:
         self._schemas: dict[str, int] = {}
         self.topics: dict[int, ms.TopicRecord] = {}
         self._offered: dict[int, list[dict]] = {}
-        self._counts: dict[int, int] = {}
         self.closed = False
         self.flush()
 
@@ -59,7 +58,6 @@ class SessionWriter:
                       'topic_type_hash': type_hash})
         self.topics[channel_id] = ms.TopicRecord(name=name, type=type_name, type_description_hash=type_hash)
         self._offered[channel_id] = []
-        self._counts[channel_id] = 0
         self.note_offered_qos(channel_id, offered_qos)
         return channel_id
 
@@ -71,12 +69,15 @@ class SessionWriter:
 
     def write(self, channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
         """One message of the channel (sequence = its index on the channel: 0, 1, 2, ...)."""
-        sequence = self._counts[channel_id]
-        self._writer.add_message(channel_id, sequence, log_time, publish_time, data)
-        self._counts[channel_id] = sequence + 1
+        if channel_id not in self.topics:
+            raise KeyError(channel_id)
+        self._writer.add_message(channel_id, self._writer.message_counts.get(channel_id, 0), log_time, publish_time,
+                                 data)
 
     def message_count(self, channel_id: int) -> int:
-        return self._counts[channel_id]
+        if channel_id not in self.topics:
+            raise KeyError(channel_id)
+        return self._writer.message_counts.get(channel_id, 0)
 
     def flush(self) -> None:
         """Close the chunk in progress (if it holds messages), write it, flush and fsync the file."""
@@ -89,7 +90,7 @@ class SessionWriter:
         duration = (self._writer.message_end_time - start) if written else 0
         custom = dict(self.custom_data, **{ms.KEY_END_NS: str(int(end_ns))})
         topics = [ms.TopicRecord(name=t.name, type=t.type, offered_qos_profiles=tuple(self._offered[cid]),
-                                 type_description_hash=t.type_description_hash, message_count=self._counts[cid])
+                                 type_description_hash=t.type_description_hash, message_count=self.message_count(cid))
                   for cid, t in self.topics.items()]
         return ms.bag_metadata(file_name=self.path.name, starting_time_ns=start, duration_ns=duration, topics=topics,
                                custom_data=custom, ros_distro=os.environ.get('ROS_DISTRO', 'jazzy'))

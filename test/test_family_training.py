@@ -2,6 +2,7 @@
 the mean (or CVaR) of each member's own loss, and the trained controller is certified for the whole family."""
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -10,10 +11,10 @@ from ninode_ros.files.controller_file import load_controller, save_controller
 from ninode_ros.model import controllers
 from ninode_ros.training import engine
 from plant_sim.batches import stacked_plants
-from plant_sim.dynamics import plant_arrays
-from plant_sim.family import load_family, sample_members
+from plant_sim.dynamics import plant_arrays, plant_eta
+from plant_sim.family import load_family, sample_members, weakest_member
 
-from support import REPO
+from support import REPO, leaves_equal
 
 FAMILY = REPO / 'params' / 'family_3mass.yaml'
 
@@ -139,3 +140,61 @@ def test_a_malformed_family_file_is_refused_by_train(tmp_path, capsys):
     bad.write_text('plant_family:\n  ros__parameters:\n    plant: nowhere.yaml\n')
     assert main(['train', '--family', str(bad), '--kind', 'ninode', '--out', str(tmp_path / 'c.yaml')]) == 2
     assert 'plant:' in capsys.readouterr().err
+
+
+def _small_family_run(tmp_path, stop_at=None, resume=False):
+    """linear NI trained 6 steps on the 3-mass family (2 members a step, 100-step rollouts), validated every 2."""
+    family = load_family(FAMILY)
+    weakest = plant_arrays(weakest_member(family))
+    training = engine.FamilyTraining(members_at_step=lambda step: sample_members(family, 2, seed=(family.seed, step)),
+                                     weakest=weakest)
+    config = engine.TrainConfig(steps=6, horizon=100, learning_rate=0.05, warmup_steps=0, validation_every=2)
+    params = [engine.initial_controller('linear_ni', engine.controller_config('linear_ni', 3), seed,
+                                        float(plant_eta(weakest))) for seed in (0, 1)]
+    states = [(np.array([[1.0, 2.0, 3.0]]), np.zeros((1, 3)))] * 2
+    members, histories = engine.train_population(params, plant_arrays(family.nominal), states, config,
+                                                 checkpoint_dir=tmp_path, resume=resume, progress=False,
+                                                 stop_at=stop_at, family=training)
+    return members, histories, training, config, states
+
+
+def test_family_training_returns_the_iterate_best_on_the_fixed_validation_batch(tmp_path):
+    """The step losses are those of random batches; the returned params are the ones with the lowest loss on the one
+    validation batch (the members of step `steps`), evaluated every validation_every steps and after the last, and
+    re-evaluating them there gives that loss (to rounding: the training evaluated them vmapped)."""
+    members, histories, training, config, states = _small_family_run(tmp_path)
+    nominal = plant_arrays(load_family(FAMILY).nominal)
+    validation = engine.family_batch(training, nominal, config.steps, config)
+    for params, history, (q0s, v0s) in zip(members, histories, states):
+        steps, losses = zip(*history['validation'])
+        assert list(steps) == [0, 2, 4, 6]
+        assert history['best_loss'] == min(losses) and history['best_step'] == steps[int(np.argmin(losses))]
+        norms = np.asarray(history['normalisers'])
+        again, _ = engine.loss_and_costs(params, validation, q0s, v0s, norms, config)
+        assert float(again) == pytest.approx(history['best_loss'], rel=1e-12)   # vmapped there, alone here
+        # the step losses are a different (random) batch's: they never decide
+        assert history['loss'][0] != losses[0]
+
+
+def test_a_step_without_best_tracking_leaves_the_best_params_alone():
+    family = load_family(FAMILY)
+    config = engine.TrainConfig(horizon=50)
+    params = engine.initial_controller('linear_ni', engine.controller_config('linear_ni', 3), 0,
+                                       float(plant_eta(plant_arrays(weakest_member(family)))))
+    state = jax.vmap(lambda p: engine.initial_member_state(p, config))(engine.stack([params]))
+    plants = stacked_plants(sample_members(family, 2, seed=(family.seed, 0)))
+    q0s, v0s, norms = np.array([[[1.0, 2.0, 3.0]]]), np.zeros((1, 1, 3)), np.ones((1, 1))
+    untracked = engine.population_step(state, plants, q0s, v0s, norms, config, track_best=False)[0]
+    tracked = engine.population_step(state, plants, q0s, v0s, norms, config)[0]
+    assert np.isinf(np.asarray(untracked.best_loss)).all() and np.isfinite(np.asarray(tracked.best_loss)).all()
+
+
+def test_an_interrupted_family_training_resumes_to_the_same_result(tmp_path):
+    straight, straight_histories, *_ = _small_family_run(tmp_path / 'straight')
+    _small_family_run(tmp_path / 'cut', stop_at=3)
+    resumed, resumed_histories, *_ = _small_family_run(tmp_path / 'cut', resume=True)
+    for a, b in zip(straight_histories, resumed_histories):
+        assert a['validation'] == b['validation'] and a['loss'] == b['loss'] and a['best_step'] == b['best_step']
+    interrupted, _, *_ = _small_family_run(tmp_path / 'cut_again', stop_at=3)
+    assert not all(leaves_equal(a, b) for a, b in zip(interrupted, straight))      # it really stopped early
+    assert all(leaves_equal(a, b) for a, b in zip(straight, resumed))

@@ -17,7 +17,9 @@ step on a fresh batch of --family-batch members drawn from the family's seed and
 weakest member (so for every member), the initial state the nominal plant's. The file records the certificate
 against that member; J is reported on the nominal plant. --family-nominal-weight w puts the nominal plant in every
 batch with weight w (the drawn members share 1 - w; default engine.DEFAULT_NOMINAL_WEIGHT, 0.8): a family design
-that keeps the nominal plant's performance.
+that keeps the nominal plant's performance. The controller written is the iterate with the lowest loss on one fixed
+validation batch (the members drawn for the step after the last), evaluated every `validation_every` steps (a field
+of the --config file's training section, default 10) and at the end.
 
 --init C.yaml starts from that controller's weights instead of a seeded initialisation (fine-tuning, e.g. a nominal
 design for a family); its kind must be --kind and it must be certified against the plant (or the family's weakest

@@ -185,7 +185,7 @@ def load_spec(path) -> SweepSpec:
     if not isinstance(per_kind_doc, dict) or set(per_kind_doc) - set(TRAINED_KINDS):
         _fail(where, f'training_per_kind: expected a mapping from {", ".join(TRAINED_KINDS)} to training fields')
     per_kind = {k: _training_axes(where, f'training_per_kind.{k}', v) for k, v in per_kind_doc.items()}
-    for family_field in ('member_cvar', 'nominal_weight'):
+    for family_field in ('member_cvar', 'nominal_weight', 'validation_every'):
         if (family_field in common or any(family_field in v for v in per_kind.values())) and not families:
             _fail(where, f'training.{family_field}: only for families')
 

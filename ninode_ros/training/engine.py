@@ -23,7 +23,10 @@ the loss is the mean over members of the member's mean normalised cost -- or, wi
 nominal plant is put in front of every batch (member 0) and the loss is w * its loss + (1 - w) * the risk over the
 drawn members: the family's gain need not cost the nominal plant's performance. The normalisers are the nominal
 plant's. Every iterate is certified against the family's weakest member, which certifies it for every member
-(plant_sim.family).
+(plant_sim.family). The returned params are the best on one fixed batch, the validation batch (the members drawn
+for step `steps`, which the final evaluation uses too), evaluated every TrainConfig.validation_every steps and after
+the last: a step's own loss is that of a random batch, and the lowest of 500 of them names the luckiest batch, not
+the best controller.
 
 Reproducibility: the computation is deterministic (a family's batches are drawn from its seed and the step number),
 so a run is fixed by the initial params (seeded), the initial states and the TrainConfig. Checkpoints (npz: params,
@@ -89,7 +92,9 @@ class TrainConfig:
     gradient steps between checkpoints (0: only at the end, when a checkpoint_dir is given); member_cvar: with a
     plant family, 0 = the mean cost over the batch of members, a in (0, 1) = the mean over its worst fraction a;
     nominal_weight: with a plant family, the weight w in [0, 1] of the nominal plant's loss (the drawn members get
-    1 - w; module docstring)."""
+    1 - w; module docstring); validation_every: with a plant family, gradient steps between evaluations of the
+    iterate on the validation batch, which choose the returned params (module docstring; each costs about a third
+    of a gradient step on a batch of the same size)."""
 
     steps: int = 500
     learning_rate: float = 1e-2
@@ -105,10 +110,12 @@ class TrainConfig:
     checkpoint_every: int = 0
     member_cvar: float = 0.0
     nominal_weight: float = 0.0
+    validation_every: int = 10
 
     def __post_init__(self):
         for name, low, high in (('steps', 0, MAX_STEPS), ('horizon', 1, MAX_HORIZON), ('warmup_steps', 0, MAX_STEPS),
-                                ('remat_block', 0, MAX_HORIZON), ('checkpoint_every', 0, MAX_STEPS)):
+                                ('remat_block', 0, MAX_HORIZON), ('checkpoint_every', 0, MAX_STEPS),
+                                ('validation_every', 1, MAX_STEPS)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not low <= value <= high:
                 raise ValueError(f'train config: {name} = {value!r}; needs an integer from {low} to {high}')
@@ -309,13 +316,15 @@ def _tree_where(condition, on_true, on_false):
     return jax.tree.map(lambda a, b: jnp.where(condition, a, b), on_true, on_false)
 
 
-def member_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+def member_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig, track_best: bool = True):
     """One member's training step: MemberState -> (MemberState', loss, costs, grad_norm, finite).
 
-    loss/costs are those of the params before the step. When the loss or gradient is not finite (the rollout or its
-    gradient blew up: BPTT through 5000 steps can explode where the controller's sampled dynamics get stiff), the
-    step is undone: params and optimiser state go back to the previous iterate and step_scale is halved, so the
-    retried step is half as long (deterministic, so resuming from a checkpoint still reproduces the run)."""
+    loss/costs are those of the params before the step; with track_best they replace the best params when their loss
+    is lower (keep_better), without (family training) the best is left to the validation batch. When the loss or
+    gradient is not finite (the rollout or its gradient blew up: BPTT through 5000 steps can explode where the
+    controller's sampled dynamics get stiff), the step is undone: params and optimiser state go back to the previous
+    iterate and step_scale is halved, so the retried step is half as long (deterministic, so resuming from a
+    checkpoint still reproduces the run)."""
     optimizer = make_optimizer(config)
     (loss, costs), grads = jax.value_and_grad(loss_and_costs, has_aux=True)(state.params, chain, q0s, v0s, norms,
                                                                            config)
@@ -324,22 +333,38 @@ def member_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config:
     safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
     updates, opt_state = optimizer.update(safe_grads, state.opt_state, state.params)
     stepped = optax.apply_updates(state.params, jax.tree.map(lambda u: state.step_scale * u, updates))
-    better = jnp.isfinite(loss) & (loss < state.best_loss)
     new_state = MemberState(
         params=_tree_where(finite, stepped, state.previous_params),
         opt_state=_tree_where(finite, opt_state, state.previous_opt_state),
         previous_params=_tree_where(finite, state.params, state.previous_params),
         previous_opt_state=_tree_where(finite, state.opt_state, state.previous_opt_state),
-        best_params=_tree_where(better, state.params, state.best_params),
-        best_loss=jnp.where(better, loss, state.best_loss),
+        best_params=state.best_params,
+        best_loss=state.best_loss,
         step_scale=jnp.where(finite, state.step_scale, 0.5 * state.step_scale))
+    if track_best:
+        new_state = keep_better(new_state, state.params, loss)
     return new_state, loss, costs, grad_norm, finite
 
 
-@partial(jax.jit, static_argnames=('config',))
-def population_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig):
+def keep_better(state: MemberState, params, loss) -> MemberState:
+    """state with best_params/best_loss := params/loss when loss is finite and below best_loss (else unchanged)."""
+    better = jnp.isfinite(loss) & (loss < state.best_loss)
+    return state._replace(best_params=_tree_where(better, params, state.best_params),
+                          best_loss=jnp.where(better, loss, state.best_loss))
+
+
+@partial(jax.jit, static_argnames=('config', 'track_best'))
+def population_step(state: MemberState, chain: ChainArrays, q0s, v0s, norms, config: TrainConfig,
+                    track_best: bool = True):
     """member_step for every member (leading axis of state, q0s, v0s, norms), jitted once per config and shapes."""
-    return jax.vmap(member_step, in_axes=(0, None, 0, 0, 0, None))(state, chain, q0s, v0s, norms, config)
+    return jax.vmap(partial(member_step, config=config, track_best=track_best),
+                    in_axes=(0, None, 0, 0, 0))(state, chain, q0s, v0s, norms)
+
+
+@jax.jit
+def population_keep_better(state: MemberState, losses) -> MemberState:
+    """keep_better for every member with its current params and its entry of `losses`."""
+    return jax.vmap(lambda member, loss: keep_better(member, member.params, loss))(state, losses)
 
 
 @partial(jax.jit, static_argnames=('config',))
@@ -407,8 +432,9 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     """Train len(params_list) independent controllers; member i on initial_states_list[i] ((B, n) q0s or (q0s, v0s)).
 
     family: train on its members instead of `chain` (module docstring); `chain` is then the nominal plant (the
-    normalisers), the final evaluation runs on family_batch(family, chain, config.steps, config) and the
-    certificate check against family.weakest.
+    normalisers), the validation batch is family_batch(family, chain, config.steps, config) (it chooses the best
+    params: evaluated at every step k with k % config.validation_every == 0, before that step's update, and after
+    the last step) and the certificate check is against family.weakest.
 
     stop_at: end this call after that many gradient steps of the schedule (a checkpoint is written there), as an
     interruption would; a later call with resume=True and the same arguments continues to config.steps.
@@ -417,7 +443,8 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     (normalised), 'J' (raw J per initial state), 'grad_norm', 'finite' (False: the step was undone), 'learning_rate'
     (nominal, at the loop step), 'step_scale' (see member_step),
     'seconds' (wall time since the start, across resumes), plus 'best_loss', 'best_step', 'final_J',
-    'normalisers', 'rollbacks'.
+    'normalisers', 'rollbacks'; with a family also 'validation': [step, loss on the validation batch] per evaluation
+    (the last at step config.steps), and best_loss/best_step are the validation's.
     """
 
     size = len(params_list)
@@ -433,7 +460,9 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
 
     state = jax.vmap(lambda p: initial_member_state(p, config))(stack(params_list))
     histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'finite': [], 'learning_rate': [],
-                  'step_scale': [], 'seconds': []} for _ in range(size)]
+                  'step_scale': [], 'seconds': [], **({'validation': []} if family is not None else {})}
+                 for _ in range(size)]
+    validation = None if family is None else family_batch(family, chain, config.steps, config)
     start_step, seconds_before = 0, 0.0
     checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if checkpoint is not None:
@@ -449,8 +478,13 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
                initial=start_step, total=config.steps)
     for step in bar:
         scales = np.asarray(state.step_scale)
-        plants = chain if family is None else family_batch(family, chain, step, config)
-        state, loss, costs, grad_norm, finite = population_step(state, plants, q0s, v0s, norms, config)
+        plants = chain
+        if family is not None:
+            plants = family_batch(family, chain, step, config)
+            if step % config.validation_every == 0:
+                state = _validate(state, validation, q0s, v0s, norms, config, step, histories)
+        state, loss, costs, grad_norm, finite = population_step(state, plants, q0s, v0s, norms, config,
+                                                                track_best=family is None)
         loss, costs, grad_norm, finite = np.asarray(loss), np.asarray(costs), np.asarray(grad_norm), np.asarray(finite)
         elapsed = seconds_before + time.perf_counter() - started
         for i, history in enumerate(histories):
@@ -470,24 +504,36 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
         _save_checkpoint(checkpoint, max(end_step, start_step), state, histories)
 
     # The last iterate has not been evaluated yet: one more evaluation decides between it and the best so far.
-    plants = chain if family is None else family_batch(family, chain, config.steps, config)
-    final_loss, final_costs = population_loss(state.params, plants, q0s, v0s, norms, config)
-    better = jnp.isfinite(final_loss) & (final_loss < state.best_loss)
-    best_params = jax.tree.map(lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
-                               state.best_params, state.params)
-    best_loss = jnp.where(better, final_loss, state.best_loss)
+    final_loss, final_costs = population_loss(state.params, chain if family is None else validation, q0s, v0s, norms,
+                                              config)
+    if family is not None:
+        for i, history in enumerate(histories):
+            history['validation'].append([config.steps, float(final_loss[i])])
+    state = population_keep_better(state, final_loss)
 
-    members = unstack(best_params, size)
+    members = unstack(state.best_params, size)
     check_certificates(members, chain if family is None else family.weakest)
     for i, history in enumerate(histories):
-        losses = np.asarray(history['loss'] + [float(final_loss[i])])
+        if family is None:
+            steps, losses = np.arange(len(history['loss']) + 1), np.asarray(history['loss'] + [float(final_loss[i])])
+        else:
+            steps, losses = (np.asarray(column) for column in zip(*history['validation']))
         finite = np.where(np.isfinite(losses), losses, np.inf)
-        history['best_loss'] = float(best_loss[i])
-        history['best_step'] = int(np.argmin(finite)) if np.isfinite(finite).any() else -1
+        history['best_loss'] = float(state.best_loss[i])
+        history['best_step'] = int(steps[np.argmin(finite)]) if np.isfinite(finite).any() else -1
         history['final_J'] = [float(c) for c in np.asarray(final_costs[i])]
         history['normalisers'] = [float(x) for x in np.asarray(norms[i])]
         history['rollbacks'] = int(sum(1 for finite in history['finite'] if not finite))
     return members, histories
+
+
+def _validate(state: MemberState, validation, q0s, v0s, norms, config: TrainConfig, step: int, histories):
+    """state with each member's best params updated by its current params' loss on the validation batch (noted in
+    its history as [step, loss])."""
+    losses, _ = population_loss(state.params, validation, q0s, v0s, norms, config)
+    for i, history in enumerate(histories):
+        history['validation'].append([step, float(losses[i])])
+    return population_keep_better(state, losses)
 
 
 def check_certificates(members, chain: ChainArrays) -> None:

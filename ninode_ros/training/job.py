@@ -156,5 +156,6 @@ def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, fa
         metadata.update({'family': str(family_file or job.family.plant_file), 'family_batch': int(job.family_batch),
                          'family_cvar': float(config.member_cvar),
                          'family_nominal_weight': float(config.nominal_weight),
+                         'family_validation_every': int(config.validation_every),
                          'certified_against': 'weakest member of the family'})
     return metadata

@@ -78,6 +78,10 @@ class Trial:
                   'r': repr(float(self.r)), 'seed': self.seed, 'train_values': [list(v) for v in self.train_values],
                   'variant': self.variant if self.kind == 'ninode' else None,
                   'family_batch': self.family_batch if self.family_file is not None else None}
+        if self.family_file is not None:
+            # family training returns the iterate best on its validation batch (engine); a trial trained when it
+            # returned the best random batch's iterate has another key, so a rerun retrains it instead of keeping it
+            fields['best_iterate'] = 'validation_batch'
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
     @property

@@ -56,7 +56,7 @@ ninode_controller:
         horizon: 5000
         reading: qv
         normaliser: open_loop
-        train_seconds: 24.515
+        train_seconds: 20.465
         best_step: 479
         initial_positions: [1.0, 2.0, 3.0]
         initial_velocities: [0.0, 0.0, 0.0]

@@ -36,7 +36,7 @@ ninode_controller:
         horizon: 5000
         reading: qv
         normaliser: open_loop
-        train_seconds: 19.454
+        train_seconds: 19.851
         best_step: 500
         initial_positions: [1.0, 2.0, 3.0]
         initial_velocities: [0.0, 0.0, 0.0]

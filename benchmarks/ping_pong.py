@@ -1,6 +1,6 @@
 """The lockstep ceiling of this machine: a bare rclpy two-process ping-pong (prints figures; asserts nothing).
 
-    .venv/bin/python benchmarks/ping_pong.py [--n 3] [--steps 5000] [--repeat 2]
+    .venv/bin/python benchmarks/ping_pong.py [--n 3] [--steps 5000] [--repeat 2] [--diagnostics] [--listener]
 
 What a lockstep session could reach if the plant and the controller did nothing but exchange their messages: a
 `source` process publishes sensor_msgs/JointState (n names and positions, a frame id, a stamp) on /joint_states and
@@ -10,6 +10,12 @@ keep-last 1000 (the nodes' QoS) and spin an EventsExecutor through ninode_ros.ro
 executor and loop), each in a process of its own. Printed: round trips per second over --steps after 200 warm-up
 round trips, and each side's CPU time per round trip (its process, every thread). bench_nodes.py runs it before
 and after its lockstep runs and prints each lockstep figure as a ratio to their mean.
+
+What the controller node publishes besides the command, measured apart: --diagnostics makes the echo also publish
+the controller's three per-tick diagnostics after each answer (its state as a Float64MultiArray of 2n values, its
+storage and its tick time as Float64, on the controller's topics, same QoS); --listener adds a third process that
+subscribes to all five topics, as the recorder does (without it the diagnostics have no subscriber, as in a
+lockstep session without recording).
 """
 from __future__ import annotations
 
@@ -28,9 +34,10 @@ from ninode_ros.ros.env import claim_free_domain, default_domain_id, ros_environ
 
 WARM_UP = 200
 STATE_TOPIC, COMMAND_TOPIC = '/joint_states', '/ninode_controller/commands'
+DIAGNOSTIC_TOPICS = ('/ninode_controller/state', '/ninode_controller/storage', '/ninode_controller/tick_time')
 
 
-def role(name: str, n: int, steps: int) -> int:
+def role(name: str, n: int, steps: int, diagnostics: bool = False, listener: bool = False) -> int:
     """Run one side of the ping-pong in this process (the source prints 'round trips per second: X')."""
     import rclpy
     from rclpy.experimental import EventsExecutor
@@ -38,7 +45,7 @@ def role(name: str, n: int, steps: int) -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.task import Future
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
     from ninode_ros.ros.env import spin_until_done
 
@@ -46,15 +53,40 @@ def role(name: str, n: int, steps: int) -> int:
     rclpy.init()
     node = Node(f'ping_pong_{name}')
     done = Future()
-    if name == 'echo':
+    if name == 'listener':
+        received = [0]
+
+        def count(_message):
+            received[0] += 1
+
+        def finish_listening(_):
+            print(f'listener received: {received[0]} messages', flush=True)
+            done.set_result(True)
+        for topic, message_type in ((STATE_TOPIC, JointState), (COMMAND_TOPIC, Float64MultiArray),
+                                    *zip(DIAGNOSTIC_TOPICS, (Float64MultiArray, Float64, Float64))):
+            node.create_subscription(message_type, topic, count, qos)
+        node.create_subscription(Float64MultiArray, '/ping_pong/stop', finish_listening, qos)
+    elif name == 'echo':
         publisher = node.create_publisher(Float64MultiArray, COMMAND_TOPIC, qos)
         command = Float64MultiArray()
         command.layout.dim = [MultiArrayDimension(label='bench', size=n, stride=n)]
         answered, cpu_started = [0], [0.0]
+        if diagnostics:
+            state_pub, storage_pub, tick_pub = (node.create_publisher(t, topic, qos) for t, topic in
+                                                zip((Float64MultiArray, Float64, Float64), DIAGNOSTIC_TOPICS))
+            controller_state, storage, tick_time = Float64MultiArray(), Float64(), Float64()
+            controller_state.layout.dim = [MultiArrayDimension(label='bench', size=2 * n, stride=2 * n)]
 
         def answer(state):
             command.data = [-p for p in state.position]
             publisher.publish(command)
+            if diagnostics:
+                controller_state.data = list(state.position) * 2
+                state_pub.publish(controller_state)
+                storage.data = 0.5 * sum(p * p for p in state.position)
+                storage_pub.publish(storage)
+                tick_time.data = 1e-4
+                tick_pub.publish(tick_time)
             answered[0] += 1
             if answered[0] == WARM_UP:
                 cpu_started[0] = time.process_time()
@@ -92,10 +124,11 @@ def role(name: str, n: int, steps: int) -> int:
             publish_state()
         node.create_subscription(Float64MultiArray, COMMAND_TOPIC, next_state, qos)
         deadline = time.monotonic() + 60
-        while (publisher.get_subscription_count() < 1 or stop.get_subscription_count() < 1
+        readers = 2 if listener else 1
+        while (publisher.get_subscription_count() < readers or stop.get_subscription_count() < readers
                or node.count_publishers(COMMAND_TOPIC) < 1):
             if time.monotonic() > deadline:
-                print('the echo process did not connect within 60 s', flush=True)
+                print('the other processes did not connect within 60 s', flush=True)
                 return 1
             time.sleep(0.05)
         time.sleep(0.5)          # the echo's command publisher matched to our subscription too
@@ -109,20 +142,28 @@ def role(name: str, n: int, steps: int) -> int:
     return 0
 
 
-def ping_pong(env: dict, n: int, steps: int) -> tuple[float, dict]:
+def ping_pong(env: dict, n: int, steps: int, diagnostics: bool = False, listener: bool = False) -> tuple[float, dict]:
     """One ping-pong between two fresh processes with environment `env` (its ROS_DOMAIN_ID held by the caller):
-    (round trips per second, {'source': us, 'echo': us} of CPU per round trip, the Python process of each side)."""
+    (round trips per second, {'source': us, 'echo': us} of CPU per round trip, the Python process of each side).
+    diagnostics, listener: see the module docstring."""
     command = [sys.executable, str(Path(__file__).resolve()), '--n', str(n), '--steps', str(steps), '--role']
-    echo = subprocess.Popen(command + ['echo'], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    helpers = [subprocess.Popen(command + ['echo'] + (['--diagnostics'] if diagnostics else []), env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)]
+    if listener:
+        helpers.append(subprocess.Popen(command + ['listener'], env=env, stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True))
     try:
-        out = subprocess.run(command + ['source'], env=env, capture_output=True, text=True, timeout=steps / 50 + 120)
+        source = command + ['source'] + (['--listener'] if listener else [])
+        out = subprocess.run(source, env=env, capture_output=True, text=True, timeout=steps / 50 + 120)
     finally:
-        try:
-            echo_out = echo.communicate(timeout=30)[0]
-        except subprocess.TimeoutExpired:
-            echo.kill()
-            echo_out = echo.communicate()[0]
-    text = out.stdout + echo_out
+        helper_out = ''
+        for helper in helpers:
+            try:
+                helper_out += helper.communicate(timeout=30)[0]
+            except subprocess.TimeoutExpired:
+                helper.kill()
+                helper_out += helper.communicate()[0]
+    text = out.stdout + helper_out
     figures = {line.split(': ')[0]: float(line.split(': ')[1].split()[0]) for line in text.splitlines()
                if ': ' in line}
     names = ('round trips per second', 'source CPU per round trip', 'echo CPU per round trip')
@@ -136,17 +177,21 @@ def main() -> int:
     parser.add_argument('--n', type=int, default=3, help='positions per message (default 3)')
     parser.add_argument('--steps', type=int, default=5000, help='timed round trips (default 5000)')
     parser.add_argument('--repeat', type=int, default=2)
-    parser.add_argument('--role', choices=('source', 'echo'), help=argparse.SUPPRESS)
+    parser.add_argument('--diagnostics', action='store_true',
+                        help="the echo also publishes the controller's three per-tick diagnostics")
+    parser.add_argument('--listener', action='store_true', help='a third process subscribes to every topic')
+    parser.add_argument('--role', choices=('source', 'echo', 'listener'), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role:
-        return role(args.role, args.n, args.steps)
+        return role(args.role, args.n, args.steps, args.diagnostics, args.listener)
     os.environ.pop('ROS_DOMAIN_ID', None)
     domain_id, domain_lock = claim_free_domain(default_domain_id())
     with domain_lock, tempfile.TemporaryDirectory(prefix='ping_pong_') as tmp:
         env = ros_environment(domain_id=domain_id, log_dir=Path(tmp))
-        print(f'{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; n = {args.n}')
+        print(f'{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.2f}; n = {args.n}; '
+              f'diagnostics {"on" if args.diagnostics else "off"}; listener {"on" if args.listener else "off"}')
         for _ in range(args.repeat):
-            rate, cpu = ping_pong(env, args.n, args.steps)
+            rate, cpu = ping_pong(env, args.n, args.steps, args.diagnostics, args.listener)
             print(f'ping-pong JointState -> Float64MultiArray: {rate:.0f} round trips/s; CPU per round trip: source '
                   f'{cpu["source"]:.0f} us, echo {cpu["echo"]:.0f} us')
     return 0

@@ -484,10 +484,12 @@ class ControllerNode(Node):
             if len(msg.position) != self.n:
                 return None, f'{len(msg.position)} positions for {self.n} joints'
             q = np.array(msg.position, float)
-        if not np.all(np.isfinite(q)):
-            return None, f'non-finite position(s) {q.tolist()}'
-        if not np.all(np.abs(q) <= self.max_abs_position):
-            return None, f'position(s) {q.tolist()} beyond max_abs_position {self.max_abs_position} m'
+        # checked on Python floats: for a handful of values, a tenth of the time of numpy's isfinite/abs/all
+        values = q.tolist()
+        if not all(map(math.isfinite, values)):
+            return None, f'non-finite position(s) {values}'
+        if max(map(abs, values)) > self.max_abs_position:
+            return None, f'position(s) {values} beyond max_abs_position {self.max_abs_position} m'
         return q, None
 
     def stamp_usable(self, stamp_ns: int) -> bool:
@@ -602,19 +604,21 @@ class ControllerNode(Node):
         force = np.asarray(force)
         x2_next = np.asarray(x2_next)
         compute = time.perf_counter() - t0
-        if not (np.all(np.isfinite(force)) and np.all(np.isfinite(x2_next))):
+        # Python floats from here: checking and sending them costs a fraction of numpy's per-call overhead, and
+        # float(np.asarray(h2)) avoids the JAX scalar's own conversion path (about 30 us)
+        force_values, x2_values, h2 = force.tolist(), x2_next.tolist(), float(np.asarray(h2))
+        if not (all(map(math.isfinite, force_values)) and all(map(math.isfinite, x2_values))):
             self.stats['nonfinite_outputs'] += 1
-            self.publish_zero(f'the step gave a non-finite result (force {force.tolist()}); x2 kept')
+            self.publish_zero(f'the step gave a non-finite result (force {force_values}); x2 kept')
             return
         self.x2 = x2_next
-        self.command_pub.publish(Float64MultiArray(layout=self.command_layout, data=force.tolist()))
+        self.command_pub.publish(Float64MultiArray(layout=self.command_layout, data=force_values))
         if self.zero_kind is not None:
             self.get_logger().info(f'control resumed after {self.zero_run} zero-force ticks')
             self.zero_kind, self.zero_run = None, 0
         self.stats['ticks'] += 1
         self.compute_times.append(compute)
-        self.state_pub.publish(Float64MultiArray(layout=self.state_layout, data=x2_next.tolist()))
-        h2 = float(h2)
+        self.state_pub.publish(Float64MultiArray(layout=self.state_layout, data=x2_values))
         if math.isfinite(h2):
             self.storage_pub.publish(Float64(data=h2))
         else:

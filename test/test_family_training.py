@@ -1,6 +1,7 @@
 """Training for a plant family (engine.FamilyTraining, `ninode train --family`): the loss over a batch of members is
 the mean (or CVaR) of each member's own loss, and the trained controller is certified for the whole family."""
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -198,3 +199,20 @@ def test_an_interrupted_family_training_resumes_to_the_same_result(tmp_path):
     interrupted, _, *_ = _small_family_run(tmp_path / 'cut_again', stop_at=3)
     assert not all(leaves_equal(a, b) for a, b in zip(interrupted, straight))      # it really stopped early
     assert all(leaves_equal(a, b) for a, b in zip(straight, resumed))
+
+
+def test_a_checkpoint_without_validation_history_is_refused_by_a_family_resume(tmp_path):
+    """A family run's checkpoint from before family training kept a validation batch (no 'validation' in its
+    histories) cannot be resumed into one: a ValueError naming the checkpoint, not a KeyError mid-run."""
+    _small_family_run(tmp_path, stop_at=2)
+    path = tmp_path / engine.CHECKPOINT_NAME
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    histories = json.loads(str(arrays['histories']))
+    for history in histories:
+        del history['validation']
+    arrays['histories'] = np.asarray(json.dumps(histories))
+    with open(path, 'wb') as f:
+        np.savez(f, **arrays)
+    with pytest.raises(ValueError, match='validation batch'):
+        _small_family_run(tmp_path, resume=True)

@@ -1,4 +1,5 @@
 """Training: it lowers J, members of a population are independent, checkpoint/resume is exact, `ninode train` works."""
+import json
 import re
 
 import jax
@@ -195,3 +196,56 @@ def test_ninode_experiment_refuses_absurd_flags_in_one_line(tmp_path, plant_para
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(match, err), err
+
+
+def _rewrite_checkpoint(path, change):
+    """Apply change(arrays) to the npz at path (a dict of its arrays) and write it back."""
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    change(arrays)
+    with open(path, 'wb') as f:
+        np.savez(f, **arrays)
+
+
+def _nan_params(arrays):
+    arrays['leaf_0'] = np.full_like(arrays['leaf_0'], np.nan)
+
+
+def _short_histories(arrays):
+    histories = json.loads(str(arrays['histories']))
+    histories[0]['loss'] = histories[0]['loss'][:1]
+    arrays['histories'] = np.asarray(json.dumps(histories))
+
+
+@pytest.mark.parametrize('tamper, message', [
+    (lambda path: path.write_bytes(b'PK\x03\x04 not a zip'), 'not a readable training checkpoint'),
+    (lambda path: path.write_bytes(b''), 'not a readable training checkpoint'),
+    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(10 ** 12))), 'step'),
+    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(1.5))), 'step'),
+    (lambda path: _rewrite_checkpoint(path, lambda a: a.pop('histories')), 'not a readable training checkpoint'),
+    (lambda path: _rewrite_checkpoint(path, _nan_params), 'non-finite values in params'),
+    (lambda path: _rewrite_checkpoint(path, _short_histories), 'histories'),
+    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(leaf_0=a['leaf_0'].astype(np.float32))), 'float64'),
+])
+def test_a_checkpoint_that_cannot_be_resumed_is_refused_in_one_line(tmp_path, capsys, plant_params, tamper, message):
+    """ninode train --resume on a damaged, hostile or foreign checkpoint: exit 2 and one line naming the file and the
+    problem, before any step; nothing written."""
+    base = ['train', '--plant', str(plant_params), '--kind', 'linear_ni', '--steps', '2', '--horizon', '10',
+            '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
+    assert cli.main(base + ['--out', str(tmp_path / 'first.yaml')]) == 0
+    capsys.readouterr()
+    tamper(tmp_path / 'ckpt' / engine.CHECKPOINT_NAME)
+    assert cli.main(base + ['--resume', '--out', str(tmp_path / 'c.yaml')]) == 2
+    err = capsys.readouterr().err
+    assert message in err and 'checkpoint.npz' in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / 'c.yaml').exists()
+
+
+def test_a_checkpoint_of_another_controller_kind_is_refused_in_one_line(tmp_path, capsys, plant_params):
+    first = ['train', '--plant', str(plant_params), '--steps', '1', '--horizon', '10',
+             '--checkpoint-dir', str(tmp_path / 'ckpt'), '--quiet']
+    assert cli.main(first + ['--kind', 'ppf', '--out', str(tmp_path / 'a.yaml')]) == 0
+    capsys.readouterr()
+    assert cli.main(first + ['--kind', 'linear_ni', '--resume', '--out', str(tmp_path / 'b.yaml')]) == 2
+    err = capsys.readouterr().err
+    assert 'this run needs' in err and len(err.strip().splitlines()) == 1

@@ -37,9 +37,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import numbers
 import os
 import time
+import zipfile
 from functools import partial
 from pathlib import Path
 from typing import NamedTuple
@@ -51,11 +53,14 @@ import optax
 from tqdm import tqdm
 
 from ninode_ros.model import certificate, closed_loop, controllers, ninode, objective
+from ninode_ros.text import clip
 from plant_sim.batches import member_axes, stacked_plants
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
 CHECKPOINT_NAME = 'checkpoint.npz'
+# what a member's history holds, one entry per gradient step (train_population's docstring)
+HISTORY_KEYS = ('step', 'loss', 'J', 'grad_norm', 'finite', 'learning_rate', 'step_scale', 'seconds')
 
 
 # What `ninode train --family` and `ninode experiment family` give the nominal plant unless told otherwise
@@ -401,29 +406,73 @@ def _save_checkpoint(path: Path, step: int, state, histories) -> None:
     os.replace(tmp, path)
 
 
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed into this run; the message names the file and what is wrong."""
+
+
 def checkpoint_step(checkpoint_dir) -> int:
-    """The step of the checkpoint in checkpoint_dir (0 if there is none): where a resumed run continues."""
+    """The step of the checkpoint in checkpoint_dir (0 if there is none): where a resumed run continues.
+    CheckpointError if the file is not a readable checkpoint."""
     path = Path(checkpoint_dir) / CHECKPOINT_NAME
     if not path.exists():
         return 0
-    with np.load(path) as data:
-        return int(data['step'])
+    return _read_checkpoint(path, lambda data: _checkpoint_step(path, data))
+
+
+def _read_checkpoint(path: Path, read):
+    """read(data) on the opened npz (no pickles); any failure to read it becomes one CheckpointError."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return read(data)
+    except CheckpointError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        raise CheckpointError(f'{path}: not a readable training checkpoint ({type(e).__name__}: '
+                              f'{clip(str(e), 120, one_line=True)})') from None
+
+
+def _checkpoint_step(path: Path, data) -> int:
+    step = data['step']
+    if step.shape != () or step.dtype.kind not in 'iu' or not 0 <= int(step) <= MAX_STEPS:
+        raise CheckpointError(f'{path}: step {clip(repr(step.tolist()), 40)} is not an integer from 0 to {MAX_STEPS}')
+    return int(step)
 
 
 def _load_checkpoint(path: Path, template):
-    """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure and shapes."""
-    with np.load(path) as data:
+    """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure, shapes and
+    dtypes, whose params (current, previous and best) are finite and whose histories are one per member with one
+    entry per step taken; CheckpointError naming the file and the problem otherwise."""
+
+    def read(data):
+        step = _checkpoint_step(path, data)
         leaves_t, treedef = jax.tree.flatten(template)
-        if int(data['n_leaves']) != len(leaves_t):
-            raise ValueError(f'{path}: checkpoint has {int(data["n_leaves"])} arrays, this run needs {len(leaves_t)} '
-                             '(different controller kind, config or population?)')
+        n_leaves = data['n_leaves']
+        if n_leaves.shape != () or int(n_leaves) != len(leaves_t):
+            raise CheckpointError(f'{path}: checkpoint has {n_leaves.tolist()} arrays, this run needs '
+                                  f'{len(leaves_t)} (different controller kind, config or population?)')
         leaves = []
         for i, leaf_t in enumerate(leaves_t):
-            leaf = data[f'leaf_{i}']
-            if leaf.shape != np.shape(leaf_t):
-                raise ValueError(f'{path}: array {i} has shape {leaf.shape}, this run needs {np.shape(leaf_t)}')
-            leaves.append(jnp.asarray(leaf, dtype=jnp.asarray(leaf_t).dtype))
-        return int(data['step']), jax.tree.unflatten(treedef, leaves), json.loads(str(data['histories']))
+            leaf, wanted = data[f'leaf_{i}'], jnp.asarray(leaf_t).dtype
+            if leaf.shape != np.shape(leaf_t) or leaf.dtype != wanted:
+                raise CheckpointError(f'{path}: array {i} is {leaf.dtype}{list(leaf.shape)}, this run needs '
+                                      f'{wanted}{list(np.shape(leaf_t))}')
+            leaves.append(jnp.asarray(leaf))
+        state = jax.tree.unflatten(treedef, leaves)
+        for field in ('params', 'previous_params', 'best_params'):
+            if not all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(getattr(state, field))
+                       if np.issubdtype(np.asarray(leaf).dtype, np.floating)):
+                raise CheckpointError(f'{path}: non-finite values in {field}')
+        histories = json.loads(str(data['histories']))
+        size = int(np.shape(leaves_t[0])[0]) if leaves_t and np.ndim(leaves_t[0]) else 1
+        if (not isinstance(histories, list) or len(histories) != size
+                or not all(isinstance(h, dict) and all(isinstance(h.get(key), list) and len(h[key]) == step
+                                                       for key in HISTORY_KEYS)
+                           and all(isinstance(t, (int, float)) and math.isfinite(t) for t in h['seconds'])
+                           for h in histories)):
+            raise CheckpointError(f'{path}: its histories are not {size} member histories of {step} steps each')
+        return step, state, histories
+
+    return _read_checkpoint(path, read)
 
 
 def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
@@ -459,8 +508,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     norms = jnp.asarray(np.stack([normalisers(chain, s[0], s[1], config) for s in states]))
 
     state = jax.vmap(lambda p: initial_member_state(p, config))(stack(params_list))
-    histories = [{'step': [], 'loss': [], 'J': [], 'grad_norm': [], 'finite': [], 'learning_rate': [],
-                  'step_scale': [], 'seconds': [], **({'validation': []} if family is not None else {})}
+    histories = [{**{key: [] for key in HISTORY_KEYS}, **({'validation': []} if family is not None else {})}
                  for _ in range(size)]
     validation = None if family is None else family_batch(family, chain, config.steps, config)
     start_step, seconds_before = 0, 0.0
@@ -469,6 +517,11 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         if resume and checkpoint.exists():
             start_step, state, histories = _load_checkpoint(checkpoint, state)
+            if (family is not None) != all('validation' in history for history in histories):
+                kind = 'without' if family is not None else 'with'
+                raise CheckpointError(f'{checkpoint}: checkpoint of a training {kind} a validation batch (another '
+                                      'kind of run, or a family run from before family training kept one); start '
+                                      'from a fresh checkpoint folder')
             seconds_before = histories[0]['seconds'][-1] if histories[0]['seconds'] else 0.0
 
     schedule = learning_rate_schedule(config)

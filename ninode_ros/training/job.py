@@ -90,8 +90,9 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
             description: str | None = None) -> JobResult:
     """Train job's controller. Guarantees: the same job gives the same params bit for bit, fresh or resumed from any
     of its checkpoints; a certified kind's result is certified against job.certified_plant (engine.train raises
-    CertificateError otherwise). JobError, before any training, for a bad training value (naming the field) or an
-    initial controller that cannot start the job (check_initial_params)."""
+    CertificateError otherwise). JobError, before any training, for a bad training value (naming the field), an
+    initial controller that cannot start the job (check_initial_params) or, with resume, a checkpoint that cannot be
+    resumed into it (engine.CheckpointError's message)."""
     try:
         config = job.config()
     except ValueError as e:
@@ -114,11 +115,14 @@ def run_job(job: TrainingJob, checkpoint_dir=None, resume: bool = False, progres
         family_training = engine.FamilyTraining(
             members_at_step=lambda step: sample_members(family, job.family_batch, seed=(family.seed, step)),
             weakest=plant_arrays(certified))
-    resumed = engine.checkpoint_step(checkpoint_dir) if resume and checkpoint_dir is not None else 0
-    start = time.perf_counter()
-    params, history = engine.train(params, arrays, (job.q0s, job.v0s), config, checkpoint_dir=checkpoint_dir,
-                                   resume=resume, progress=progress,
-                                   description=description or f'train {job.kind}', family=family_training)
+    try:
+        resumed = engine.checkpoint_step(checkpoint_dir) if resume and checkpoint_dir is not None else 0
+        start = time.perf_counter()
+        params, history = engine.train(params, arrays, (job.q0s, job.v0s), config, checkpoint_dir=checkpoint_dir,
+                                       resume=resume, progress=progress,
+                                       description=description or f'train {job.kind}', family=family_training)
+    except engine.CheckpointError as e:          # raised while loading the checkpoint, before any step
+        raise JobError(str(e)) from e
     seconds = time.perf_counter() - start
     results = [engine.evaluate(params, arrays, q0, v0, config) for q0, v0 in zip(job.q0s, job.v0s)]
     cert = controllers.certificate(params, plant_eta(certified), plant_stiffness(certified))

@@ -88,6 +88,39 @@ def test_outputs_are_written(quick_run):
         assert data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) > 20_000
 
 
+def test_training_curves_hold_every_iterate_and_give_the_kept_rows(quick_run):
+    """training.json: one curve per trained member with J at iterates 0..steps; the smallest J over a kind's
+    initialisations at r is that row's J, at the member's best_step; results.md has the convergence table."""
+    out, rows = quick_run
+    training = json.loads((out / 'training.json').read_text())
+    assert sorted(training) == sorted(experiment.TRAINED_KINDS)
+    for kind, curves in training.items():
+        steps = experiment.QUICK_PLAN.train_values(kind)['steps']
+        assert {curve['r'] for curve in curves} == set(experiment.QUICK_PLAN.r_values)
+        for curve in curves:
+            assert len(curve['J']) == steps + 1 and all(j is not None and j > 0 for j in curve['J'])
+            assert int(np.argmin(curve['J'])) == curve['best_step'], (kind, curve['r'])
+        for r in experiment.QUICK_PLAN.r_values:
+            kept = by(rows, kind, r)['J']
+            assert experiment.best_j_within(curves, r, steps) == pytest.approx(kept, rel=1e-9), (kind, r)
+            assert experiment.best_j_within(curves, r, 0) >= kept
+            needed = experiment.steps_within(curves, r, 0.02)
+            assert experiment.best_j_within(curves, r, needed) <= 1.02 * kept
+            assert needed == 0 or experiment.best_j_within(curves, r, needed - 1) > 1.02 * kept
+    text = (out / 'results.md').read_text()
+    assert '## J against the number of gradient steps' in text
+    assert '| r | S = 8 | S = 16 | S = 24 | S = 32 | steps within 2% |' in text
+
+
+def test_best_j_within_takes_the_best_initialisation_and_skips_undefined_iterates():
+    curves = [{'r': 1.0, 'J': [10.0, None, 6.0, 5.0]}, {'r': 1.0, 'J': [9.0, 8.0, 7.0, 4.0]},
+              {'r': 2.0, 'J': [1.0, 1.0, 1.0, 1.0]}]
+    assert [experiment.best_j_within(curves, 1.0, s) for s in range(4)] == [9.0, 8.0, 6.0, 4.0]
+    assert experiment.steps_within(curves, 1.0, 0.3) == 3 and experiment.steps_within(curves, 1.0, 0.5) == 2
+    assert experiment.best_j_within([{'r': 1.0, 'J': [None, None]}], 1.0, 1) == np.inf
+    assert experiment.steps_within([{'r': 1.0, 'J': [None, None]}], 1.0, 0.02) is None
+
+
 def test_lqg_stabilises_the_chain_and_is_uncertified_in_the_table(quick_run):
     out, rows = quick_run
     row = by(rows, 'lqg_output_feedback', 1.0)

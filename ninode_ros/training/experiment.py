@@ -18,7 +18,8 @@ v0 = r * its initial_velocities (the paper's chain has (1, 2, 3) and 0), h = its
 * open_loop_optimum: the optimised force sequence, warm-started from the LQR's (the lower bound on every J);
 * zero: no control.
 
-Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, timings),
+Outputs in DIR: results.json (the rows), results.md (table, ratios to the lower bound, q_final_ratio, J against the
+number of gradient steps, timings), training.json (every trained member's J at every iterate: training_curves),
 trajectories.png, cost_vs_r.png, params/<kind>_r<r>.yaml (every trained controller, ROS 2 parameter files).
 `--quick` trains for a few steps at two r (what the tests run); the full run is what results/paper/ holds.
 `--stiffness-scaled` trains the stiffness-scaled NINODE (docs/model.md §5, certified against the plant's stiffness
@@ -139,6 +140,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
     n = chain.n
     rows: list[dict] = []
     trajectories: dict = {}
+    training: dict = {}
     timings: dict = {'command': command, 'plant': plant_name, 'n': n, 'timestep': float(chain.timestep),
                      'horizon': plan.horizon, 'initial_positions': direction.tolist(),
                      'initial_velocities': v_direction.tolist()}
@@ -213,6 +215,7 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
         timings[f'{kind}_steps'] = config.steps
         timings[f'{kind}_population'] = len(members)
         timings[f'{kind}_tasks'] = len(sizes)
+        training[kind] = training_curves(members, histories)
         for r in plan.r_values:
             candidates = []
             for index, ((r_m, seed, log_scale), params, history) in enumerate(zip(members, trained, histories)):
@@ -251,8 +254,46 @@ def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=p
                                                                     f'controllers x {config.steps} steps)')
 
     timings['total_seconds'] = time.perf_counter() - started
-    write_outputs(out_dir, rows, timings, plan, chain, trajectories, direction)
+    write_outputs(out_dir, rows, timings, plan, chain, trajectories, direction, training)
     return rows
+
+
+def training_curves(members, histories) -> list[dict]:
+    """One entry per trained member ((r, seed, log_scale) of `members`, its engine history): r, seed,
+    initial_log_scale (None where the kind has none), J = the member's J (mean over its initial states; the experiment
+    trains each on one) at iterates 0, 1, ..., steps: entry k is the params after k gradient steps (the last is the
+    final evaluation; an undone step leaves the next iterate equal to this one), None where J was not finite,
+    best_step, rollbacks, seconds (its population's wall time)."""
+
+    curves = []
+    for (r, seed, log_scale), history in zip(members, histories):
+        values = [float(np.mean(costs)) for costs in history['J']] + [float(np.mean(history['final_J']))]
+        curves.append({'r': float(r), 'seed': int(seed), 'initial_log_scale': None if log_scale is None
+                       else float(log_scale), 'J': [j if np.isfinite(j) else None for j in values],
+                       'best_step': int(history['best_step']), 'rollbacks': int(history['rollbacks']),
+                       'seconds': float(history['seconds'][-1]) if history['seconds'] else 0.0})
+    return curves
+
+
+def best_j_within(curves, r: float, steps: int) -> float:
+    """The J the experiment would keep at r had it stopped after `steps` gradient steps of the same schedule: the
+    smallest J over every initialisation at r and every iterate 0..steps (inf where none is finite). A run with
+    TrainConfig.steps = `steps` has its own learning-rate schedule (the cosine decays over its own length), so this
+    is the truncated run, not that one."""
+
+    values = [j for curve in curves if curve['r'] == r for j in curve['J'][:steps + 1] if j is not None]
+    return min(values, default=np.inf)
+
+
+def steps_within(curves, r: float, tolerance: float) -> int | None:
+    """The fewest gradient steps after which best_j_within is within `tolerance` (relative) of the full run's
+    best_j_within; None when no iterate at r is finite."""
+
+    length = max(len(curve['J']) for curve in curves if curve['r'] == r) - 1
+    final = best_j_within(curves, r, length)
+    if not np.isfinite(final):
+        return None
+    return next(s for s in range(length + 1) if best_j_within(curves, r, s) <= final * (1.0 + tolerance))
 
 
 def train_members(initial, arrays, states, config, progress: bool, description: str):
@@ -275,7 +316,35 @@ def lower_bound(rows, r):
     return next(row['J'] for row in rows if row['controller'] == 'open_loop_optimum' and row['r'] == r)
 
 
-def results_markdown(rows, timings, plan: Plan) -> str:
+CONVERGENCE_FRACTIONS = (0.2, 0.4, 0.6, 0.8)
+CONVERGENCE_TOLERANCE = 0.02
+
+
+def convergence_lines(training: dict, r_values) -> list[str]:
+    """results.md's section on J against the number of gradient steps (training_curves per kind)."""
+
+    lines = ['', '## J against the number of gradient steps', '',
+             'J kept at r (the best iterate over every initialisation) had training stopped after S of its steps, '
+             'as a ratio to the J of the whole run: the iterates of the same run, whose learning-rate schedule was '
+             f'set for the whole length. Last column: the fewest steps within {CONVERGENCE_TOLERANCE:.0%} of it.', '']
+    for kind, curves in training.items():
+        length = max(len(curve['J']) for curve in curves) - 1
+        marks = sorted({max(1, round(length * fraction)) for fraction in CONVERGENCE_FRACTIONS})
+        lines += [f'{kind}:', '', '| r | ' + ' | '.join(f'S = {s}' for s in marks)
+                  + f' | steps within {CONVERGENCE_TOLERANCE:.0%} |', '|---' * (len(marks) + 2) + '|']
+        for r in r_values:
+            final = best_j_within(curves, r, length)
+            if not any(curve['r'] == r for curve in curves):
+                continue
+            ratios = [best_j_within(curves, r, s) / final if np.isfinite(final) else np.nan for s in marks]
+            needed = steps_within(curves, r, CONVERGENCE_TOLERANCE)
+            lines.append(f'| {r:g} | ' + ' | '.join(f'{x:.4g}' for x in ratios)
+                         + f' | {"-" if needed is None else needed} |')
+        lines.append('')
+    return lines[:-1]
+
+
+def results_markdown(rows, timings, plan: Plan, training: dict | None = None) -> str:
     r_values = sorted({row['r'] for row in rows})
     names = [k for k in TRAINED_KINDS if any(row['controller'] == k for row in rows)] + list(REFERENCE_ROWS)
     by = {(row['r'], row['controller']): row for row in rows}
@@ -334,6 +403,8 @@ def results_markdown(rows, timings, plan: Plan) -> str:
         else:
             status = 'no (uncertified)'
         lines.append(f'| {name} | {ROW_FEEDBACK.get(name, "?")} | {status} |')
+    if training:
+        lines += convergence_lines(training, r_values)
     lqg_rows = [row for row in rows if row['controller'] == 'lqg_output_feedback']
     if lqg_rows:
         row = lqg_rows[0]
@@ -360,11 +431,15 @@ def results_markdown(rows, timings, plan: Plan) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories, direction=None) -> None:
-    """results.json, timings.json, results.md and the two figures; direction: the q0 of r = 1 (default (1, .., n))."""
+def write_outputs(out_dir: Path, rows, timings, plan: Plan, chain, trajectories, direction=None,
+                  training: dict | None = None) -> None:
+    """results.json, timings.json, training.json (where `training` is given: training_curves per kind), results.md
+    and the two figures; direction: the q0 of r = 1 (default (1, .., n))."""
     (out_dir / 'results.json').write_text(finite_json(rows) + '\n')
     (out_dir / 'timings.json').write_text(finite_json(timings) + '\n')
-    (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan))
+    if training is not None:
+        (out_dir / 'training.json').write_text(finite_json(training, indent=None) + '\n')
+    (out_dir / 'results.md').write_text(results_markdown(rows, timings, plan, training))
     direction = engine.paper_direction(chain.n) if direction is None else np.asarray(direction, float)
     q0 = plan.trajectory_r * direction
     shown = {k: trajectories[k] for k in ('lstm', 'ninode') if k in trajectories}

@@ -260,6 +260,16 @@ def offline_rollout(plant_file: Path, controller_file: Path, n_steps: int):
                                jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 
 
+def rewrite_checkpoint(path: Path, change):
+    """Apply change(arrays) to the training checkpoint (npz) at path, given as a dict of its arrays, and write it
+    back."""
+    with np.load(path) as data:
+        arrays = {name: data[name] for name in data.files}
+    change(arrays)
+    with open(path, 'wb') as f:
+        np.savez(f, **arrays)
+
+
 def rewrite(source: Path, target: Path, change) -> Path:
     """A copy of a recorded session written as the recorder writes it, its messages -- a list of [topic, log_time,
     publish_time, CDR bytes] in file order -- changed by `change(messages)` first."""

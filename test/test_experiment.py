@@ -121,6 +121,22 @@ def test_best_j_within_takes_the_best_initialisation_and_skips_undefined_iterate
     assert experiment.steps_within([{'r': 1.0, 'J': [None, None]}], 1.0, 0.02) is None
 
 
+def test_best_j_curve_is_the_minimum_over_every_initialisation_and_every_iterate_so_far():
+    """The running minimum against its definition, on random curves of different lengths with undefined iterates;
+    steps_within is the first S whose kept J is within the tolerance."""
+    rng = np.random.default_rng(3)
+    curves = [{'r': 1.0, 'J': [None if rng.random() < 0.2 else float(x) for x in rng.uniform(1, 10, length)]}
+              for length in (5, 9, 9, 2)]
+    for s in range(12):
+        values = [j for curve in curves for j in curve['J'][:s + 1] if j is not None]
+        assert experiment.best_j_within(curves, 1.0, s) == min(values, default=np.inf)
+    final = experiment.best_j_within(curves, 1.0, 8)
+    needed = experiment.steps_within(curves, 1.0, 0.1)
+    assert experiment.best_j_within(curves, 1.0, needed) <= 1.1 * final
+    assert needed == 0 or experiment.best_j_within(curves, 1.0, needed - 1) > 1.1 * final
+    assert experiment.best_j_within(curves, 2.0, 3) == np.inf and experiment.steps_within(curves, 2.0, 0.1) is None
+
+
 def test_lqg_stabilises_the_chain_and_is_uncertified_in_the_table(quick_run):
     out, rows = quick_run
     row = by(rows, 'lqg_output_feedback', 1.0)

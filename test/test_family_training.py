@@ -15,7 +15,7 @@ from plant_sim.batches import stacked_plants
 from plant_sim.dynamics import plant_arrays, plant_eta
 from plant_sim.family import load_family, sample_members, weakest_member
 
-from support import REPO, leaves_equal
+from support import REPO, leaves_equal, rewrite_checkpoint
 
 FAMILY = REPO / 'params' / 'family_3mass.yaml'
 
@@ -201,18 +201,18 @@ def test_an_interrupted_family_training_resumes_to_the_same_result(tmp_path):
     assert all(leaves_equal(a, b) for a, b in zip(straight, resumed))
 
 
+
+def _drop_validation(arrays):
+    histories = json.loads(str(arrays['histories']))
+    for history in histories:
+        del history['validation']
+    arrays['histories'] = np.asarray(json.dumps(histories))
+
 def test_a_checkpoint_without_validation_history_is_refused_by_a_family_resume(tmp_path):
     """A family run's checkpoint from before family training kept a validation batch (no 'validation' in its
     histories) cannot be resumed into one: a ValueError naming the checkpoint, not a KeyError mid-run."""
     _small_family_run(tmp_path, stop_at=2)
     path = tmp_path / engine.CHECKPOINT_NAME
-    with np.load(path) as data:
-        arrays = {name: data[name] for name in data.files}
-    histories = json.loads(str(arrays['histories']))
-    for history in histories:
-        del history['validation']
-    arrays['histories'] = np.asarray(json.dumps(histories))
-    with open(path, 'wb') as f:
-        np.savez(f, **arrays)
+    rewrite_checkpoint(path, _drop_validation)
     with pytest.raises(ValueError, match='validation batch'):
         _small_family_run(tmp_path, resume=True)

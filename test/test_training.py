@@ -14,7 +14,7 @@ from ninode_ros.training import engine
 from ninode_ros.training.job import evaluation_metadata
 from plant_sim.plant_file import load_plant
 
-from support import ARRAYS, CHAIN, ETA, PARAMS, leaves_equal
+from support import ARRAYS, CHAIN, ETA, PARAMS, leaves_equal, rewrite_checkpoint
 
 SHORT = dict(horizon=400, warmup_steps=2, learning_rate=0.05)
 
@@ -198,15 +198,6 @@ def test_ninode_experiment_refuses_absurd_flags_in_one_line(tmp_path, plant_para
     assert len(err.splitlines()) == 1 and re.search(match, err), err
 
 
-def _rewrite_checkpoint(path, change):
-    """Apply change(arrays) to the npz at path (a dict of its arrays) and write it back."""
-    with np.load(path) as data:
-        arrays = {name: data[name] for name in data.files}
-    change(arrays)
-    with open(path, 'wb') as f:
-        np.savez(f, **arrays)
-
-
 def _nan_params(arrays):
     arrays['leaf_0'] = np.full_like(arrays['leaf_0'], np.nan)
 
@@ -220,12 +211,12 @@ def _short_histories(arrays):
 @pytest.mark.parametrize('tamper, message', [
     (lambda path: path.write_bytes(b'PK\x03\x04 not a zip'), 'not a readable training checkpoint'),
     (lambda path: path.write_bytes(b''), 'not a readable training checkpoint'),
-    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(10 ** 12))), 'step'),
-    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(1.5))), 'step'),
-    (lambda path: _rewrite_checkpoint(path, lambda a: a.pop('histories')), 'not a readable training checkpoint'),
-    (lambda path: _rewrite_checkpoint(path, _nan_params), 'non-finite values in params'),
-    (lambda path: _rewrite_checkpoint(path, _short_histories), 'histories'),
-    (lambda path: _rewrite_checkpoint(path, lambda a: a.update(leaf_0=a['leaf_0'].astype(np.float32))), 'float64'),
+    (lambda path: rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(10 ** 12))), 'step'),
+    (lambda path: rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(1.5))), 'step'),
+    (lambda path: rewrite_checkpoint(path, lambda a: a.pop('histories')), 'not a readable training checkpoint'),
+    (lambda path: rewrite_checkpoint(path, _nan_params), 'non-finite values in params'),
+    (lambda path: rewrite_checkpoint(path, _short_histories), 'histories'),
+    (lambda path: rewrite_checkpoint(path, lambda a: a.update(leaf_0=a['leaf_0'].astype(np.float32))), 'float64'),
 ])
 def test_a_checkpoint_that_cannot_be_resumed_is_refused_in_one_line(tmp_path, capsys, plant_params, tamper, message):
     """ninode train --resume on a damaged, hostile or foreign checkpoint: exit 2 and one line naming the file and the

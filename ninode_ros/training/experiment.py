@@ -275,25 +275,36 @@ def training_curves(members, histories) -> list[dict]:
     return curves
 
 
+def best_j_curve(curves, r: float) -> np.ndarray:
+    """best_j_curve(curves, r)[S] is the J the experiment would keep at r had it stopped after S gradient steps of
+    the same schedule: the smallest J over every initialisation at r and every iterate 0..S (inf where none is
+    finite; a shorter curve keeps its last best). One running minimum, S = 0 .. the longest curve's steps; empty
+    when no curve is at r. A run with TrainConfig.steps = S has its own learning-rate schedule (the cosine decays
+    over its own length), so this is the truncated run, not that one."""
+
+    at_r = [np.array([np.inf if j is None else j for j in curve['J']], float) for curve in curves if curve['r'] == r]
+    if not at_r:
+        return np.zeros(0)
+    length = max(len(values) for values in at_r)
+    padded = [np.pad(np.minimum.accumulate(values), (0, length - len(values)), mode='edge') for values in at_r]
+    return np.min(padded, axis=0)
+
+
 def best_j_within(curves, r: float, steps: int) -> float:
-    """The J the experiment would keep at r had it stopped after `steps` gradient steps of the same schedule: the
-    smallest J over every initialisation at r and every iterate 0..steps (inf where none is finite). A run with
-    TrainConfig.steps = `steps` has its own learning-rate schedule (the cosine decays over its own length), so this
-    is the truncated run, not that one."""
+    """best_j_curve at `steps` (its last value beyond the longest curve; inf when no curve is at r)."""
 
-    values = [j for curve in curves if curve['r'] == r for j in curve['J'][:steps + 1] if j is not None]
-    return min(values, default=np.inf)
+    curve = best_j_curve(curves, r)
+    return float(curve[min(steps, len(curve) - 1)]) if len(curve) else np.inf
 
 
-def steps_within(curves, r: float, tolerance: float) -> int | None:
-    """The fewest gradient steps after which best_j_within is within `tolerance` (relative) of the full run's
-    best_j_within; None when no iterate at r is finite."""
+def steps_within(curves, r: float, tolerance: float, curve=None) -> int | None:
+    """The fewest gradient steps after which the kept J (best_j_curve) is within `tolerance` (relative) of the whole
+    run's; None when no iterate at r is finite."""
 
-    length = max(len(curve['J']) for curve in curves if curve['r'] == r) - 1
-    final = best_j_within(curves, r, length)
-    if not np.isfinite(final):
+    curve = best_j_curve(curves, r) if curve is None else curve
+    if not len(curve) or not np.isfinite(curve[-1]):
         return None
-    return next(s for s in range(length + 1) if best_j_within(curves, r, s) <= final * (1.0 + tolerance))
+    return int(np.argmax(curve <= curve[-1] * (1.0 + tolerance)))
 
 
 def train_members(initial, arrays, states, config, progress: bool, description: str):
@@ -333,11 +344,12 @@ def convergence_lines(training: dict, r_values) -> list[str]:
         lines += [f'{kind}:', '', '| r | ' + ' | '.join(f'S = {s}' for s in marks)
                   + f' | steps within {CONVERGENCE_TOLERANCE:.0%} |', '|---' * (len(marks) + 2) + '|']
         for r in r_values:
-            final = best_j_within(curves, r, length)
-            if not any(curve['r'] == r for curve in curves):
+            curve = best_j_curve(curves, r)
+            if not len(curve):
                 continue
-            ratios = [best_j_within(curves, r, s) / final if np.isfinite(final) else np.nan for s in marks]
-            needed = steps_within(curves, r, CONVERGENCE_TOLERANCE)
+            final = curve[-1]
+            ratios = [curve[min(s, len(curve) - 1)] / final if np.isfinite(final) else np.nan for s in marks]
+            needed = steps_within(curves, r, CONVERGENCE_TOLERANCE, curve)
             lines.append(f'| {r:g} | ' + ' | '.join(f'{x:.4g}' for x in ratios)
                          + f' | {"-" if needed is None else needed} |')
         lines.append('')

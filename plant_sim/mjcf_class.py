@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import re
+from xml.etree import ElementTree
 
 import mujoco
 import numpy as np
@@ -52,6 +53,16 @@ MAX_STIFFNESS = VALUE_RANGES['k_linear'][1]          # N/m or N m/rad, joints an
 MAX_DAMPING = VALUE_RANGES['damping'][1]
 MAX_LENGTH = 1e6                                     # m: body, centre-of-mass and joint positions, springrefs
 MAX_GRAVITY = 1e3                                    # m/s^2 (about 100 g)
+# Bounds on the model MuJoCo would build, counted from the XML before it compiles anything: `<replicate count=N>`
+# repeats its children N times, so a few hundred bytes nested three deep ask for 8 million bodies (minutes of
+# compiling, gigabytes). Bodies, joints and all elements are counted with every replicate expanded.
+MAX_BODIES = 2 * MAX_JOINTS
+MAX_ELEMENTS = 50_000
+# Markup the structure count could read differently from MuJoCo's parser (entities a DTD defines), or elements that
+# generate bodies MuJoCo-side (composite, flexcomp: deformable or cable bodies, outside the class anyway).
+REFUSED_MARKUP = {'<!DOCTYPE or <!ENTITY': re.compile(r'<!\s*(doctype|entity)', re.IGNORECASE),
+                  '<composite': re.compile(r'<\s*composite\b', re.IGNORECASE),
+                  '<flexcomp': re.compile(r'<\s*flexcomp\b', re.IGNORECASE)}
 EQUILIBRIUM_RTOL = 1e-9      # |grad V(0)| allowed, relative to 1 + the scale of gravity's generalised forces
 
 
@@ -95,6 +106,7 @@ def compile_mjcf_text(text: str, source: str = 'MJCF model') -> mujoco.MjModel:
         if pattern.search(text):
             raise MjcfClassError(f'{source}: {reference!r}: a plant model must be one self-contained MJCF file '
                                  '(no includes, meshes, height fields, textures or skins)')
+    check_expanded_size(text, source)
     try:
         model = mujoco.MjModel.from_xml_string(text)
     except ValueError as error:
@@ -106,6 +118,43 @@ def compile_mjcf_text(text: str, source: str = 'MJCF model') -> mujoco.MjModel:
         raise MjcfClassError(f'{source}: the model loads {", ".join(loaded)}: a plant model must be self-contained')
     check_class(model)
     return model
+
+
+def check_expanded_size(text: str, source: str = 'MJCF model') -> None:
+    """Refuse (MjcfClassError naming `source` and the count) an MJCF text whose model would have more than MAX_BODIES
+    bodies, MAX_JOINTS joints or MAX_ELEMENTS elements once every `<replicate>` is expanded, before MuJoCo compiles
+    it; and text with a DTD (entities could make this count and MuJoCo's parser see different elements), a
+    `<composite>` or a `<flexcomp>`. XML that Python's parser cannot read is refused too: what is counted is what
+    MuJoCo compiles."""
+    for markup, pattern in REFUSED_MARKUP.items():
+        if pattern.search(text):
+            raise MjcfClassError(f'{source}: {markup} is refused in a plant model')
+    try:
+        root = ElementTree.fromstring(text)
+    except ElementTree.ParseError as error:
+        raise MjcfClassError(f'{source}: not well-formed XML ({clip(str(error), MESSAGE_CHARS, one_line=True)})') \
+            from None
+    counts = {'body': 0, 'joint': 0, 'all': 0}
+    limits = {'body': MAX_BODIES, 'joint': MAX_JOINTS, 'all': MAX_ELEMENTS}
+    stack = [(root, 1)]                  # (element, how many copies of it the replicates around it make)
+    while stack:
+        element, copies = stack.pop()
+        tag = element.tag.lower() if isinstance(element.tag, str) else ''
+        counts['all'] += copies
+        if tag in ('body', 'joint', 'freejoint'):
+            counts['body' if tag == 'body' else 'joint'] += copies
+        for kind, limit in limits.items():
+            if counts[kind] > limit:
+                what = {'body': 'bodies', 'joint': 'joints', 'all': 'elements'}[kind]
+                raise MjcfClassError(f'{source}: the model would have more than {limit} {what} (every <replicate> '
+                                     'expanded)')
+        inner = copies
+        if tag == 'replicate':
+            try:
+                inner = copies * max(1, int(element.get('count', '1').strip()))
+            except ValueError:
+                pass                     # MuJoCo refuses the count itself
+        stack.extend((child, inner) for child in element)
 
 
 def load_model(path) -> mujoco.MjModel:

@@ -189,6 +189,83 @@ def read_file_bytes(path, limit: int = MAX_FILE_BYTES, what: str = 'a parameter 
     return data
 
 
+def output_file_problem(path) -> str | None:
+    """Why a file cannot be written at `path` (one line naming it), checked before any work is done, so that a long
+    computation does not end in a traceback and its result is not lost: its folder missing, not a folder or not
+    writable, or the path naming something other than a regular file (a folder; a FIFO or a device, whose open
+    would block or write elsewhere). None when it can be written (an existing regular file is replaced)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return f'{path}: its folder {folder} does not exist (or is not a folder)'
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f'{path}: its folder {folder} is not writable'
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        return f'{path}: cannot be written ({e.strerror})'
+    if not stat.S_ISREG(info.st_mode):
+        what = 'a folder' if stat.S_ISDIR(info.st_mode) else 'a FIFO, device or socket'
+        return f'{path}: exists and is not a regular file ({what})'
+    return None
+
+
+_INT_TAG, _FLOAT_TAG, _BOOL_TAG = 'tag:yaml.org,2002:int', 'tag:yaml.org,2002:float', 'tag:yaml.org,2002:bool'
+_RETYPED_TAGS = (_INT_TAG, _FLOAT_TAG, _BOOL_TAG, 'tag:yaml.org,2002:timestamp')
+
+
+class _OneReadingLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with one plain reading of every scalar: an int is decimal digits without a leading zero,
+    a float is decimal (or .inf / .nan), a bool is true or false; anything else -- YAML 1.1's 0x10, 010 (octal
+    8), 1_000, 1:30 (sexagesimal 90), yes/no/on/off, dates -- stays a string, which a typed field then refuses
+    by name. Duplicate keys, merge keys (<<) and keys that are not scalars are refused."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            line = key_node.start_mark.line + 1
+            if key_node.tag == 'tag:yaml.org,2002:merge':
+                raise ParameterFileError(f'line {line}: merge keys (<<) are not accepted')
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise ParameterFileError(f'line {line}: a key must be a plain scalar, not a list or mapping')
+            key = self.construct_object(key_node)
+            if key in seen:
+                raise ParameterFileError(f'line {line}: duplicate key {clip(repr(key), 60)}')
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+_OneReadingLoader.yaml_implicit_resolvers = {
+    first: [(tag, pattern) for tag, pattern in resolvers if tag not in _RETYPED_TAGS]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_OneReadingLoader.add_implicit_resolver(_BOOL_TAG, re.compile(r'^(?:true|True|TRUE|false|False|FALSE)$'),
+                                        list('tTfF'))
+_OneReadingLoader.add_implicit_resolver(_INT_TAG, re.compile(r'^[-+]?(?:0|[1-9][0-9]*)$'), list('-+0123456789'))
+_OneReadingLoader.add_implicit_resolver(
+    _FLOAT_TAG, re.compile(r'^(?:[-+]?(?:[0-9]+\.[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?|[-+]?[0-9]+[eE][-+]?[0-9]+'
+                           r'|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$'), list('-+0123456789.'))
+
+
+def load_plain_yaml(data: bytes, path):
+    """The document of a YAML file that only this project reads (a training config, a sweep spec), after
+    check_structure: UTF-8, one plain reading of every scalar (_OneReadingLoader), no duplicate or merge keys.
+    ParameterFileError on one line naming the file (and the line) otherwise."""
+    check_structure(data, path)
+    try:
+        return yaml.load(data.decode('utf-8'), Loader=_OneReadingLoader)
+    except UnicodeDecodeError as e:
+        raise ParameterFileError(f'{path}: not UTF-8 (byte offset {e.start})') from None
+    except ParameterFileError as e:
+        raise ParameterFileError(f'{path}: {e}') from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, 'problem_mark', None)
+        where = f'line {mark.line + 1}: ' if mark is not None else ''
+        problem = getattr(e, 'problem', None) or str(e)
+        raise ParameterFileError(f'{path}: {where}{clip(str(problem), MAX_MESSAGE_CHARS, one_line=True)}') from None
+
+
 def check_structure(data: bytes, path) -> None:
     """ParameterFileError if the YAML in `data` is malformed, uses aliases, or exceeds MAX_DEPTH,
     MAX_SEQUENCE_LENGTH or MAX_EVENTS. Stops at the first violation (cost bounded by the limits)."""

@@ -260,6 +260,15 @@ def offline_rollout(plant_file: Path, controller_file: Path, n_steps: int):
                                jnp.asarray(chain.initial_velocities), n_steps, chain.timestep)
 
 
+def with_weight(params, path: tuple, value: float):
+    """params (a ControllerParams) with every entry of the weight at `path` (a tuple of keys) set to `value`."""
+    def set_in(tree, keys):
+        if not keys:
+            return jnp.full_like(tree, value)
+        return {**tree, keys[0]: set_in(tree[keys[0]], keys[1:])}
+    return controllers.ControllerParams(params.kind, params.config, set_in(params.weights, path))
+
+
 def rewrite_checkpoint(path: Path, change):
     """Apply change(arrays) to the training checkpoint (npz) at path, given as a dict of its arrays, and write it
     back."""

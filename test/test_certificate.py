@@ -11,7 +11,7 @@ from ninode_ros.model import controllers, linear_ni
 from ninode_ros.model.certificate import Certificate, CertificateError, certificate, check_certificate
 from plant_sim.dynamics import stiffness_matrix
 
-from support import CHAIN, ETA, SMALL, randomized
+from support import CHAIN, ETA, SMALL, randomized, with_weight
 
 
 def test_eta_of_the_paper_plant():
@@ -80,6 +80,31 @@ def test_non_finite_weights_void_the_certificate():
     assert not certificate(broken, ETA).holds
     with pytest.raises(CertificateError, match=r"\['jr'\]\['layer_0'\]\['bias'\] is not finite"):
         check_certificate(broken, ETA)
+
+
+@pytest.mark.parametrize('path, value', [(('c', 'monlip_0', 'bias'), 1e300), (('log_scale',), 700.0),
+                                         (('g', 'orthogonal_0', 'weight'), -2e4), (('log_scale',), -31.0)])
+def test_finite_but_absurd_weights_void_the_certificate(path, value):
+    """The bounds computed from such weights still satisfy the inequality, but in doubles the network does not compute
+    the controller they are about (a 1e300 bias makes the output exactly 0: the loop is open)."""
+    params = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
+    broken = with_weight(params, path, value)
+    assert certificate(params, ETA).holds and not certificate(broken, ETA).holds
+    name = ''.join(f"\\['{key}'\\]" for key in path)
+    with pytest.raises(CertificateError, match=name + ' has an entry of magnitude'):
+        check_certificate(broken, ETA)
+
+
+def test_a_1e300_bias_is_an_open_loop():
+    """Why the magnitude rule exists: with c's last bias at 1e300 the compiled tick's force is exactly zero for
+    every state, although gamma and mu_hi computed from the weights are those of the unchanged controller."""
+    params = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
+    broken = with_weight(params, ('c', 'monlip_0', 'bias'), 1e300)
+    x2 = controllers.initial_state(broken) + 0.3
+    _, force = controllers.step(controllers.prepare(broken), x2, jnp.array([0.5, -1.0, 2.0]), None, 0.002)
+    assert np.all(np.asarray(force) == 0.0)
+    _, force = controllers.step(controllers.prepare(params), x2, jnp.array([0.5, -1.0, 2.0]), None, 0.002)
+    assert np.all(np.asarray(force) != 0.0)
 
 
 def test_bad_eta_is_refused():

@@ -22,7 +22,7 @@ from ninode_ros.files.controller_file import (
 from ninode_ros.model import controllers
 from plant_sim.chain import load_chain
 
-from support import CHAIN, ETA, REPO, SMALL, leaves_equal, randomized
+from support import CHAIN, ETA, REPO, SMALL, leaves_equal, randomized, run_cli, with_weight
 
 CONFIGS = {'ninode': SMALL, 'linear_ni': {}, 'ppf': {}, 'lstm': {'hidden': 8}}
 
@@ -195,6 +195,19 @@ def test_changed_weights_fail_the_content_hash(saved):
         s['weights']['jr']['layer_1']['bias']['values'][0] += 1e-12
     corrupt(saved, edit)
     refused(saved, r'controller\.content_hash = .* \(the file was changed after it was written\)')
+
+
+@pytest.mark.parametrize('path, value', [(('c', 'monlip_0', 'bias'), 1e300), (('log_scale',), 700.0)])
+def test_a_file_with_absurd_weights_is_refused_even_with_a_matching_hash(tmp_path, path, value):
+    """An attacker can recompute the content hash; the weights themselves must be usable (certificate.unusable_weight):
+    refused at load, so by certify, the nodes, training and replay alike, in one line naming the weight."""
+    params = controllers.init_controller('ninode', {'n': 3, **SMALL}, 0, ETA)
+    saved = tmp_path / 'absurd.yaml'
+    save_controller(saved, with_weight(params, path, value), plant=CHAIN)
+    refused(saved, path[-1] + r"'\]" + ' has an entry of magnitude')
+    result = run_cli('certify', saved, '--plant', REPO / 'params' / 'plant_3mass.yaml')
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert 'magnitude' in result.stderr
 
 
 def test_tampered_certificate_is_refused(saved):

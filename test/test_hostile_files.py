@@ -7,6 +7,7 @@ refused exits 2, and a file whose effective plant (as the plant node reads it) i
 exits 0. The counts are printed (pytest -s shows them).
 """
 import json
+import os
 import random
 import resource
 import subprocess
@@ -221,3 +222,42 @@ def test_hostile_plant_and_controller_files(tmp_path):
     assert not wrong_accepts, wrong_accepts[:5]
     assert not multi_line, multi_line[:3]
     assert counts['cases'] >= 250
+
+
+def test_hostile_command_line_values_and_output_paths(tmp_path):
+    """Absurd durations and seeds, and outputs that cannot be written (a FIFO would block, a missing folder lost
+    the training after it ran): exit 2 with one line, before any work, never a traceback or a hang."""
+    fifo, afile = tmp_path / 'fifo', tmp_path / 'afile'
+    os.mkfifo(fifo)
+    afile.write_text('x')
+    tiny = tmp_path / 'tiny_timestep.yaml'
+    tiny.write_text(PLANT.replace('timestep: 0.002', 'timestep: 1.0e-06'))
+    assert 'timestep: 1.0e-06' in tiny.read_text()
+    train = ['train', '--plant', str(PLANT_FILE), '--kind', 'linear_ni', '--steps', '2', '--horizon', '10', '--quiet']
+    robustness = ['robustness', '--controller', str(TRAINED_PPF), '--plant', str(PLANT_FILE)]
+    argvs = {
+        'demo --duration nan': ['demo', '--no-ros', '--duration', 'nan'],
+        'demo --duration inf': ['demo', '--no-ros', '--duration', 'inf'],
+        'demo --duration 0': ['demo', '--no-ros', '--duration', '0'],
+        'demo --duration 1e9': ['demo', '--no-ros', '--duration', '1e9'],
+        'init --seed 1e20': ['init', '--plant', str(PLANT_FILE), '--seed', '99999999999999999999',
+                             '--out', str(tmp_path / 'i.yaml')],
+        'init --seed -5': ['init', '--plant', str(PLANT_FILE), '--seed', '-5', '--out', str(tmp_path / 'i.yaml')],
+        'init --out FIFO': ['init', '--plant', str(PLANT_FILE), '--out', str(fifo)],
+        'train --out FIFO': train + ['--out', str(fifo)],
+        'train --out in a missing folder': train + ['--out', str(tmp_path / 'missing' / 'c.yaml')],
+        'train --out a folder': train + ['--out', str(tmp_path)],
+        'robustness 0 steps': robustness + ['--duration', '0.001', '--out', str(tmp_path / 'r1')],
+        'robustness 6e8 steps': ['robustness', '--controller', str(TRAINED_PPF), '--plant', str(tiny),
+                                 '--duration', '600', '--out', str(tmp_path / 'r2')],
+        'robustness 1e6 members x 5000 steps': ['robustness', '--controller', str(TRAINED_PPF), '--family',
+                                                  str(REPO / 'params' / 'family_3mass.yaml'), '--samples', '1000000',
+                                                  '--duration', '10', '--out', str(tmp_path / 'r3')],
+        'robustness --out a file': robustness + ['--duration', '3', '--out', str(afile)],
+    }
+    results = run_cases([{'name': name, 'argv': argv, 'limit_s': CASE_LIMIT_S} for name, argv in argvs.items()],
+                        tmp_path)
+    for r in results:
+        assert r['escaped'] is None and r['rc'] == 2, r
+        assert len(r['stderr'].strip().splitlines()) == 1, r
+    assert not (tmp_path / 'i.yaml').exists() and afile.read_text() == 'x'

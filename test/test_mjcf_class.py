@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from plant_sim.mjcf_chain import CHAIN_3MASS, chain_100mass, linear_chain_mjcf
-from plant_sim.mjcf_class import MAX_MJCF_BYTES, MjcfClassError, check_class, load_model
+from plant_sim.mjcf_class import MAX_MJCF_BYTES, MjcfClassError, check_class, check_expanded_size, load_model
 
 from support import REPO
 
@@ -175,15 +175,40 @@ def test_the_base_model_is_in_the_class(tmp_path):
 def test_too_many_joints_is_refused(tmp_path):
     text = linear_chain_mjcf([1.0] * 1001, [1.0] * 1001, name='too_long')
     assert len(text.encode()) <= MAX_MJCF_BYTES
-    with pytest.raises(MjcfClassError, match='1001 joints, more than 1000'):
+    with pytest.raises(MjcfClassError, match='more than 1000 joints'):
         load_model(write(tmp_path, text))
 
 
 def test_malformed_xml_is_refused_on_one_clipped_line(tmp_path):
-    with pytest.raises(MjcfClassError, match=r"MuJoCo cannot compile .*XML parse error") as refused:
+    with pytest.raises(MjcfClassError, match=r"not well-formed XML") as refused:
         load_model(write(tmp_path, '<mujoco><worldbody><body>\n' + 'x' * 1000))
     message = str(refused.value)
     assert '\n' not in message and len(message) < 200 + 150 + len(str(tmp_path))
+
+
+NESTED_REPLICATE = ('<mujoco><option><flag contact="disable"/></option><worldbody>' + '<replicate count="200">' * 3
+                    + '<body><joint type="slide" axis="1 0 0" stiffness="1"/><inertial pos="0 0 0" mass="1" '
+                    'diaginertia="1 1 1"/></body>' + '</replicate>' * 3 + '</worldbody></mujoco>')
+
+
+@pytest.mark.parametrize('text, reason', [
+    (NESTED_REPLICATE, 'more than 2000 bodies'),                                # 8 million bodies, 300 bytes
+    (NESTED_REPLICATE.replace('<body>', '<body><body/>').replace('</body>', '</body>'), 'more than 2000 bodies'),
+    (NESTED_REPLICATE.replace('count="200"', 'count="11"'), 'more than 1000 joints'),     # 1331 joints
+    ('<!DOCTYPE m [<!ENTITY e "x">]>' + mjcf(), 'DOCTYPE or <!ENTITY'),
+    (mjcf(extra='<worldbody><composite type="particle" count="2 2 2"/></worldbody>'), '<composite'),
+    (mjcf(extra='<worldbody><flexcomp name="f" type="grid" count="3 3 1"/></worldbody>'), '<flexcomp'),
+])
+def test_a_model_too_big_once_expanded_is_refused_before_mujoco_compiles_it(tmp_path, text, reason):
+    """A few hundred bytes of nested <replicate> asked MuJoCo for 8 million bodies (minutes, gigabytes): the bodies,
+    joints and elements are counted from the XML first, every replicate expanded."""
+    with pytest.raises(MjcfClassError, match=reason) as refused:
+        load_model(write(tmp_path, text))
+    assert '\n' not in str(refused.value)
+
+
+def test_a_small_replicate_passes_the_size_check():
+    check_expanded_size(NESTED_REPLICATE.replace('count="200"', 'count="10"'))       # 1000 joints, 1000 bodies
 
 
 def test_unknown_element_is_refused(tmp_path):

@@ -6,6 +6,8 @@ params/ and on generated adversarial files (wildcards before and after the node 
 node, namespaced names, nested namespaces, duplicate keys, YAML forms PyYAML and rcl read differently).
 """
 import json
+import math
+import os
 import random
 import subprocess
 import sys
@@ -14,7 +16,14 @@ import textwrap
 import pytest
 
 from plant_sim.chain import ChainDescriptionError, load_chain
-from plant_sim.parameter_file import MAX_SEQUENCE_LENGTH, ParameterFileError, node_entry_applies, read_parameters
+from plant_sim.parameter_file import (
+    MAX_SEQUENCE_LENGTH,
+    ParameterFileError,
+    load_plain_yaml,
+    node_entry_applies,
+    output_file_problem,
+    read_parameters,
+)
 
 from support import PARAMS, PLANT
 
@@ -174,3 +183,37 @@ def test_coerced_or_absurd_chain_values_are_refused(tmp_path, value, message):
     path.write_text(text)
     with pytest.raises(ChainDescriptionError, match=message):
         load_chain(path)
+
+
+@pytest.mark.parametrize('text, value', [
+    ('12', 12), ('-3', -3), ('0', 0), ('1.5', 1.5), ('1e-2', 0.01), ('1e3', 1000.0), ('.5', 0.5), ('-.inf', -math.inf),
+    ('true', True), ('False', False), ('~', None), ('abc', 'abc'),
+    # YAML 1.1's other readings stay strings: a typed field refuses them by name instead of reading another number
+    ('0x10', '0x10'), ('010', '010'), ('0o17', '0o17'), ('1_000', '1_000'), ('1:30', '1:30'), ('yes', 'yes'),
+    ('off', 'off'), ('2001-01-01', '2001-01-01'),
+])
+def test_a_file_only_this_project_reads_has_one_plain_reading_of_each_scalar(text, value):
+    assert load_plain_yaml(f'key: {text}\n'.encode(), 'f.yaml') == {'key': value}
+
+
+@pytest.mark.parametrize('text, message', [
+    ('training:\n  steps: 2\n  steps: 50000\n', "f.yaml: line 3: duplicate key 'steps'"),
+    ('training:\n  <<: {horizon: 77}\n', r'f.yaml: line 2: merge keys \(<<\)'),
+    ('training:\n  ? [a, b]\n  : 1\n', 'f.yaml: line 2: a key must be a plain scalar'),
+    ('a: [1,\n', 'f.yaml: malformed YAML'),
+    (b'a: \xff\n', 'invalid leading UTF-8'),
+])
+def test_duplicate_merge_and_unusable_keys_are_refused_on_one_line(text, message):
+    with pytest.raises(ParameterFileError, match=message) as refused:
+        load_plain_yaml(text if isinstance(text, bytes) else text.encode(), 'f.yaml')
+    assert '\n' not in str(refused.value)
+
+
+def test_an_output_path_that_cannot_be_written_is_named_before_any_work(tmp_path):
+    fifo = tmp_path / 'fifo'
+    os.mkfifo(fifo)
+    (tmp_path / 'file.yaml').write_text('old')
+    assert 'a FIFO' in output_file_problem(fifo)                       # opening it would block
+    assert 'a folder' in output_file_problem(tmp_path)
+    assert 'does not exist' in output_file_problem(tmp_path / 'missing' / 'x.yaml')
+    assert output_file_problem(tmp_path / 'file.yaml') is None and output_file_problem(tmp_path / 'new.yaml') is None

@@ -1,6 +1,8 @@
 """Training: it lowers J, members of a population are independent, checkpoint/resume is exact, `ninode train` works."""
+import io
 import json
 import re
+import zipfile
 
 import jax
 import numpy as np
@@ -202,6 +204,26 @@ def _nan_params(arrays):
     arrays['leaf_0'] = np.full_like(arrays['leaf_0'], np.nan)
 
 
+def _huge_params(arrays):
+    arrays['leaf_0'] = np.full_like(arrays['leaf_0'], 1e300)
+
+
+def _deep_histories(arrays):
+    arrays['histories'] = np.asarray('[' * 200_000)
+
+
+def _declare_a_terabyte_leaf(path):
+    """Replace leaf_0.npy by a header declaring 10^12 doubles (and no data): read whole, numpy would allocate 7 TiB."""
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {'descr': '<f8', 'fortran_order': False, 'shape': (10 ** 12,)})
+    members['leaf_0.npy'] = header.getvalue()
+    with zipfile.ZipFile(path, 'w') as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+
+
 def _short_histories(arrays):
     histories = json.loads(str(arrays['histories']))
     histories[0]['loss'] = histories[0]['loss'][:1]
@@ -214,8 +236,11 @@ def _short_histories(arrays):
     (lambda path: rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(10 ** 12))), 'step'),
     (lambda path: rewrite_checkpoint(path, lambda a: a.update(step=np.asarray(1.5))), 'step'),
     (lambda path: rewrite_checkpoint(path, lambda a: a.pop('histories')), 'not a readable training checkpoint'),
-    (lambda path: rewrite_checkpoint(path, _nan_params), 'non-finite values in params'),
+    (lambda path: rewrite_checkpoint(path, _nan_params), 'is not finite'),
+    (lambda path: rewrite_checkpoint(path, _huge_params), 'magnitude 1e+300'),
     (lambda path: rewrite_checkpoint(path, _short_histories), 'histories'),
+    (lambda path: rewrite_checkpoint(path, _deep_histories), 'RecursionError'),
+    (_declare_a_terabyte_leaf, 'leaf_0 declares 8000000000000 bytes'),
     (lambda path: rewrite_checkpoint(path, lambda a: a.update(leaf_0=a['leaf_0'].astype(np.float32))), 'float64'),
 ])
 def test_a_checkpoint_that_cannot_be_resumed_is_refused_in_one_line(tmp_path, capsys, plant_params, tamper, message):

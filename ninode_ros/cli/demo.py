@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -87,6 +88,11 @@ def run(args) -> int:
     directory = params_dir()
     plant_file = args.plant or directory / 'plant_3mass.yaml'
     chain = load_plant(plant_file)
+    steps = round(args.duration / chain.timestep) if math.isfinite(args.duration) else 0
+    if not (math.isfinite(args.duration) and 1 <= steps <= engine.MAX_HORIZON):
+        print(f'ninode demo: error: --duration {args.duration:g}: expected seconds giving 1 to {engine.MAX_HORIZON} '
+              f'steps of the plant\'s {chain.timestep:g} s timestep', file=sys.stderr)
+        return 2
     eta = plant_eta(chain)
     print(f'plant {plant_file}: {chain.n} masses {list(chain.masses)} kg, k_linear {list(chain.k_linear)}, '
           f'k_cubic {list(chain.k_cubic)}, eta = lambda_min(K) = {eta:.6f}, q0 = {list(chain.initial_positions)}')

@@ -10,6 +10,7 @@ from ninode_ros.files.controller_file import ControllerFileError, save_controlle
 from ninode_ros.model.certificate import certificate
 from ninode_ros.model.controllers import init_controller
 from ninode_ros.model.jax_config import configure_jax
+from ninode_ros.training.engine import MAX_SEED
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.plant_file import load_plant
@@ -30,7 +31,9 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     configure_jax()
-
+    if not 0 <= args.seed <= MAX_SEED:
+        print(f'ninode init: --seed {args.seed}: expected 0 to {MAX_SEED}', file=sys.stderr)
+        return 2
     try:
         chain = load_plant(args.plant)
     except PlantDescriptionError as e:

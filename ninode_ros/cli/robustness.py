@@ -28,6 +28,7 @@ from ninode_ros.files.controller_file import ControllerFileError, load_controlle
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.sessions.plots import plot_imperfections, plot_robustness
 from ninode_ros.text import finite_json
+from ninode_ros.training.engine import MAX_HORIZON
 from ninode_ros.training.robustness import (
     DEFAULT_HIDDEN_MODE,
     NOISE_SEEDS,
@@ -44,6 +45,8 @@ from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_WRITTEN, EXIT_BAD_INPUT = 0, 2
 MAX_DURATION_S = 600.0
+MIN_STEPS = 10                    # closed-loop steps per member, at the plant's timestep
+MAX_MEMBER_STEPS = 200_000_000    # over all members: 40x the default 1000 members x 10 s at 2 ms
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,6 +62,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='folder for report.md, report.json and robustness.png (imperfections.png with --plant)')
 
 
+def steps_problem(duration: float, timestep: float, samples: int) -> str | None:
+    """Why `duration` s of closed loop per member cannot be run (None if it can): fewer than MIN_STEPS steps of the
+    plant's timestep, more than engine.MAX_HORIZON (each member's trajectory is kept), or more than MAX_MEMBER_STEPS
+    closed-loop steps over all `samples` members (hours of computing)."""
+    n_steps = round(duration / timestep)
+    if not MIN_STEPS <= n_steps <= MAX_HORIZON:
+        return (f'--duration {duration:g}: {n_steps} steps of the plant\'s {timestep:g} s timestep; expected '
+                f'{MIN_STEPS} to {MAX_HORIZON}')
+    if samples * n_steps > MAX_MEMBER_STEPS:
+        return (f'--samples {samples} x --duration {duration:g} s = {samples * n_steps:.3g} closed-loop steps, more '
+                f'than {MAX_MEMBER_STEPS:.0e}')
+    return None
+
+
 def fail(message: str) -> int:
     print(f'ninode robustness: {message}', file=sys.stderr)
     return EXIT_BAD_INPUT
@@ -70,7 +87,15 @@ def run(args) -> int:
         return fail(f'--samples {args.samples}: expected 1 to {MAX_SAMPLES}')
     if not (np.isfinite(args.duration) and 0.0 < args.duration <= MAX_DURATION_S):
         return fail(f'--duration {args.duration}: expected a number of seconds in (0, {MAX_DURATION_S:g}]')
+    if args.out.exists() and not args.out.is_dir():
+        return fail(f'--out {args.out}: exists and is not a folder')
     if args.plant is not None:
+        try:
+            timestep = load_plant(args.plant).timestep
+        except PlantDescriptionError as e:
+            return fail(str(e))
+        if (problem := steps_problem(args.duration, timestep, 1)) is not None:
+            return fail(problem)
         return run_imperfections(args)
     try:
         family = load_family(args.family)
@@ -80,6 +105,8 @@ def run(args) -> int:
     for path, params in controllers:
         if params.config.n != family.n:
             return fail(f'{path}: a controller for n = {params.config.n} masses, the family has {family.n}')
+    if (problem := steps_problem(args.duration, family.nominal.timestep, args.samples)) is not None:
+        return fail(problem)
     n_steps = round(args.duration / family.nominal.timestep)
     try:
         members = sample_members(family, args.samples)

@@ -32,7 +32,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from ninode_ros.cli.variant import add_variant_arguments, variant_config
 from ninode_ros.files import controller_file
@@ -41,7 +40,7 @@ from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family, weakest_member
-from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
+from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, output_file_problem, read_file_bytes
 from plant_sim.plant_file import load_plant
 
 MAX_FAMILY_BATCH = 4096
@@ -86,10 +85,8 @@ def load_train_config_file(path) -> tuple[dict, dict]:
     if path is None:
         return {}, {}
     try:        # bounded like a parameter file: size, nesting, list lengths, no aliases
-        data = read_file_bytes(path)
-        check_structure(data, path)
-        doc = yaml.safe_load(data.decode('utf-8')) or {}
-    except (ParameterFileError, UnicodeDecodeError, yaml.YAMLError) as e:
+        doc = load_plain_yaml(read_file_bytes(path), path) or {}
+    except ParameterFileError as e:
         raise TrainConfigError(str(e).splitlines()[0][:300]) from None
     if not isinstance(doc, dict) or set(doc) - {'controller', 'training'}:
         raise TrainConfigError(f'{path}: expected a mapping with optional keys controller and training')
@@ -101,6 +98,10 @@ def load_train_config_file(path) -> tuple[dict, dict]:
 
 def run(args) -> int:
     configure_jax()
+    for flag, path in (('--out', args.out), ('--identified-plant', args.identified_plant)):
+        if path is not None and (problem := output_file_problem(path)) is not None:
+            print(f'ninode train: {flag} {problem}', file=sys.stderr)      # before the training, not after it
+            return 2
     if args.from_mcap:
         return run_from_recordings(args)
     if (args.plant is None) == (args.family is None) or args.kind is None:

@@ -39,10 +39,16 @@ import yaml
 
 from ninode_ros.interface import CONTROLLER_NODE
 from ninode_ros.model import controllers, ninode
-from ninode_ros.model.certificate import CertificateError, certificate, certificate_for_constant, check_certificate
+from ninode_ros.model.certificate import (
+    CertificateError,
+    certificate,
+    certificate_for_constant,
+    check_certificate,
+    unusable_weight,
+)
 from ninode_ros.model.jax_config import require_float64
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.parameter_file import MAX_FILE_BYTES, ParameterFileError, nested, read_parameters
+from plant_sim.parameter_file import MAX_FILE_BYTES, ParameterFileError, nested, output_file_problem, read_parameters
 from plant_sim.plant_file import PlantDescription
 
 NODE_NAME = CONTROLLER_NODE
@@ -189,7 +195,11 @@ def save_controller(path, params: controllers.ControllerParams, plant: PlantDesc
     """Write params as a ROS 2 parameter file. With a plant, the certificate is computed against the plant (its eta,
     or its stiffness matrix for the stiffness-scaled NINODE) and the plant's eta, stiffness matrix and content hash
     are recorded; without one, against the config's eta_design. ControllerFileError (nothing written) for a file
-    larger than the MAX_FILE_BYTES every reader accepts."""
+    larger than the MAX_FILE_BYTES every reader accepts, or a path that cannot be written
+    (plant_sim.parameter_file.output_file_problem: a FIFO would block)."""
+    problem = output_file_problem(path)
+    if problem is not None:
+        raise ControllerFileError(problem)
     Path(path).write_text(controller_text(params, plant, metadata, path))
 
 
@@ -310,7 +320,8 @@ def load_controller(path, plant: PlantDescription | None = None):
     None), 'plant_eta', 'plant_hash', 'plant_stiffness' (n x n array; None when saved without a plant or before the
     file format recorded it), 'extra' (the caller's metadata)}.
 
-    Refuses (ControllerFileError naming the key) a missing or mistyped key, a weight of the wrong shape or with NaN/inf,
+    Refuses (ControllerFileError naming the key) a missing or mistyped key, a weight of the wrong shape, with NaN/inf or
+    beyond what floating point computes the network with (certificate.unusable_weight),
     a content hash or stored certificate that does not match the weights, and, when `plant` is given, a controller for
     another n or whose certificate does not hold against the plant. RuntimeError when JAX is not in float64
     (jax_config.configure_jax), where the weights would round.
@@ -333,6 +344,8 @@ def load_controller(path, plant: PlantDescription | None = None):
     template = jax.eval_shape(lambda: family.init(jax.random.PRNGKey(0), config))
     weights = _read_weights(_get(section, 'weights', 'controller', dict, path), template, 'controller.weights', path)
     params = controllers.ControllerParams(kind, config, jax.tree_util.tree_map(jax.numpy.asarray, weights))
+    if (bad := unusable_weight(params.weights)) is not None:
+        raise ControllerFileError(f'{path}: controller.weights: {bad}')
     stored_hash = _get(section, 'content_hash', 'controller', str, path)
     actual_hash = content_hash(params)
     if stored_hash != actual_hash:

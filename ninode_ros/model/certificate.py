@@ -40,8 +40,8 @@ class CertificateError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Certificate:
     """eta: the plant constant checked against; (gamma, mu_hi): the controller's certified bounds;
-    margin = 1 - mu_hi / (sqrt(eta) gamma); holds: margin > 0 and every weight finite; kind: the controller family;
-    constant: 'eta', or 'eta_S' when eta is the stiffness-scaled NINODE's eta_S."""
+    margin = 1 - mu_hi / (sqrt(eta) gamma); holds: margin > 0 and every weight usable (unusable_weight); kind: the
+    controller family; constant: 'eta', or 'eta_S' when eta is the stiffness-scaled NINODE's eta_S."""
 
     eta: float
     gamma: float
@@ -61,11 +61,29 @@ def _check_eta(eta) -> float:
     return eta
 
 
-def nonfinite_weight(params) -> str | None:
-    """The path of the first weight with a NaN or inf entry, or None if all are finite."""
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params.weights)[0]:
-        if not np.all(np.isfinite(np.asarray(leaf))):
-            return jax.tree_util.keystr(path)
+MAX_WEIGHT_MAGNITUDE = 1e4      # |w| of a weight entry: trained controllers stay below 6 (every committed file)
+MAX_EXPONENT_WEIGHT = 30.0      # |w| of a weight that enters through exp or the logistic function (e^30 = 1e13)
+EXPONENT_WEIGHTS = ('log_scale', 'log_omega', 'log_zeta', 'gain_logit')
+
+
+def unusable_weight(weights) -> str | None:
+    """Why the weights (a controller's weights pytree; stacked ones too) cannot be trusted to compute the
+    controller the certificate is about, naming the first bad weight by its path: an entry that is NaN or inf, or
+    one whose magnitude floating point cannot compute the network with -- beyond MAX_WEIGHT_MAGNITUDE, or beyond
+    MAX_EXPONENT_WEIGHT for the EXPONENT_WEIGHTS. None when every weight is usable. The certificate is exact
+    arithmetic; in doubles, a bias of 1e300 absorbs every other term of its layer (the output is exactly 0, the loop
+    is open) and log_scale = 700 overflows the output to inf, while the bounds computed from the same weights still
+    satisfy the inequality. So such weights have no certificate."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(weights)[0]:
+        values = np.asarray(leaf, dtype=float)
+        name = jax.tree_util.keystr(path)
+        if not np.all(np.isfinite(values)):
+            return f'{name} is not finite'
+        limit = MAX_EXPONENT_WEIGHT if getattr(path[-1], 'key', None) in EXPONENT_WEIGHTS else MAX_WEIGHT_MAGNITUDE
+        largest = float(np.max(np.abs(values))) if values.size else 0.0
+        if largest > limit:
+            return (f'{name} has an entry of magnitude {largest:.6g}, beyond {limit:g}: in floating point the '
+                    'network would not compute what the certificate is about')
     return None
 
 
@@ -100,7 +118,7 @@ def certificate_for_constant(params, eta) -> Certificate | None:
         return None
     if params.kind not in CERTIFIED_FAMILIES:
         raise ValueError(f'certificate: unknown controller kind {params.kind!r}')
-    finite = nonfinite_weight(params) is None
+    finite = unusable_weight(params.weights) is None
     gamma = mu_hi = math.nan
     if finite:
         try:    # finite but absurd weights (log_scale = 800) overflow the bounds: no certificate, not a crash
@@ -127,9 +145,9 @@ def check_certificate(params, eta, stiffness=None) -> Certificate:
     cert = certificate(params, eta, stiffness)
     if cert is None:
         raise CertificateError(f'{params.kind}: this controller family has no stability certificate')
-    bad = nonfinite_weight(params)
+    bad = unusable_weight(params.weights)
     if bad is not None:
-        raise CertificateError(f'{params.kind}: weight {bad} is not finite, no certificate')
+        raise CertificateError(f'{params.kind}: weight {bad}; no certificate')
     if not (math.isfinite(cert.gamma) and math.isfinite(cert.mu_hi) and cert.gamma > 0):
         raise CertificateError(f'{params.kind}: the certified bounds are not finite positive numbers (gamma = '
                                f'{cert.gamma}, mu_hi = {cert.mu_hi}; a weight such as log_scale is absurdly large)')

@@ -29,15 +29,13 @@ import json
 import math
 from pathlib import Path
 
-import yaml
-
 from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.text import clip
 from ninode_ros.training import engine
 from ninode_ros.training.experiment import TRAINED_KINDS
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family
-from plant_sim.parameter_file import ParameterFileError, check_structure, read_file_bytes
+from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, read_file_bytes
 from plant_sim.plant_file import load_plant
 
 MAX_SPEC_BYTES = 64 * 1024
@@ -157,10 +155,8 @@ def load_spec(path) -> SweepSpec:
     """The validated spec and its trials in grid order (module docstring). SweepSpecError for any bad input."""
     where = str(path)
     try:
-        data = read_file_bytes(path, MAX_SPEC_BYTES, 'a sweep spec')
-        check_structure(data, path)
-        doc = yaml.safe_load(data.decode('utf-8'))
-    except (ParameterFileError, UnicodeDecodeError, yaml.YAMLError) as e:
+        doc = load_plain_yaml(read_file_bytes(path, MAX_SPEC_BYTES, 'a sweep spec'), path)
+    except ParameterFileError as e:
         raise SweepSpecError(clip(str(e), 300, one_line=True)) from None
     if not isinstance(doc, dict):
         _fail(where, 'expected a mapping with keys ' + ', '.join(KEYS))

@@ -419,14 +419,35 @@ def checkpoint_step(checkpoint_dir) -> int:
     return _read_checkpoint(path, lambda data: _checkpoint_step(path, data))
 
 
+MAX_CHECKPOINT_ARRAY_BYTES = 256 << 20     # any one array of a checkpoint, as its header declares it
+
+
+def declared_array(data, name: str) -> tuple[tuple, np.dtype]:
+    """(shape, dtype) that the header of array `name` of an opened npz declares, read without reading the array
+    (a zip member of a few bytes can declare, or inflate to, terabytes)."""
+    with data.zip.open(f'{name}.npy') as member:
+        version = np.lib.format.read_magic(member)
+        header = (np.lib.format.read_array_header_1_0 if version == (1, 0) else
+                  np.lib.format.read_array_header_2_0)(member)
+    return header[0], header[2]
+
+
 def _read_checkpoint(path: Path, read):
-    """read(data) on the opened npz (no pickles); any failure to read it becomes one CheckpointError."""
+    """read(data) on the opened npz (no pickles), after checking that no array's header declares more than
+    MAX_CHECKPOINT_ARRAY_BYTES; any failure to read it becomes one CheckpointError."""
     try:
         with np.load(path, allow_pickle=False) as data:
+            for name in data.files:
+                shape, dtype = declared_array(data, name)
+                size = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if size > MAX_CHECKPOINT_ARRAY_BYTES:
+                    raise CheckpointError(f'{path}: array {name} declares {size} bytes, more than a checkpoint holds '
+                                          f'({MAX_CHECKPOINT_ARRAY_BYTES})')
             return read(data)
     except CheckpointError:
         raise
-    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, KeyError, TypeError, EOFError, RecursionError, MemoryError,
+            zipfile.BadZipFile) as e:
         raise CheckpointError(f'{path}: not a readable training checkpoint ({type(e).__name__}: '
                               f'{clip(str(e), 120, one_line=True)})') from None
 
@@ -452,16 +473,19 @@ def _load_checkpoint(path: Path, template):
                                   f'{len(leaves_t)} (different controller kind, config or population?)')
         leaves = []
         for i, leaf_t in enumerate(leaves_t):
-            leaf, wanted = data[f'leaf_{i}'], jnp.asarray(leaf_t).dtype
+            (shape, dtype), wanted = declared_array(data, f'leaf_{i}'), jnp.asarray(leaf_t).dtype
+            if shape != np.shape(leaf_t) or dtype != wanted:        # checked before the array is read
+                raise CheckpointError(f'{path}: array {i} is {dtype}{list(shape)}, this run needs '
+                                      f'{wanted}{list(np.shape(leaf_t))}')
+            leaf = data[f'leaf_{i}']
             if leaf.shape != np.shape(leaf_t) or leaf.dtype != wanted:
                 raise CheckpointError(f'{path}: array {i} is {leaf.dtype}{list(leaf.shape)}, this run needs '
                                       f'{wanted}{list(np.shape(leaf_t))}')
             leaves.append(jnp.asarray(leaf))
         state = jax.tree.unflatten(treedef, leaves)
         for field in ('params', 'previous_params', 'best_params'):
-            if not all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(getattr(state, field))
-                       if np.issubdtype(np.asarray(leaf).dtype, np.floating)):
-                raise CheckpointError(f'{path}: non-finite values in {field}')
+            if (bad := certificate.unusable_weight(getattr(state, field).weights)) is not None:
+                raise CheckpointError(f'{path}: {field}: weight {bad}')
         histories = json.loads(str(data['histories']))
         size = int(np.shape(leaves_t[0])[0]) if leaves_t and np.ndim(leaves_t[0]) else 1
         if (not isinstance(histories, list) or len(histories) != size

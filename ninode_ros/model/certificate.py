@@ -62,8 +62,9 @@ def _check_eta(eta) -> float:
 
 
 MAX_WEIGHT_MAGNITUDE = 1e4      # |w| of a weight entry: trained controllers stay below 6 (every committed file)
-MAX_EXPONENT_WEIGHT = 30.0      # |w| of a weight that enters through exp or the logistic function (e^30 = 1e13)
-EXPONENT_WEIGHTS = ('log_scale', 'log_omega', 'log_zeta', 'gain_logit')
+MAX_EXPONENT_WEIGHT = 30.0      # |w| of a weight that enters through exp (e^30 = 1e13)
+# (PPF's gain_logit enters through the logistic function, which saturates at the designed bound: not bounded here)
+EXPONENT_WEIGHTS = ('log_scale', 'log_omega', 'log_zeta')
 
 
 def unusable_weight(weights) -> str | None:

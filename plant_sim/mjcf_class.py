@@ -63,6 +63,13 @@ MAX_ELEMENTS = 50_000
 REFUSED_MARKUP = {'<!DOCTYPE or <!ENTITY': re.compile(r'<!\s*(doctype|entity)', re.IGNORECASE),
                   '<composite': re.compile(r'<\s*composite\b', re.IGNORECASE),
                   '<flexcomp': re.compile(r'<\s*flexcomp\b', re.IGNORECASE)}
+# Attributes that hold names (of this element or of one it refers to), not numbers: the only ones whose blank-separated
+# words may read as 'nan' or 'inf'.
+NAME_ATTRIBUTES = frozenset({
+    'name', 'class', 'childclass', 'prefix', 'model', 'key', 'target', 'objname', 'refname', 'material', 'mesh',
+    'texture', 'hfield', 'plugin', 'instance', 'jointinparent', 'slidersite', 'cranksite', 'actuator', 'body',
+    'body1', 'body2', 'joint', 'joint1', 'joint2', 'site', 'site1', 'site2', 'geom', 'geom1', 'geom2', 'tendon',
+    'tendon1', 'tendon2'})
 EQUILIBRIUM_RTOL = 1e-9      # |grad V(0)| allowed, relative to 1 + the scale of gravity's generalised forces
 
 
@@ -125,7 +132,8 @@ def check_expanded_size(text: str, source: str = 'MJCF model') -> None:
     bodies, MAX_JOINTS joints or MAX_ELEMENTS elements once every `<replicate>` is expanded, before MuJoCo compiles
     it; and text with a DTD (entities could make this count and MuJoCo's parser see different elements), a
     `<composite>` or a `<flexcomp>`. XML that Python's parser cannot read is refused too: what is counted is what
-    MuJoCo compiles."""
+    MuJoCo compiles. So is a number that is not finite ('nan', 'inf', '1e400') in any attribute but a name
+    (NAME_ATTRIBUTES): MuJoCo compiles it, at most with a warning on standard error."""
     for markup, pattern in REFUSED_MARKUP.items():
         if pattern.search(text):
             raise MjcfClassError(f'{source}: {markup} is refused in a plant model')
@@ -140,6 +148,7 @@ def check_expanded_size(text: str, source: str = 'MJCF model') -> None:
     while stack:
         element, copies = stack.pop()
         tag = element.tag.lower() if isinstance(element.tag, str) else ''
+        _check_finite_attributes(element, tag, source)
         counts['all'] += copies
         if tag in ('body', 'joint', 'freejoint'):
             counts['body' if tag == 'body' else 'joint'] += copies
@@ -155,6 +164,20 @@ def check_expanded_size(text: str, source: str = 'MJCF model') -> None:
             except ValueError:
                 pass                     # MuJoCo refuses the count itself
         stack.extend((child, inner) for child in element)
+
+
+def _check_finite_attributes(element, tag: str, source: str) -> None:
+    for attribute, value in element.attrib.items():
+        if attribute.lower() in NAME_ATTRIBUTES:
+            continue
+        for word in value.split():
+            try:
+                number = float(word)
+            except ValueError:
+                continue                 # a keyword, or a malformed number MuJoCo refuses itself
+            if not np.isfinite(number):
+                raise MjcfClassError(f'{source}: <{clip(tag, 40, one_line=True)}> {clip(attribute, 40, one_line=True)}'
+                                     f'={clip(value, 60, one_line=True)!r}: {word!r} is not a finite number')
 
 
 def load_model(path) -> mujoco.MjModel:
@@ -251,7 +274,7 @@ def _check_ranges(model) -> None:
                    (t, tendon_name, 'damping', model.tendon_damping[t], (0.0, MAX_DAMPING))]
     for index, name_of, what, value, (low, high) in checks:
         value = float(value)
-        if np.isfinite(value) and not low <= value <= high:      # non-finite values are named by the checks below
+        if not low <= value <= high:     # also NaN; the class checks above named what they could more precisely
             raise MjcfClassError(f'{name_of(model, index)} has {what} {value!r}: outside [{low:g}, {high:g}]')
 
 

@@ -212,6 +212,23 @@ def output_file_problem(path) -> str | None:
     return None
 
 
+def output_folder_problem(path) -> str | None:
+    """Why results cannot be written into the folder `path` (one line naming it), checked before any work is done:
+    it exists and is not a folder, or it (or, when it does not exist yet, the nearest folder above it that does,
+    where it will be made) is not writable. None when it can be written."""
+    path = os.fspath(path)
+    if os.path.exists(path) and not os.path.isdir(path):
+        return f'{path}: exists and is not a folder'
+    existing = os.path.abspath(path)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        return f'{path}: cannot be made: {existing} is not a folder'
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f'{path}: {existing} is not writable'
+    return None
+
+
 _INT_TAG, _FLOAT_TAG, _BOOL_TAG = 'tag:yaml.org,2002:int', 'tag:yaml.org,2002:float', 'tag:yaml.org,2002:bool'
 _RETYPED_TAGS = (_INT_TAG, _FLOAT_TAG, _BOOL_TAG, 'tag:yaml.org,2002:timestamp')
 

@@ -207,6 +207,26 @@ def test_a_model_too_big_once_expanded_is_refused_before_mujoco_compiles_it(tmp_
     assert '\n' not in str(refused.value)
 
 
+@pytest.mark.parametrize('old, new, word', [
+    ('stiffness="10"', 'stiffness="nan"', 'nan'),
+    ('mass="1"', 'mass="inf"', 'inf'),
+    ('mass="1"', 'mass="1e400"', '1e400'),                      # finite text, infinite double
+    ('pos="0 0 -0.2"', 'pos="0 -Infinity -0.2"', '-Infinity'),
+])
+def test_a_number_that_is_not_finite_is_refused_before_mujoco_reads_it(tmp_path, capfd, old, new, word):
+    """MuJoCo compiles 'nan' with a warning on stdout (and 'inf' silently, into a NaN equilibrium residual): the
+    text is refused first, naming the element, the attribute and the word, and nothing is printed."""
+    with pytest.raises(MjcfClassError, match=f"{new.split('=')[0]}=.*'{word}' is not a finite number") as refused:
+        load_model(write(tmp_path, mjcf(body=BODY.replace(old, new))))
+    assert '\n' not in str(refused.value)
+    assert capfd.readouterr() == ('', '')
+
+
+def test_names_that_read_as_numbers_are_names():
+    check_expanded_size(mjcf(body=BODY.replace('name="swing"', 'name="inf"'), actuator='<actuator><motor '
+                             'name="nan" joint="inf"/></actuator>'))
+
+
 def test_a_small_replicate_passes_the_size_check():
     check_expanded_size(NESTED_REPLICATE.replace('count="200"', 'count="10"'))       # 1000 joints, 1000 bodies
 

@@ -22,6 +22,7 @@ from plant_sim.parameter_file import (
     load_plain_yaml,
     node_entry_applies,
     output_file_problem,
+    output_folder_problem,
     read_parameters,
 )
 
@@ -217,3 +218,14 @@ def test_an_output_path_that_cannot_be_written_is_named_before_any_work(tmp_path
     assert 'a folder' in output_file_problem(tmp_path)
     assert 'does not exist' in output_file_problem(tmp_path / 'missing' / 'x.yaml')
     assert output_file_problem(tmp_path / 'file.yaml') is None and output_file_problem(tmp_path / 'new.yaml') is None
+
+
+def test_an_output_folder_that_cannot_be_written_is_named_before_any_work(tmp_path):
+    (tmp_path / 'file').write_text('old')
+    locked = tmp_path / 'locked'
+    locked.mkdir(mode=0o500)
+    assert 'exists and is not a folder' in output_folder_problem(tmp_path / 'file')
+    assert 'is not a folder' in output_folder_problem(tmp_path / 'file' / 'below')     # cannot be made
+    assert output_folder_problem(tmp_path) is None and output_folder_problem(tmp_path / 'new' / 'deeper') is None
+    if os.geteuid() != 0:                                                                # root may write anywhere
+        assert 'not writable' in output_folder_problem(locked / 'new')

@@ -230,6 +230,22 @@ def _short_histories(arrays):
     arrays['histories'] = np.asarray(json.dumps(histories))
 
 
+def _change_histories(change):
+    def rewrite_histories(arrays):
+        histories = json.loads(str(arrays['histories']))
+        change(histories[0])
+        arrays['histories'] = np.asarray(json.dumps(histories))
+    return rewrite_histories
+
+
+def _set_last_leaf(value):
+    """The step scale: MemberState's last field."""
+    def set_leaf(arrays):
+        last = f'leaf_{int(arrays["n_leaves"]) - 1}'
+        arrays[last] = np.full_like(arrays[last], value)
+    return set_leaf
+
+
 @pytest.mark.parametrize('tamper, message', [
     (lambda path: path.write_bytes(b'PK\x03\x04 not a zip'), 'not a readable training checkpoint'),
     (lambda path: path.write_bytes(b''), 'not a readable training checkpoint'),
@@ -242,6 +258,14 @@ def _short_histories(arrays):
     (lambda path: rewrite_checkpoint(path, _deep_histories), 'RecursionError'),
     (_declare_a_terabyte_leaf, 'leaf_0 declares 8000000000000 bytes'),
     (lambda path: rewrite_checkpoint(path, lambda a: a.update(leaf_0=a['leaf_0'].astype(np.float32))), 'float64'),
+    (lambda path: rewrite_checkpoint(path, _change_histories(lambda h: h['loss'].__setitem__(0, -1.0))),
+     'member 0: best loss'),
+    (lambda path: rewrite_checkpoint(path, _change_histories(lambda h: h['loss'].__setitem__(0, float('nan')))),
+     'not finite at a step it marks finite'),
+    (lambda path: rewrite_checkpoint(path, _change_histories(lambda h: h['finite'].__setitem__(0, 1))),
+     "'finite' entries"),
+    (lambda path: rewrite_checkpoint(path, _set_last_leaf(0.0)), 'step scale is outside (0, 1]'),
+    (lambda path: rewrite_checkpoint(path, _set_last_leaf(np.nan)), 'step scale is outside (0, 1]'),
 ])
 def test_a_checkpoint_that_cannot_be_resumed_is_refused_in_one_line(tmp_path, capsys, plant_params, tamper, message):
     """ninode train --resume on a damaged, hostile or foreign checkpoint: exit 2 and one line naming the file and the

@@ -29,6 +29,7 @@ from ninode_ros.sweeps.spec import MAX_FAMILY_BATCH, MAX_HORIZON, MAX_SEED, MAX_
 from ninode_ros.training.engine import DEFAULT_NOMINAL_WEIGHT, r_values_problem
 from ninode_ros.training.experiment import FULL_PLAN, QUICK_PLAN, TRAINED_KINDS, run_experiment
 from plant_sim.family import MAX_SAMPLES
+from plant_sim.parameter_file import output_folder_problem
 from plant_sim.plant_file import load_plant
 
 
@@ -88,8 +89,8 @@ def run(args) -> int:
     if (error := engine_flags_error(args)) is not None:
         print(f'ninode experiment: error: {error}', file=sys.stderr)
         return 2
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        print(f'ninode experiment: error: --out {args.out}: exists and is not a folder', file=sys.stderr)
+    if (problem := output_folder_problem(args.out)) is not None:
+        print(f'ninode experiment: error: --out {problem}', file=sys.stderr)
         return 2
     if args.name == 'family':
         return run_family(args)

@@ -41,6 +41,7 @@ from ninode_ros.training.robustness import (
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import MAX_SAMPLES, load_family, sample_members
 from plant_sim.imperfections import HiddenMode, ImperfectionError, check_hidden_mode_step
+from plant_sim.parameter_file import output_folder_problem
 from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_WRITTEN, EXIT_BAD_INPUT = 0, 2
@@ -87,15 +88,9 @@ def run(args) -> int:
         return fail(f'--samples {args.samples}: expected 1 to {MAX_SAMPLES}')
     if not (np.isfinite(args.duration) and 0.0 < args.duration <= MAX_DURATION_S):
         return fail(f'--duration {args.duration}: expected a number of seconds in (0, {MAX_DURATION_S:g}]')
-    if args.out.exists() and not args.out.is_dir():
-        return fail(f'--out {args.out}: exists and is not a folder')
+    if (problem := output_folder_problem(args.out)) is not None:
+        return fail(f'--out {problem}')
     if args.plant is not None:
-        try:
-            timestep = load_plant(args.plant).timestep
-        except PlantDescriptionError as e:
-            return fail(str(e))
-        if (problem := steps_problem(args.duration, timestep, 1)) is not None:
-            return fail(problem)
         return run_imperfections(args)
     try:
         family = load_family(args.family)
@@ -137,6 +132,11 @@ def run_imperfections(args) -> int:
     """--plant: the imperfection sweep of every controller on the plant, written to args.out."""
     try:
         plant = load_plant(args.plant)
+    except PlantDescriptionError as e:
+        return fail(str(e))
+    if (problem := steps_problem(args.duration, plant.timestep, 1)) is not None:
+        return fail(problem)
+    try:
         own = load_imperfections(args.plant, plant)
         controllers = [(path, load_controller(path, plant)[0]) for path in args.controller]
     except (PlantDescriptionError, ControllerFileError, ImperfectionError) as e:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ninode_ros.sweeps.driver import RayUnavailable, SweepInterrupted, run_sweep
 from ninode_ros.sweeps.spec import load_spec
+from plant_sim.parameter_file import output_folder_problem
 
 MAX_WORKERS = 1024
 MAX_RETRIES = 100
@@ -44,8 +45,8 @@ def run(args) -> int:
         print(f'ninode sweep: error: --retries {args.retries}: expected 0 to {MAX_RETRIES}', file=sys.stderr)
         return 2
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        print(f'ninode sweep: error: --out {args.out}: exists and is not a folder', file=sys.stderr)
+    if (problem := output_folder_problem(out)) is not None:
+        print(f'ninode sweep: error: --out {problem}', file=sys.stderr)
         return 2
     spec = load_spec(args.spec)
     try:

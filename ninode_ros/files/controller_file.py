@@ -344,7 +344,7 @@ def load_controller(path, plant: PlantDescription | None = None):
     template = jax.eval_shape(lambda: family.init(jax.random.PRNGKey(0), config))
     weights = _read_weights(_get(section, 'weights', 'controller', dict, path), template, 'controller.weights', path)
     params = controllers.ControllerParams(kind, config, jax.tree_util.tree_map(jax.numpy.asarray, weights))
-    if (bad := unusable_weight(params.weights)) is not None:
+    if (bad := unusable_weight(params)) is not None:
         raise ControllerFileError(f'{path}: controller.weights: {bad}')
     stored_hash = _get(section, 'content_hash', 'controller', str, path)
     actual_hash = content_hash(params)

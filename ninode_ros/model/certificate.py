@@ -63,24 +63,25 @@ def _check_eta(eta) -> float:
 
 MAX_WEIGHT_MAGNITUDE = 1e4      # |w| of a weight entry: trained controllers stay below 6 (every committed file)
 MAX_EXPONENT_WEIGHT = 30.0      # |w| of a weight that enters through exp (e^30 = 1e13)
-# (PPF's gain_logit enters through the logistic function, which saturates at the designed bound: not bounded here)
-EXPONENT_WEIGHTS = ('log_scale', 'log_omega', 'log_zeta')
+# Per controller kind, the weights that enter through exp: each family module names its own.
+EXPONENT_WEIGHTS = {'ninode': ninode.EXPONENT_WEIGHTS, 'ppf': ppf.EXPONENT_WEIGHTS}
 
 
-def unusable_weight(weights) -> str | None:
-    """Why the weights (a controller's weights pytree; stacked ones too) cannot be trusted to compute the
-    controller the certificate is about, naming the first bad weight by its path: an entry that is NaN or inf, or
-    one whose magnitude floating point cannot compute the network with -- beyond MAX_WEIGHT_MAGNITUDE, or beyond
-    MAX_EXPONENT_WEIGHT for the EXPONENT_WEIGHTS. None when every weight is usable. The certificate is exact
+def unusable_weight(params) -> str | None:
+    """Why the weights of `params` (stacked ones too) cannot be trusted to compute the controller the certificate
+    is about, naming the first bad weight by its path: an entry that is NaN or inf, or one whose magnitude floating
+    point cannot compute the network with -- beyond MAX_WEIGHT_MAGNITUDE, or beyond MAX_EXPONENT_WEIGHT for the
+    kind's EXPONENT_WEIGHTS. None when every weight is usable. The certificate is exact
     arithmetic; in doubles, a bias of 1e300 absorbs every other term of its layer (the output is exactly 0, the loop
     is open) and log_scale = 700 overflows the output to inf, while the bounds computed from the same weights still
     satisfy the inequality. So such weights have no certificate."""
-    for path, leaf in jax.tree_util.tree_flatten_with_path(weights)[0]:
+    exponents = EXPONENT_WEIGHTS.get(params.kind, ())
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params.weights)[0]:
         values = np.asarray(leaf, dtype=float)
         name = jax.tree_util.keystr(path)
         if not np.all(np.isfinite(values)):
             return f'{name} is not finite'
-        limit = MAX_EXPONENT_WEIGHT if getattr(path[-1], 'key', None) in EXPONENT_WEIGHTS else MAX_WEIGHT_MAGNITUDE
+        limit = MAX_EXPONENT_WEIGHT if getattr(path[-1], 'key', None) in exponents else MAX_WEIGHT_MAGNITUDE
         largest = float(np.max(np.abs(values))) if values.size else 0.0
         if largest > limit:
             return (f'{name} has an entry of magnitude {largest:.6g}, beyond {limit:g}: in floating point the '
@@ -119,7 +120,7 @@ def certificate_for_constant(params, eta) -> Certificate | None:
         return None
     if params.kind not in CERTIFIED_FAMILIES:
         raise ValueError(f'certificate: unknown controller kind {params.kind!r}')
-    finite = unusable_weight(params.weights) is None
+    finite = unusable_weight(params) is None
     gamma = mu_hi = math.nan
     if finite:
         try:    # finite but absurd weights (log_scale = 800) overflow the bounds: no certificate, not a crash
@@ -146,7 +147,7 @@ def check_certificate(params, eta, stiffness=None) -> Certificate:
     cert = certificate(params, eta, stiffness)
     if cert is None:
         raise CertificateError(f'{params.kind}: this controller family has no stability certificate')
-    bad = unusable_weight(params.weights)
+    bad = unusable_weight(params)
     if bad is not None:
         raise CertificateError(f'{params.kind}: weight {bad}; no certificate')
     if not (math.isfinite(cert.gamma) and math.isfinite(cert.mu_hi) and cert.gamma > 0):

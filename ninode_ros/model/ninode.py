@@ -38,6 +38,8 @@ from ninode_ros.model.mlp import MLPConfig
 from ninode_ros.model.monlipnet import activation_function
 
 INTEGRATORS = ('rk4', 'discrete_gradient')
+# The weights that enter the network through exp (s = exp(log_scale)): certificate.unusable_weight bounds them tighter.
+EXPONENT_WEIGHTS = ('log_scale',)
 # The config entry of the stiffness-scaled variant designed for the plant at hand (its K as K_c): what
 # `--stiffness-scaled` adds to a NINODE config (controllers.make_config resolves 'plant').
 STIFFNESS_SCALED = {'design_stiffness': 'plant'}

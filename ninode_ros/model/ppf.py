@@ -20,6 +20,10 @@ import jax.numpy as jnp
 from ninode_ros.model.linear_ni import LinearSystem, linear_family
 from ninode_ros.model.ninode import check_integrator
 
+# The weights that enter the filter through exp (omega, zeta): certificate.unusable_weight bounds them tighter. The
+# gain_logit enters through the logistic function, which saturates at the designed gain, so it is not among them.
+EXPONENT_WEIGHTS = ('log_omega', 'log_zeta')
+
 
 @dataclasses.dataclass(frozen=True)
 class PPFConfig:

@@ -416,7 +416,7 @@ def checkpoint_step(checkpoint_dir) -> int:
     path = Path(checkpoint_dir) / CHECKPOINT_NAME
     if not path.exists():
         return 0
-    return _read_checkpoint(path, lambda data: _checkpoint_step(path, data))
+    return _read_checkpoint(path, lambda data, headers: _checkpoint_step(path, data))
 
 
 MAX_CHECKPOINT_ARRAY_BYTES = 256 << 20     # any one array of a checkpoint, as its header declares it
@@ -433,17 +433,18 @@ def declared_array(data, name: str) -> tuple[tuple, np.dtype]:
 
 
 def _read_checkpoint(path: Path, read):
-    """read(data) on the opened npz (no pickles), after checking that no array's header declares more than
-    MAX_CHECKPOINT_ARRAY_BYTES; any failure to read it becomes one CheckpointError."""
+    """read(data, headers) on the opened npz (no pickles; headers: name -> (shape, dtype) that each array's header
+    declares), after checking that no array declares more than MAX_CHECKPOINT_ARRAY_BYTES; any failure to read it
+    becomes one CheckpointError."""
     try:
         with np.load(path, allow_pickle=False) as data:
-            for name in data.files:
-                shape, dtype = declared_array(data, name)
+            headers = {name: declared_array(data, name) for name in data.files}
+            for name, (shape, dtype) in headers.items():
                 size = int(np.prod(shape, dtype=object)) * dtype.itemsize
                 if size > MAX_CHECKPOINT_ARRAY_BYTES:
                     raise CheckpointError(f'{path}: array {name} declares {size} bytes, more than a checkpoint holds '
                                           f'({MAX_CHECKPOINT_ARRAY_BYTES})')
-            return read(data)
+            return read(data, headers)
     except CheckpointError:
         raise
     except (OSError, ValueError, KeyError, TypeError, EOFError, RecursionError, MemoryError,
@@ -459,12 +460,15 @@ def _checkpoint_step(path: Path, data) -> int:
     return int(step)
 
 
-def _load_checkpoint(path: Path, template):
-    """(step, state, histories) from a checkpoint whose leaves must match `template`'s structure, shapes and
-    dtypes, whose params (current, previous and best) are finite and whose histories are one per member with one
-    entry per step taken; CheckpointError naming the file and the problem otherwise."""
+def _load_checkpoint(path: Path, template, validated: bool = False):
+    """(step, state, histories) from a checkpoint whose leaves match `template`'s structure, shapes and dtypes and
+    could have been written by train_population: params (current, previous and best) usable by the certificate,
+    optimiser states finite, step scales in (0, 1], histories one per member with one entry per step taken, and
+    each member's best loss the lowest finite loss its history records (so a resumed run keeps, and reports, the
+    iterate that training chose), which holds validation losses exactly when `validated` (a family run's).
+    CheckpointError naming the file and the problem otherwise."""
 
-    def read(data):
+    def read(data, headers):
         step = _checkpoint_step(path, data)
         leaves_t, treedef = jax.tree.flatten(template)
         n_leaves = data['n_leaves']
@@ -473,19 +477,21 @@ def _load_checkpoint(path: Path, template):
                                   f'{len(leaves_t)} (different controller kind, config or population?)')
         leaves = []
         for i, leaf_t in enumerate(leaves_t):
-            (shape, dtype), wanted = declared_array(data, f'leaf_{i}'), jnp.asarray(leaf_t).dtype
+            (shape, dtype), wanted = headers[f'leaf_{i}'], jnp.asarray(leaf_t).dtype
             if shape != np.shape(leaf_t) or dtype != wanted:        # checked before the array is read
                 raise CheckpointError(f'{path}: array {i} is {dtype}{list(shape)}, this run needs '
                                       f'{wanted}{list(np.shape(leaf_t))}')
-            leaf = data[f'leaf_{i}']
-            if leaf.shape != np.shape(leaf_t) or leaf.dtype != wanted:
-                raise CheckpointError(f'{path}: array {i} is {leaf.dtype}{list(leaf.shape)}, this run needs '
-                                      f'{wanted}{list(np.shape(leaf_t))}')
-            leaves.append(jnp.asarray(leaf))
+            leaves.append(jnp.asarray(data[f'leaf_{i}']))
         state = jax.tree.unflatten(treedef, leaves)
         for field in ('params', 'previous_params', 'best_params'):
-            if (bad := certificate.unusable_weight(getattr(state, field).weights)) is not None:
+            if (bad := certificate.unusable_weight(getattr(state, field))) is not None:
                 raise CheckpointError(f'{path}: {field}: weight {bad}')
+        for field in ('opt_state', 'previous_opt_state'):
+            if not all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(getattr(state, field))):
+                raise CheckpointError(f'{path}: {field} holds a value that is not finite')
+        scales = np.asarray(state.step_scale)
+        if not np.all((scales > 0) & (scales <= 1)):
+            raise CheckpointError(f'{path}: a step scale is outside (0, 1]: {clip(repr(scales.tolist()), 60)}')
         histories = json.loads(str(data['histories']))
         size = int(np.shape(leaves_t[0])[0]) if leaves_t and np.ndim(leaves_t[0]) else 1
         if (not isinstance(histories, list) or len(histories) != size
@@ -494,9 +500,40 @@ def _load_checkpoint(path: Path, template):
                            and all(isinstance(t, (int, float)) and math.isfinite(t) for t in h['seconds'])
                            for h in histories)):
             raise CheckpointError(f'{path}: its histories are not {size} member histories of {step} steps each')
+        if validated != all('validation' in history for history in histories):
+            raise CheckpointError(f'{path}: checkpoint of a training {"without" if validated else "with"} a '
+                                  'validation batch (another kind of run, or a family run from before family '
+                                  'training kept one); start from a fresh checkpoint folder')
+        best_losses = np.atleast_1d(np.asarray(state.best_loss))
+        for i, history in enumerate(histories):
+            if (problem := _history_problem(history, float(best_losses[i]))) is not None:
+                raise CheckpointError(f'{path}: member {i}: {problem}')
         return step, state, histories
 
     return _read_checkpoint(path, read)
+
+
+def _history_problem(history: dict, best_loss: float) -> str | None:
+    """None when `history` (one member's, from a checkpoint) is one train_population writes for a member whose best
+    loss is `best_loss`: every loss a number (NaN only at a step marked not finite), every 'finite' a bool, and
+    best_loss the lowest finite loss it records (the validation losses in a family run; +inf before any); else what
+    is wrong."""
+    if not all(isinstance(flag, bool) for flag in history['finite']):
+        return "its history's 'finite' entries are not all true or false"
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and (math.isfinite(x) or not finite)
+               for x, finite in zip(history['loss'], history['finite'])):
+        return 'its history has a loss that is not a number, or not finite at a step it marks finite'
+    losses = history['loss']
+    if 'validation' in history:
+        entries = history['validation']
+        if not (isinstance(entries, list) and all(isinstance(e, list) and len(e) == 2
+                                                  and all(isinstance(x, (int, float)) for x in e) for e in entries)):
+            return "its history's validation entries are not [step, loss] pairs"
+        losses = [loss for _, loss in entries]
+    lowest = min((x for x in losses if math.isfinite(x)), default=math.inf)
+    if best_loss != lowest:
+        return f'best loss {best_loss!r} is not the lowest finite loss of its history ({lowest!r})'
+    return None
 
 
 def train_population(params_list, chain: ChainArrays, initial_states_list, config: TrainConfig = TrainConfig(),
@@ -540,12 +577,7 @@ def train_population(params_list, chain: ChainArrays, initial_states_list, confi
     if checkpoint is not None:
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         if resume and checkpoint.exists():
-            start_step, state, histories = _load_checkpoint(checkpoint, state)
-            if (family is not None) != all('validation' in history for history in histories):
-                kind = 'without' if family is not None else 'with'
-                raise CheckpointError(f'{checkpoint}: checkpoint of a training {kind} a validation batch (another '
-                                      'kind of run, or a family run from before family training kept one); start '
-                                      'from a fresh checkpoint folder')
+            start_step, state, histories = _load_checkpoint(checkpoint, state, validated=family is not None)
             seconds_before = histories[0]['seconds'][-1] if histories[0]['seconds'] else 0.0
 
     schedule = learning_rate_schedule(config)

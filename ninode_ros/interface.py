@@ -20,6 +20,8 @@ CONTROLLER_TICK_TIME_TOPIC = f'/{CONTROLLER_NODE}/tick_time'    # controller dia
 CONTROLLER_REPORT_TOPIC = f'/{CONTROLLER_NODE}/report'          # controller: how it runs (mode, h, z), JSON
 PLANT_REPORT_TOPIC = f'/{PLANT_NODE}/description'               # plant: what it simulates (hash, eta, K), JSON
 SET_PAUSE_SERVICE = f'/{PLANT_NODE}/set_pause'                  # std_srvs/SetBool: pause or run the simulation
+MAX_QOS_DEPTH = 100_000     # the largest history depth a node accepts (qos_depth, queue_depth): 100x the default
+MAX_REAL_TIME_FACTOR = 1e4  # the plant's largest real_time_factor, sim seconds per wall second (<= 0: no schedule)
 
 TOPIC_TYPES = {
     JOINT_STATES_TOPIC: 'sensor_msgs/msg/JointState',

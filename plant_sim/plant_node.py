@@ -17,7 +17,8 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
                               the directory of the params file that sets it, or the working directory for -p);
                               positions published are q = qpos - springref, joint names the model's
   mode                  'realtime' (default) or 'lockstep'
-  real_time_factor      realtime mode: sim seconds per wall second (default 1.0); <= 0 steps as fast as possible
+  real_time_factor      realtime mode: sim seconds per wall second (default 1.0, at most 1e4); <= 0 steps as fast as
+                        possible
   command_topic         the force command topic (default /ninode_controller/commands)
   on_invalid_command    'hold' (default: keep applying the last valid command) or 'zero' (apply zero force)
   max_steps, duration   stop (exit 0) after this many steps / this many sim seconds; 0 = no limit (default)
@@ -29,9 +30,10 @@ descriptions of PLANT_PARAMETERS, the table every parameter is declared from.
                         command (the controller's answer to that state), so every step falls between two commands.
                         `ninode session` and launch/closed_loop.launch.py set it, so a realtime run never steps open
                         loop while the controller compiles, waits for the plant report or its first measurement
-  lockstep_resend_period  lockstep: wall seconds without an answer after which the state is published again (0.2)
+  lockstep_resend_period  lockstep: wall seconds without an answer after which the state is published again (0.2;
+                        at most 3600)
   qos_depth             history depth of the reliable publishers and the command subscription (default 1000, so a
-                        recorder that falls behind for a moment loses nothing)
+                        recorder that falls behind for a moment loses nothing; at most 100 000)
   session_id            the session this plant belongs to (default '': none). Non-empty: it is the header.frame_id
                         of every /joint_states message and the report's session_id, and only commands whose first
                         layout dimension is labelled with it are taken (others are foreign: counted, ignored, never
@@ -130,6 +132,8 @@ from ninode_ros.interface import (
     COMMANDS_TOPIC,
     CONTROLLER_REPORT_TOPIC,
     JOINT_STATES_TOPIC,
+    MAX_QOS_DEPTH,
+    MAX_REAL_TIME_FACTOR,
     PLANT_REPORT_TOPIC,
 )
 from ninode_ros.ros.env import (
@@ -137,6 +141,7 @@ from ninode_ros.ros.env import (
     declare_parameter_table,
     describe_unknown,
     run_node,
+    topic_name_problem,
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions.controller_report import ControllerReportError, parse_controller_report
@@ -158,6 +163,8 @@ WARN_PERIOD = 1.0         # s between repeated warnings of one kind
 FORCE_LIMIT_MULTIPLE = 100.0      # default force_limit: this many times ...
 FORCE_LIMIT_EXTENSION = 1.0       # ... the force of the stiffest spring stretched by this many metres
 MAX_SESSION_ID_LENGTH = 256       # as plant_sim.plant_report accepts
+MAX_STEP_COUNT = 2 ** 63 - 1      # max_steps is an int64 parameter; duration / timestep is held to the same bound
+MAX_RESEND_PERIOD = 3600.0        # s: lockstep_resend_period at most an hour (a timer of 1e308 s is no resend)
 ALLOWED_EXTRA_PARAMETER_PREFIXES = ('qos_overrides.',)
 EXIT_DIVERGED = 3
 READY_CHECK_PERIOD = 0.02 # s between checks of the controller's readiness (wait_for_controller)
@@ -291,12 +298,19 @@ class PlantNode(Node):
             raise PlantConfigError(f'max_steps = {max_steps}: must be >= 0 (0 = no limit)')
         if not (math.isfinite(duration) and duration >= 0):
             raise PlantConfigError(f'duration = {duration}: must be >= 0 s (0 = no limit)')
-        if not (math.isfinite(self.resend_period) and self.resend_period > 0):
-            raise PlantConfigError(f'lockstep_resend_period = {self.resend_period}: must be > 0 s')
-        if not math.isfinite(self.real_time_factor):
-            raise PlantConfigError(f'real_time_factor = {self.real_time_factor}: must be finite')
-        if qos_depth < 1:
-            raise PlantConfigError(f'qos_depth = {qos_depth}: must be >= 1')
+        if duration / self.chain.timestep > MAX_STEP_COUNT:     # round() of it would overflow
+            raise PlantConfigError(f'duration = {duration}: must be at most {MAX_STEP_COUNT * self.chain.timestep:.6g} '
+                                   f's ({MAX_STEP_COUNT} steps of {self.chain.timestep} s; 0 = no limit)')
+        if not (math.isfinite(self.resend_period) and 0 < self.resend_period <= MAX_RESEND_PERIOD):
+            raise PlantConfigError(f'lockstep_resend_period = {self.resend_period}: must be in (0, '
+                                   f'{MAX_RESEND_PERIOD:g}] s')
+        if not (math.isfinite(self.real_time_factor) and self.real_time_factor <= MAX_REAL_TIME_FACTOR):
+            raise PlantConfigError(f'real_time_factor = {self.real_time_factor}: must be finite and at most '
+                                   f'{MAX_REAL_TIME_FACTOR:g} (<= 0: as fast as possible)')
+        if not 1 <= qos_depth <= MAX_QOS_DEPTH:
+            raise PlantConfigError(f'qos_depth = {qos_depth}: must be in [1, {MAX_QOS_DEPTH}]')
+        if problem := topic_name_problem(self, 'command_topic', command_topic):
+            raise PlantConfigError(problem)
         if len(self.session_id) > MAX_SESSION_ID_LENGTH:
             raise PlantConfigError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
         self.force_limit = effective_force_limit(force_limit, self.chain)

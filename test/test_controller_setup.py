@@ -86,13 +86,16 @@ def recorded_eta_edited(controller_file, tmp_path, eta: float):
 # -- the parameter values ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize('values, message', [
     ({'mode': 'fast'}, "mode = 'fast': must be one of ['realtime', 'lockstep']"),
-    ({'rate_hz': 0.0}, 'rate_hz = 0.0: must be positive'),
-    ({'rate_hz': -5.0}, 'rate_hz = -5.0: must be positive'),
-    ({'rate_hz': math.inf}, 'rate_hz = inf: must be positive'),
-    ({'rate_hz': math.nan}, 'rate_hz = nan: must be positive'),
+    ({'rate_hz': 0.0}, 'rate_hz = 0.0: must be in (0, 1e+06] (a tick period of at least 1 us)'),
+    ({'rate_hz': -5.0}, 'rate_hz = -5.0: must be in (0, 1e+06] (a tick period of at least 1 us)'),
+    ({'rate_hz': math.inf}, 'rate_hz = inf: must be in (0, 1e+06] (a tick period of at least 1 us)'),
+    ({'rate_hz': math.nan}, 'rate_hz = nan: must be in (0, 1e+06] (a tick period of at least 1 us)'),
+    # finite but absurd: 1 / 1e308 s is a period of 0 ns (the node divided by it)
+    ({'rate_hz': 1e308}, 'rate_hz = 1e+308: must be in (0, 1e+06] (a tick period of at least 1 us)'),
     ({'measurement_timeout': 0.0}, 'measurement_timeout = 0.0: must be positive'),
     ({'measurement_timeout': math.nan}, 'measurement_timeout = nan: must be positive'),
-    ({'qos_depth': 0}, 'qos_depth = 0: must be >= 1'),
+    ({'qos_depth': 0}, 'qos_depth = 0: must be in [1, 100000]'),
+    ({'qos_depth': 9_999_999_999}, 'qos_depth = 9999999999: must be in [1, 100000]'),   # rclpy raised a traceback
     ({'plant_eta': -1.0}, 'plant_eta = -1.0: must be positive (or 0 = unset)'),
     ({'plant_eta': math.inf}, 'plant_eta = inf: must be positive (or 0 = unset)'),
     ({'plant_eta': math.nan}, 'plant_eta = nan: must be positive (or 0 = unset)'),
@@ -101,7 +104,7 @@ def recorded_eta_edited(controller_file, tmp_path, eta: float):
     ({'session_id': 's' * (MAX_SESSION_ID_LENGTH + 1)}, 'session_id: 257 characters, at most 256'),
     # the order of the checks: the first parameter out of range is named
     ({'mode': 'fast', 'rate_hz': 0.0, 'qos_depth': 0}, "mode = 'fast': must be one of ['realtime', 'lockstep']"),
-    ({'qos_depth': 0, 'plant_eta': -1.0}, 'qos_depth = 0: must be >= 1'),
+    ({'qos_depth': 0, 'plant_eta': -1.0}, 'qos_depth = 0: must be in [1, 100000]'),
 ])
 def test_every_parameter_range_is_checked_before_any_file_is_read(tmp_path, values, message):
     missing = tmp_path / 'missing.yaml'
@@ -112,6 +115,7 @@ def test_every_parameter_range_is_checked_before_any_file_is_read(tmp_path, valu
 def test_the_edges_of_the_ranges_are_accepted(controller_file):
     setup = setup_of(controller_file, PLANT, max_abs_position=math.inf, session_id='s' * MAX_SESSION_ID_LENGTH,
                      qos_depth=1, measurement_timeout=1e-6, rate_hz=1e6)
+    assert setup_of(controller_file, PLANT, qos_depth=100_000).settings.qos_depth == 100_000
     assert setup.h == 1e-6 and setup.settings.max_abs_position == math.inf
 
 
@@ -164,6 +168,8 @@ def test_eta_source_plant_file_then_plant_eta_then_the_recorded_eta(controller_f
     # the plant file wins over plant_eta (0.5 would fail the certificate)
     setup = setup_of(controller_file, PLANT, plant_eta=0.5)
     assert setup.eta == ETA and setup.eta_source == f'plant_params_file {PLANT}'
+    assert setup.warnings[0] == (f'plant_eta = 0.5 ignored: the certificate is checked against plant_params_file '
+                                 f'{PLANT} (eta = {ETA:.6g})')
     # no plant file: plant_eta, checked here, no warning
     setup = setup_of(controller_file, plant_eta=3.0)
     assert setup.eta == 3.0 and setup.eta_source == 'parameter plant_eta' and setup.certificate.eta == 3.0

@@ -235,6 +235,8 @@ def test_hostile_command_line_values_and_output_paths(tmp_path):
     assert 'timestep: 1.0e-06' in tiny.read_text()
     train = ['train', '--plant', str(PLANT_FILE), '--kind', 'linear_ni', '--steps', '2', '--horizon', '10', '--quiet']
     robustness = ['robustness', '--controller', str(TRAINED_PPF), '--plant', str(PLANT_FILE)]
+    session = ['session', '--plant', str(PLANT_FILE), '--controller', str(TRAINED_PPF), '--allow-uncertified',
+               '--duration', '0.1']
     argvs = {
         'demo --duration nan': ['demo', '--no-ros', '--duration', 'nan'],
         'demo --duration inf': ['demo', '--no-ros', '--duration', 'inf'],
@@ -254,6 +256,12 @@ def test_hostile_command_line_values_and_output_paths(tmp_path):
                                                   str(REPO / 'params' / 'family_3mass.yaml'), '--samples', '1000000',
                                                   '--duration', '10', '--out', str(tmp_path / 'r3')],
         'robustness --out a file': robustness + ['--duration', '3', '--out', str(afile)],
+        # these three raised FileExistsError (session and demo) or refused only after the analysis (analyze)
+        'session --out a file': session + ['--out', str(afile)],
+        'demo --out a file': ['demo', '--duration', '0.1', '--out', str(afile)],
+        'analyze --out a file': ['analyze', '--out', str(afile), str(tmp_path / 'any.mcap')],
+        # a name with a path separator wrote the recording outside --out
+        'session --name a path': session + ['--out', str(tmp_path / 's'), '--name', '../escaped'],
     }
     results = run_cases([{'name': name, 'argv': argv, 'limit_s': CASE_LIMIT_S} for name, argv in argvs.items()],
                         tmp_path)
@@ -261,3 +269,4 @@ def test_hostile_command_line_values_and_output_paths(tmp_path):
         assert r['escaped'] is None and r['rc'] == 2, r
         assert len(r['stderr'].strip().splitlines()) == 1, r
     assert not (tmp_path / 'i.yaml').exists() and afile.read_text() == 'x'
+    assert not (tmp_path / 'escaped.mcap').exists() and not (tmp_path / 's').exists()

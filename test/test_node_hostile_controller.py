@@ -217,7 +217,12 @@ def test_unknown_or_bad_parameters_are_refused_in_one_line(ros_env, controller_f
     cases = {'mdoe:=lockstep': "unknown parameter 'mdoe'",
              'plant_params_fil:=x.yaml': "unknown parameter 'plant_params_fil'",
              'max_abs_position:=-1.0': 'max_abs_position = -1.0: must be > 0 m',
-             'session_id:=' + 's' * 300: 'session_id: 300 characters, at most 256'}
+             'session_id:=' + 's' * 300: 'session_id: 300 characters, at most 256',
+             # finite but absurd: each raised a traceback (a 0 ns tick period, rclpy's QoS, rcl's topic name check)
+             'rate_hz:=1e308': 'rate_hz = 1e+308: must be in (0, 1e+06]',
+             'qos_depth:=9999999999': 'qos_depth = 9999999999: must be in [1, 100000]',
+             'state_topic:=bad topic': "state_topic = 'bad topic': not a valid topic name: topic name must not "
+                                       'contain characters other than alphanumerics'}
     ninode, plant = controller_files['ninode'], controller_files['plant']
     procs = {o: subprocess.Popen(controller_cmd(ros_env, ninode, o, plant=plant), env=ros_env,
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for o in cases}

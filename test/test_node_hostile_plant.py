@@ -189,6 +189,13 @@ def test_commands_of_another_session_are_not_lockstep_answers(ros_env, plant_par
     ('force_limit:=-1.0', None, 'force_limit = -1.0: must be > 0 N'),
     ('force_limit:=.nan', None, 'force_limit = nan: must be > 0 N'),
     ('session_id:=' + 'x' * 300, None, 'session_id: 300 characters, at most 256'),
+    # finite but absurd: each of these raised a traceback (OverflowError, rclpy's QoS or topic name error)
+    ('real_time_factor:=1e308', None, 'real_time_factor = 1e+308: must be finite and at most 10000'),
+    ('duration:=1e308', None, 'duration = 1e+308: must be at most 1.84467e+16 s (9223372036854775807 steps'),
+    ('qos_depth:=9999999999', None, 'qos_depth = 9999999999: must be in [1, 100000]'),
+    ('command_topic:=bad topic', None, "command_topic = 'bad topic': not a valid topic name: topic name must not "
+                                      'contain characters other than alphanumerics'),
+    ('lockstep_resend_period:=1e308', None, 'lockstep_resend_period = 1e+308: must be in (0, 3600] s'),
 ])
 def test_unknown_or_bad_parameters_are_refused_in_one_line(ros_env, plant_params, tmp_path, override, file_extra,
                                                            message):

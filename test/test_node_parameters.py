@@ -71,11 +71,21 @@ def test_every_parameter_is_described_and_read_only(ros_env, tmp_path, plant_par
         assert codes[name] == 0, f'{name}: {out[-2000:]}'
 
 
-def test_recorder_refuses_an_unknown_parameter_in_one_line(ros_env, tmp_path):
+@pytest.mark.parametrize('override, message', [
+    ('flush_perod:=0.2', "unknown parameter 'flush_perod'"),
+    # an absurd depth started (no subscription exists before a publisher does) and would fail at the first one
+    ('queue_depth:=9999999999', 'queue_depth = 9999999999: must be in [1, 100000]'),
+    # a name rcl refuses passed the entry's format check and would raise a traceback at subscription time
+    ("topics:=['/a b:std_msgs/msg/String']", "topics = '/a b': not a valid topic name: topic name must not contain "
+                                             "characters other than alphanumerics"),
+    ("topics:=['/a//b:std_msgs/msg/String']", "topics = '/a//b': not a valid topic name: topic name must not "
+                                              "contain repeated '/'"),
+])
+def test_recorder_refuses_an_unknown_or_bad_parameter_in_one_line(ros_env, tmp_path, override, message):
     result = subprocess.run([sys.executable, '-m', 'ninode_ros.ros.recorder_node', '--ros-args',
-                             '-p', f'output:={tmp_path / "x.mcap"}', '-p', 'flush_perod:=0.2'],
+                             '-p', f'output:={tmp_path / "x.mcap"}', '-p', override],
                             env=ros_env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stdout + result.stderr
     lines = (result.stdout + result.stderr).strip().splitlines()
-    assert lines == [lines[0]] and lines[0].startswith("recorder: error: unknown parameter 'flush_perod'"), lines
+    assert lines == [lines[0]] and lines[0].startswith(f'recorder: error: {message}'), lines
     assert not (tmp_path / 'x.mcap').exists()

@@ -76,6 +76,11 @@ def test_verify_refuses_a_session_without_its_controller_file(recorded, tmp_path
     try:
         assert cli.main(['replay', str(session), '--verify']) == 2
         assert 'not found; pass --controller' in capsys.readouterr().err
+        # a --controller that is not a file is named as the user's, not as the session's
+        assert cli.main(['replay', str(session), '--verify', '--controller', '/dev/zero']) == 2
+        assert capsys.readouterr().err.strip() == 'replay --verify: --controller /dev/zero: not a regular file'
+        assert cli.main(['replay', str(session), '--verify', '--controller', str(tmp_path / 'none.yaml')]) == 2
+        assert capsys.readouterr().err.strip() == f'replay --verify: --controller {tmp_path / "none.yaml"}: not found'
         assert cli.main(['replay', str(session), '--verify', '--controller', str(controller)]) == 0
     finally:
         hidden.rename(original)

@@ -10,6 +10,7 @@ from ninode_ros.sessions.analysis import analyze_session, format_number, write_r
 from ninode_ros.sessions.reader import one_line_warnings
 from ninode_ros.sessions.record import AnalysisError
 from ninode_ros.sessions.verify import ReplayError
+from plant_sim.parameter_file import output_folder_problem
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,6 +29,9 @@ def run(args) -> int:
 def _run(args) -> int:
 
     configure_jax()
+    if (problem := output_folder_problem(args.out)) is not None:     # before the work, not after it
+        print(f'ninode analyze: --out {problem}', file=sys.stderr)
+        return 2
     analyses = []
     for path in args.sessions:
         try:

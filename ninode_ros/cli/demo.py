@@ -28,6 +28,7 @@ from ninode_ros.model.objective import Trajectory, cost
 from ninode_ros.training import engine
 from plant_sim.dynamics import plant_eta, plant_stiffness
 from plant_sim.mujoco_plant import MujocoPlant
+from plant_sim.parameter_file import output_folder_problem
 from plant_sim.plant_file import load_plant
 
 PARAMS = Path(__file__).resolve().parents[1] / 'params'
@@ -92,6 +93,9 @@ def run(args) -> int:
     if not (math.isfinite(args.duration) and 1 <= steps <= engine.MAX_HORIZON):
         print(f'ninode demo: error: --duration {args.duration:g}: expected seconds giving 1 to {engine.MAX_HORIZON} '
               f'steps of the plant\'s {chain.timestep:g} s timestep', file=sys.stderr)
+        return 2
+    if not args.no_ros and (problem := output_folder_problem(args.out)) is not None:
+        print(f'ninode demo: error: --out {problem}', file=sys.stderr)
         return 2
     eta = plant_eta(chain)
     print(f'plant {plant_file}: {chain.n} masses {list(chain.masses)} kg, k_linear {list(chain.k_linear)}, '

@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from ninode_ros.files.controller_file import ControllerFileError, load_controller
+from ninode_ros.interface import MAX_QOS_DEPTH
 from ninode_ros.model import controllers
 from ninode_ros.model.certificate import (
     CERTIFIED_FAMILIES,
@@ -34,6 +35,7 @@ from plant_sim.plant_file import PlantDescription, load_plant
 MODES = ('realtime', 'lockstep')
 DEFAULT_MAX_ABS_POSITION = 1000.0   # m: the paper's chain moves a few metres; a reading beyond 1 km is a fault
 MAX_SESSION_ID_LENGTH = 256         # as plant_sim.plant_report accepts
+MAX_RATE_HZ = 1_000_000.0           # the largest rate_hz: a 1 us period, already 100x shorter than one tick (~100 us)
 NO_CONTROLLER_FILE = ('no controller file: pass it as --ros-args --params-file <controller.yaml> (a file written by '
                       'ninode init / ninode train) or set the parameter controller_file')
 
@@ -134,12 +136,13 @@ def check_settings(s: ControllerSettings) -> None:
     """ControllerSetupError naming the first parameter out of its range (in the order the node checks them)."""
     if s.mode not in MODES:
         raise ControllerSetupError(f'mode = {s.mode!r}: must be one of {list(MODES)}')
-    if not (math.isfinite(s.rate_hz) and s.rate_hz > 0):
-        raise ControllerSetupError(f'rate_hz = {s.rate_hz}: must be positive')
+    if not (math.isfinite(s.rate_hz) and 0 < s.rate_hz <= MAX_RATE_HZ):
+        raise ControllerSetupError(f'rate_hz = {s.rate_hz}: must be in (0, {MAX_RATE_HZ:g}] (a tick period of at '
+                                   f'least {1e6 / MAX_RATE_HZ:g} us)')
     if not (math.isfinite(s.measurement_timeout) and s.measurement_timeout > 0):
         raise ControllerSetupError(f'measurement_timeout = {s.measurement_timeout}: must be positive')
-    if s.qos_depth < 1:
-        raise ControllerSetupError(f'qos_depth = {s.qos_depth}: must be >= 1')
+    if not 1 <= s.qos_depth <= MAX_QOS_DEPTH:
+        raise ControllerSetupError(f'qos_depth = {s.qos_depth}: must be in [1, {MAX_QOS_DEPTH}]')
     if not (math.isfinite(s.plant_eta) and s.plant_eta >= 0):
         raise ControllerSetupError(f'plant_eta = {s.plant_eta}: must be positive (or 0 = unset)')
     if not s.max_abs_position > 0:
@@ -188,6 +191,9 @@ def controller_setup(settings: ControllerSettings) -> ControllerSetup:
     stiffness = None          # the plant's stiffness matrix when there is no plant file (stiffness-scaled NINODE)
     if chain is not None:
         eta, eta_source = plant_eta(chain), f'plant_params_file {plant_file}'
+        if eta_param > 0:
+            log.append(('warn', f'plant_eta = {eta_param} ignored: the certificate is checked against '
+                                f'plant_params_file {plant_file} (eta = {eta:.6g})'))
         recorded = metadata['plant_hash']
         if recorded is not None and recorded != chain.content_hash():
             message = (f'plant {plant_file} (hash {chain.content_hash()[:12]}) is not the plant the controller '

@@ -31,12 +31,12 @@ with exit code 2 and one line naming it (qos_overrides.* are allowed).
                         the steady clock, or with use_sim_time on sim time: one tick per period boundary crossed by
                         /clock (subscribed reliably; rclpy's own sim-time timers skip ticks);
                         'lockstep': exactly one step per new measurement (a repeated stamp is ignored)
-  rate_hz               ticks per second (default 500); the step h = 1 / rate_hz (in lockstep with a plant file,
-                        h = the plant timestep)
+  rate_hz               ticks per second (default 500, at most 1e6); the step h = 1 / rate_hz (in lockstep with a
+                        plant file, h = the plant timestep)
   measurement_timeout   s after which the last measurement is stale (default 0.05; sim time when use_sim_time)
   z                     constant extra input for controllers with z_dim > 0 (default zeros)
   state_topic           measurement topic (default /joint_states)
-  qos_depth             history depth of the reliable publishers/subscription (default 1000)
+  qos_depth             history depth of the reliable publishers/subscription (default 1000, at most 100 000)
   session_id            the session (default '': none). Non-empty: only JointStates with header.frame_id equal to it
                         are used (others counted as foreign_measurements), and commands and state are published with
                         layout.dim = [MultiArrayDimension(label=session_id, size=len, stride=len)] (empty layout
@@ -132,6 +132,7 @@ from ninode_ros.ros.env import (
     declare_parameter_table,
     describe_unknown,
     run_node,
+    topic_name_problem,
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions.controller_report import CONTROLLER_REPORT_FORMAT
@@ -217,6 +218,8 @@ class ControllerNode(Node):
         p = declare_parameter_table(self, table, USE_SIM_TIME_DESCRIPTION)
         state_topic, require_plant_report = p['state_topic'], p['require_plant_report']
         self._refuse_unknown_parameters()
+        if problem := topic_name_problem(self, 'state_topic', state_topic):
+            raise ControllerStartError(problem)
         controller_file, controller_file_problem = p['controller_file'], ''
         if not controller_file:
             try:

@@ -247,6 +247,18 @@ def declare_parameter_table(node, table, use_sim_time_description: str) -> dict:
     return values
 
 
+def topic_name_problem(node, parameter: str, name: str) -> str | None:
+    """None if `name` resolves to a valid topic name for `node` (relative, private and substituted names expanded),
+    else one line naming the parameter, the name and rcl's reason -- before rclpy would raise it as a traceback from
+    create_subscription or create_publisher."""
+    try:
+        node.resolve_topic_name(name)
+    except RuntimeError as e:        # rclpy's RCLError: 'failed to resolve name: <reason>, at <source file>'
+        reason = str(e).splitlines()[0].removeprefix('failed to resolve name: ').split(', at ')[0]
+        return f'{parameter} = {name!r}: not a valid topic name: {reason}'
+    return None
+
+
 def parameter_table_names(table) -> list[str]:
     return [spec.name for spec in table]
 

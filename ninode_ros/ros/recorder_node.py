@@ -10,7 +10,7 @@ parameter (`recorder: error: ...`).
   plant_params_file       plant parameter file: its text, chain fields and content hash go into custom_data
   controller_params_file  controller parameter file: its path, sha256 and certificate/metadata go into custom_data
   flush_period            s between forced chunk boundaries (default 0.5, in [0.01, 1.0])
-  queue_depth             subscription history depth (default 1000)
+  queue_depth             subscription history depth (default 1000, at most 100 000)
   session_id              the session to record (default '': every message). Non-empty: messages of
                           other sessions sharing the ROS domain are dropped and counted (per topic, in the closing
                           line `recorder: closed ...: messages {...}, foreign dropped {...}`), decided from the raw CDR
@@ -82,12 +82,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.subscription import Subscription
 from rclpy.task import Future
 
-from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, RECORDER_NODE, TOPIC_TYPES
+from ninode_ros.interface import CONTROLLER_REPORT_TOPIC, MAX_QOS_DEPTH, RECORDER_NODE, TOPIC_TYPES
 from ninode_ros.ros.env import (
     ParameterSpec,
     declare_parameter_table,
     describe_unknown,
     run_node,
+    topic_name_problem,
     unknown_parameter_overrides,
 )
 from ninode_ros.sessions import schema as ms
@@ -191,14 +192,16 @@ class Recorder(Node):
             raise RecorderError(f'session_id: {len(self.session_id)} characters, at most {MAX_SESSION_ID_LENGTH}')
         if not MIN_FLUSH_PERIOD <= flush_period <= MAX_FLUSH_PERIOD:
             raise RecorderError(f'flush_period = {flush_period} s: must be in [{MIN_FLUSH_PERIOD}, {MAX_FLUSH_PERIOD}]')
-        if self.queue_depth < 1:
-            raise RecorderError(f'queue_depth = {self.queue_depth}: must be >= 1')
+        if not 1 <= self.queue_depth <= MAX_QOS_DEPTH:
+            raise RecorderError(f'queue_depth = {self.queue_depth}: must be in [1, {MAX_QOS_DEPTH}]')
         self.wanted: dict[str, str] = {}
         for entry in entries:
             try:
                 name, type_name = ms.parse_topic_entry(entry)
             except ValueError as e:
                 raise RecorderError(f'topics: {e}') from None
+            if problem := topic_name_problem(self, 'topics', name):
+                raise RecorderError(problem)
             message_class(type_name)
             try:
                 ms.message_definition(type_name)

@@ -61,6 +61,7 @@ from ninode_ros.interface import (
     CONTROLLER_STORAGE_TOPIC,
     CONTROLLER_TICK_TIME_TOPIC,
     JOINT_STATES_TOPIC,
+    MAX_REAL_TIME_FACTOR,
     PLANT_NODE,
     PLANT_REPORT_TOPIC,
     RECORDER_NODE,
@@ -85,6 +86,7 @@ from ninode_ros.ros.virtual_hosts import VirtualHosts, VirtualHostsUnavailable
 from ninode_ros.sessions.reader import read_session
 from ninode_ros.sessions.record import check_stamps, recorded_cost
 from ninode_ros.text import clip
+from plant_sim.parameter_file import output_folder_problem
 
 TOPICS = {  # topic -> (publisher node, subscriber nodes)
     JOINT_STATES_TOPIC: (PLANT_NODE, {CONTROLLER_NODE, RECORDER_NODE}),
@@ -143,9 +145,13 @@ def argument_problem(args) -> str | None:
                 parameter_override(flag, str(text))     # the one rule for what an override can carry
         except ValueError:
             return f'{flag} {clip(repr(str(text)), 80)}: must not contain a line break'
+    if args.name is not None and (os.sep in args.name or args.name in ('', '.', '..')):
+        return f'--name {clip(repr(args.name), 80)}: a file name, not a path (the session is written to --out)'
+    if (problem := output_folder_problem(args.out)) is not None:
+        return f'--out {problem}'
     checks = [('--duration', args.duration, 0.0, MAX_DURATION_S),
               ('--startup-timeout', args.startup_timeout, 0.0, 3600.0),
-              ('--real-time-factor', args.real_time_factor, -math.inf, 1e4)]   # <= 0: as fast as possible
+              ('--real-time-factor', args.real_time_factor, -math.inf, MAX_REAL_TIME_FACTOR)]   # <= 0: no schedule
     if args.rate_hz is not None:
         checks.append(('--rate-hz', args.rate_hz, 0.0, 1e5))
     for flag, value, low, high in checks:

@@ -483,8 +483,6 @@ class SessionController:
 def load_session_controller(session, override=None) -> SessionController:
     """The controller the session ran: `override` if given, else the parameter file named in the session metadata;
     its content hash compared with the recorded one (controller_file.load_controller refuses a corrupted file)."""
-
-
     meta = session.metadata
     path = override if override is not None else meta.controller_params_file
     if path is None:
@@ -495,6 +493,9 @@ def load_session_controller(session, override=None) -> SessionController:
     except (OSError, ValueError) as e:       # a name too long, a NUL byte: a recording can hold anything
         raise AnalysisError(f'{session.path}: controller parameter file {clip(str(path))} cannot be checked '
                             f'({clip(str(e), 100)}); pass --controller') from None
+    if not present and override is not None:
+        what = 'not found' if not path.exists() else 'not a regular file'
+        raise AnalysisError(f'--controller {clip(str(path))}: {what}')
     if not present:
         raise AnalysisError(f'{session.path}: controller parameter file {clip(str(path))} (named in the session) not '
                             'found; pass --controller')

@@ -22,6 +22,7 @@ contype/conaffinity bits. (Parent-child filtering and `exclude` are not relied o
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 from xml.etree import ElementTree
@@ -166,16 +167,38 @@ def check_expanded_size(text: str, source: str = 'MJCF model') -> None:
         stack.extend((child, inner) for child in element)
 
 
+_C_NAN = re.compile(r'[+-]?nan(\([0-9a-z_]*\))?', re.IGNORECASE)
+_C_HEX = re.compile(r'[+-]?0x', re.IGNORECASE)
+
+
+def c_number(word: str) -> float | None:
+    """The number C's strtod reads from the whole word -- MuJoCo's reading of an attribute word -- or None when it
+    is no number (a keyword, or a malformed number MuJoCo refuses itself). Beyond Python's float(): C99's
+    'nan(n-chars)' (NaN; float() refused 'nan(1)', which MuJoCo compiled into a NaN) and hexadecimal floats
+    ('0x1p-1' is 0.5; one too large for a double is inf)."""
+    if _C_NAN.fullmatch(word):
+        return math.nan
+    try:
+        return float(word)
+    except ValueError:
+        pass
+    if _C_HEX.match(word):
+        try:
+            return float.fromhex(word)
+        except OverflowError:
+            return math.copysign(math.inf, -1.0 if word.startswith('-') else 1.0)
+        except ValueError:
+            return None
+    return None
+
+
 def _check_finite_attributes(element, tag: str, source: str) -> None:
     for attribute, value in element.attrib.items():
         if attribute.lower() in NAME_ATTRIBUTES:
             continue
         for word in value.split():
-            try:
-                number = float(word)
-            except ValueError:
-                continue                 # a keyword, or a malformed number MuJoCo refuses itself
-            if not np.isfinite(number):
+            number = c_number(word)
+            if number is not None and not np.isfinite(number):
                 raise MjcfClassError(f'{source}: <{clip(tag, 40, one_line=True)}> {clip(attribute, 40, one_line=True)}'
                                      f'={clip(value, 60, one_line=True)!r}: {word!r} is not a finite number')
 

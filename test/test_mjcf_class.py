@@ -1,4 +1,5 @@
 """The MJCF class (plant_sim.mjcf_class): hostile files, every kind of out-of-class model, the committed examples."""
+import math
 import os
 
 import mujoco
@@ -6,7 +7,14 @@ import numpy as np
 import pytest
 
 from plant_sim.mjcf_chain import CHAIN_3MASS, chain_100mass, linear_chain_mjcf
-from plant_sim.mjcf_class import MAX_MJCF_BYTES, MjcfClassError, check_class, check_expanded_size, load_model
+from plant_sim.mjcf_class import (
+    MAX_MJCF_BYTES,
+    MjcfClassError,
+    c_number,
+    check_class,
+    check_expanded_size,
+    load_model,
+)
 
 from support import REPO
 
@@ -212,6 +220,11 @@ def test_a_model_too_big_once_expanded_is_refused_before_mujoco_compiles_it(tmp_
     ('mass="1"', 'mass="inf"', 'inf'),
     ('mass="1"', 'mass="1e400"', '1e400'),                      # finite text, infinite double
     ('pos="0 0 -0.2"', 'pos="0 -Infinity -0.2"', '-Infinity'),
+    # C's strtod (MuJoCo's reading) has forms Python's float() has not: 'nan(n-chars)' compiled into a NaN (with a
+    # warning on stdout) while float() refused it, so the word passed; a hexadecimal float too large for a double
+    ('stiffness="10"', 'stiffness="nan(123)"', r'nan\(123\)'),
+    ('mass="1"', 'mass="NaN()"', r'NaN\(\)'),
+    ('mass="1"', 'mass="0x1p5000"', '0x1p5000'),
 ])
 def test_a_number_that_is_not_finite_is_refused_before_mujoco_reads_it(tmp_path, capfd, old, new, word):
     """MuJoCo compiles 'nan' with a warning on stdout (and 'inf' silently, into a NaN equilibrium residual): the
@@ -220,6 +233,13 @@ def test_a_number_that_is_not_finite_is_refused_before_mujoco_reads_it(tmp_path,
         load_model(write(tmp_path, mjcf(body=BODY.replace(old, new))))
     assert '\n' not in str(refused.value)
     assert capfd.readouterr() == ('', '')
+
+
+def test_words_are_read_as_c_reads_them():
+    assert math.isnan(c_number('nan(abc_1)')) and math.isnan(c_number('-NAN'))
+    assert c_number('0x1p-1') == 0.5 and c_number('-0x1p5000') == -math.inf and c_number('1e400') == math.inf
+    assert c_number('2.5') == 2.5
+    assert [c_number(w) for w in ('hinge', 'nan(', 'nanx', '0xg', 'true')] == [None] * 5
 
 
 def test_names_that_read_as_numbers_are_names():

@@ -80,6 +80,8 @@ def test_every_parameter_is_described_and_read_only(ros_env, tmp_path, plant_par
                                              "characters other than alphanumerics"),
     ("topics:=['/a//b:std_msgs/msg/String']", "topics = '/a//b': not a valid topic name: topic name must not "
                                               "contain repeated '/'"),
+    # a file where the output's folder must be was a FileExistsError traceback
+    ('output:=/dev/null/x.mcap', 'output /dev/null/x.mcap: cannot make its folder /dev/null (File exists)'),
 ])
 def test_recorder_refuses_an_unknown_or_bad_parameter_in_one_line(ros_env, tmp_path, override, message):
     result = subprocess.run([sys.executable, '-m', 'ninode_ros.ros.recorder_node', '--ros-args',

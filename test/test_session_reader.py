@@ -23,6 +23,7 @@ from ninode_ros.sessions.reader import (
     SessionFileError,
     read_session,
 )
+from ninode_ros.sessions.writer import SessionWriteError
 from plant_sim.chain import load_chain
 
 from support import assert_matches_mcap_ros2, bits
@@ -160,6 +161,14 @@ def write_session(path, topics: dict, chunk_size=1024 * 1024, plant_params=None,
 
 
 # ---------------------------------------------------------------- tests
+def test_an_output_whose_folder_cannot_be_made_is_one_error(tmp_path):
+    (tmp_path / 'afile').write_text('x')
+    with pytest.raises(SessionWriteError, match=r'^output .*afile/s\.mcap: cannot make its folder .*afile \(File '
+                                                r'exists\)$'):
+        SessionWriter(tmp_path / 'afile' / 's.mcap', {})
+    assert (tmp_path / 'afile').read_text() == 'x'
+
+
 def test_fast_path_equals_mcap_ros2_on_every_message(tmp_path):
     topics = session_messages(400)
     path = write_session(tmp_path / 's.mcap', topics, chunk_size=16 * 1024)

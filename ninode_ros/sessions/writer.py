@@ -30,7 +30,11 @@ class SessionWriter:
 
     def __init__(self, path, custom_data: dict[str, str], chunk_size: int = CHUNK_SIZE):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:      # a file where a folder must be, a folder that cannot be made
+            raise SessionWriteError(f'output {self.path}: cannot make its folder {self.path.parent} '
+                                    f'({e.strerror})') from None
         try:
             self._file = open(self.path, 'xb')
         except FileExistsError:

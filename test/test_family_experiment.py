@@ -80,7 +80,9 @@ def test_the_family_experiment_compares_on_held_out_members_and_a_rerun_keeps_it
     ('family', (), '`family` needs --family FILE'),
     ('family', ('--family', FAMILY, '--samples', 0), '--samples 0: expected 1 to'),
     ('family', ('--family', FAMILY, '--family-batch', 10 ** 9), '--family-batch 1000000000: expected 1 to'),
-    ('family', ('--family', FAMILY, '--seeds', 1, 1), 'a seed is listed twice'),
+    ('family', ('--family', FAMILY, '--seeds', 1, 1), '--seeds 1 1: a value is listed twice'),
+    ('paper', ('--r', 1, 1), '--r 1.0 1.0: a value is listed twice'),       # one row and one file per r
+    ('plant', ('--plant', PARAMS / 'plant_3mass.yaml', '--kinds', 'lstm', 'lstm'), '--kinds lstm lstm: a value is'),
     ('family', ('--family', FAMILY, '--family-nominal-weight', 2), '--family-nominal-weight 2.0: expected 0 to 1'),
     ('paper', ('--family-nominal-weight', 0.5), '--family-nominal-weight is not an option of `paper`'),
     ('family', ('--family', FAMILY, '--kinds', 'lstm'), 'the kinds include ninode'),

@@ -221,18 +221,19 @@ def running(pid: int) -> bool:
         return False
 
 
-def ctrl_c_mid_trial(spec: Path, out: Path, trials, engine=('--workers', 1)):
-    """SIGINT the sweep's driver once a trial has finished and another one is training (so that the driver is in
-    its loop: trials after the first take ~1 s in a warm worker, faster than a loaded driver may look). Asserts the
-    one-line exit 130 and that the worker which was training stops within 10 s; returns the driver's output."""
+def ctrl_c_mid_trial(spec: Path, out: Path, trials, engine=('--workers', 1), sent=signal.SIGINT):
+    """Signal `sent` (Ctrl-C's SIGINT unless told) to the sweep's driver once a trial has finished and another one is
+    training (so that the driver is in its loop: trials after the first take ~1 s in a warm worker, faster than a
+    loaded driver may look). Asserts the one-line exit 130 (nothing else on standard error) and that the worker
+    which was training stops within 10 s; returns the driver's output."""
     returncode, stdout, stderr, (_, pid) = disturbed_sweep(
         spec, out, lambda: any((out / TRIALS_DIR / t.name / RESULT_NAME).exists() for t in trials)
         and checkpointed_unfinished_trial(out, trials), 'a finished trial and another one training',
-        lambda _, driver: driver.send_signal(signal.SIGINT), timeout=120, engine=engine)
+        lambda _, driver: driver.send_signal(sent), timeout=120, engine=engine)
     assert returncode == 130, stdout + stderr
-    last = stderr.strip().splitlines()[-1]
-    assert last.startswith('ninode sweep: interrupted:') and 'rerun the same command' in last, stderr
-    assert 'Traceback' not in stderr
+    lines = stderr.strip().splitlines()
+    assert lines[-1].startswith('ninode sweep: interrupted:') and 'rerun the same command' in lines[-1], stderr
+    assert 'Traceback' not in stderr and 'received' not in stderr, stderr      # Ray's "*** SIGTERM received" dump
     wait_for(lambda: not running(pid), 10, f'the worker {pid} to stop after Ctrl-C')
     return stdout + stderr
 
@@ -302,6 +303,16 @@ def test_ctrl_c_then_the_same_command_finishes_without_redoing_a_trial(uninterru
     for row in partial:
         assert len(attempts(out / TRIALS_DIR / row['trial'])) == started[row['trial']]      # not started again
     assert_rows_equal(rows(out), rows(reference_out))
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_sweep_as_ctrl_c_does(tmp_path):
+    """`kill` (or a job scheduler's stop) is SIGTERM: the same one line and exit 130 as Ctrl-C, the trials finished
+    kept; before, Ray's signal handler printed a stack dump of every thread, which read as a crash."""
+    spec = write_spec(tmp_path)
+    out = tmp_path / 'out'
+    ctrl_c_mid_trial(spec, out, load_spec(spec).trials, sent=signal.SIGTERM)
+    assert len(rows(out)) >= 1
 
 
 def free_port() -> int:

@@ -86,6 +86,11 @@ def run(args) -> int:
             print(f'ninode experiment: error: {flag} is not an option of `{args.name}`' +
                   (" (it is for `family`)" if args.name != 'family' else ''), file=sys.stderr)
             return 2
+    for flag, values in (('--r', args.r), ('--kinds', args.kinds), ('--seeds', args.seeds)):
+        if values is not None and len(set(values)) != len(values):
+            print(f'ninode experiment: error: {flag} {" ".join(map(str, values))}: a value is listed twice (each is '
+                  'trained and reported once)', file=sys.stderr)
+            return 2
     if (error := engine_flags_error(args)) is not None:
         print(f'ninode experiment: error: {error}', file=sys.stderr)
         return 2
@@ -172,9 +177,6 @@ def run_family(args) -> int:
     if args.kinds is not None and 'ninode' not in args.kinds:
         print(f'ninode experiment: error: --kinds {" ".join(args.kinds)}: `family` compares NINODEs, so the kinds '
               'include ninode', file=sys.stderr)
-        return 2
-    if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
-        print(f'ninode experiment: error: --seeds {args.seeds}: a seed is listed twice', file=sys.stderr)
         return 2
     configure_jax()
     plan = QUICK_FAMILY_PLAN if args.quick else FamilyExperimentPlan()

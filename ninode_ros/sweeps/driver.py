@@ -29,7 +29,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -129,15 +131,22 @@ def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
 class RayPool:
     """The engine: a Ray instance (a private local one with `workers` CPUs, or the cluster at `address`) that runs
     (function, arguments) tasks, one CPU each, a task whose worker dies run again up to `retries` times. Used as a
-    context manager (Ray starts on entry and stops, or is left, on exit); `cpus` is what the instance has."""
+    context manager (Ray starts on entry and stops, or is left, on exit); `cpus` is what the instance has. Inside it
+    SIGTERM is Ctrl-C (KeyboardInterrupt in the main thread): ray.init installs a C handler that answers SIGTERM
+    with a stack dump of every thread, which read as a crash where `kill` or a job scheduler only asked the run to
+    stop."""
 
     def __init__(self, address: str | None = None, workers: int | None = None, retries: int = 3):
         self.address, self.workers, self.retries = address, workers, retries
         self.cpus = 0
         self._task = None       # _worker_task as a Ray remote function (registered with Ray once)
+        self._sigterm_before = None     # (the SIGTERM handler before __enter__,) while this pool holds SIGTERM
 
     def __enter__(self) -> RayPool:
         _start_ray(self.address, self.workers)
+        if threading.current_thread() is threading.main_thread():
+            before = signal.signal(signal.SIGTERM, signal.default_int_handler)
+            self._sigterm_before = (signal.SIG_DFL if before is None else before,)
         self.cpus = int(ray.cluster_resources().get('CPU', 1))
         return self
 
@@ -147,6 +156,9 @@ class RayPool:
         the pending trials: ray.cancel(force=True) is not used, because force-cancelling a task whose reply is on the
         way aborts the driver inside Ray 2.61's core worker ("Tried to complete task that was not pending")."""
         ray.shutdown()
+        if self._sigterm_before is not None:
+            signal.signal(signal.SIGTERM, self._sigterm_before[0])
+            self._sigterm_before = None
 
     def submit(self, function, *arguments):
         """Start function(*arguments) on a worker; returns the Ray object reference of its result. With more than

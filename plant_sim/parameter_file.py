@@ -189,12 +189,18 @@ def read_file_bytes(path, limit: int = MAX_FILE_BYTES, what: str = 'a parameter 
     return data
 
 
-def output_file_problem(path) -> str | None:
+def output_file_problem(path, inputs=()) -> str | None:
     """Why a file cannot be written at `path` (one line naming it), checked before any work is done, so that a long
     computation does not end in a traceback and its result is not lost: its folder missing, not a folder or not
-    writable, or the path naming something other than a regular file (a folder; a FIFO or a device, whose open
-    would block or write elsewhere). None when it can be written (an existing regular file is replaced)."""
+    writable, the path naming something other than a regular file (a folder; a FIFO or a device, whose open
+    would block or write elsewhere), or the same file as one of `inputs` (paths this command reads; None entries
+    skipped), a link to it included: writing would destroy the plant file, model or recording it was made from.
+    None when it can be written (an existing regular file that is not an input is replaced)."""
     path = os.fspath(path)
+    for source in inputs:
+        if source is not None and _same_existing_file(path, source):
+            return f'{path}: is {os.fspath(source)}, an input of this command (writing it would replace that file)'
+
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         return f'{path}: its folder {folder} does not exist (or is not a folder)'
@@ -210,6 +216,13 @@ def output_file_problem(path) -> str | None:
         what = 'a folder' if stat.S_ISDIR(info.st_mode) else 'a FIFO, device or socket'
         return f'{path}: exists and is not a regular file ({what})'
     return None
+
+
+def _same_existing_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
 
 
 def output_folder_problem(path) -> str | None:

@@ -54,6 +54,30 @@ def load_plant(path, node_name: str = PLANT_NODE_NAME, namespace: str = '/') -> 
     return plant_from_parameters(params, Path(path).parent, str(path))
 
 
+def files_read(path) -> tuple[str, ...]:
+    """The files that loading the plant or family file `path` reads: the file itself, for a family its nominal plant
+    file, and the MJCF model the plant file names (resolved as load_plant and load_family resolve them). What cannot
+    be read or named is left out: the loaders report it. For refusing an output that would overwrite an input
+    (parameter_file.output_file_problem)."""
+    from plant_sim.family import FAMILY_NODE_NAME  # plant_sim.family imports this module
+
+    nominal = _named_file(path, FAMILY_NODE_NAME, 'plant')
+    plant = path if nominal is None else nominal
+    return tuple(str(p) for p in (path, nominal, _named_file(plant, PLANT_NODE_NAME, 'model', 'mjcf'))
+                 if p is not None)
+
+
+def _named_file(path, node: str, *keys: str):
+    """The path (relative to `path`'s folder) that the file's parameters for `node` give at keys, or None."""
+    try:
+        value = nested(read_parameters(path, fully_qualified(node), MAX_PLANT_FILE_BYTES))
+    except (ParameterFileError, ValueError, OSError):
+        return None
+    for key in keys:
+        value = value.get(key) if isinstance(value, dict) else None
+    return Path(path).parent / value if isinstance(value, str) and value else None
+
+
 def load_imperfections(path, plant: PlantDescription, node_name: str = PLANT_NODE_NAME,
                        namespace: str = '/') -> Imperfections:
     """The imperfections (plant_sim.imperfections) that the plant node `namespace/node_name` adds to `plant` when

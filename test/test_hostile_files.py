@@ -270,3 +270,37 @@ def test_hostile_command_line_values_and_output_paths(tmp_path):
         assert len(r['stderr'].strip().splitlines()) == 1, r
     assert not (tmp_path / 'i.yaml').exists() and afile.read_text() == 'x'
     assert not (tmp_path / 'escaped.mcap').exists() and not (tmp_path / 's').exists()
+
+
+def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path):
+    """`init --out` or `train --out` naming the plant file, the MJCF model it names, a family's nominal plant, a
+    link to one of them, or the recording trained from: before, `ninode init --plant p.yaml --out p.yaml` replaced
+    the plant file with a controller. Now exit 2 with one line naming both, and every input byte for byte kept."""
+    for name in ('plant_3mass.yaml', 'plant_arm_3link.yaml', 'arm_3link.xml', 'family_3mass.yaml'):
+        (tmp_path / name).write_bytes((REPO / 'params' / name).read_bytes())
+    (tmp_path / 'link.yaml').symlink_to('plant_3mass.yaml')
+    recording = tmp_path / 'session.mcap'
+    recording.write_bytes(b'recorded')
+    inputs = {p.name: p.read_bytes() for p in tmp_path.iterdir() if not p.is_symlink()}
+    chain, arm, family = (str(tmp_path / n) for n in ('plant_3mass.yaml', 'plant_arm_3link.yaml', 'family_3mass.yaml'))
+    train = ['train', '--kind', 'linear_ni', '--steps', '2', '--horizon', '10', '--quiet']
+    argvs = {
+        'init --out the plant file': ['init', '--plant', chain, '--out', chain],
+        'init --out its MJCF model': ['init', '--plant', arm, '--out', str(tmp_path / 'arm_3link.xml')],
+        'init --out a link to the plant file': ['init', '--plant', chain, '--out', str(tmp_path / 'link.yaml')],
+        'train --out the plant file': train + ['--plant', chain, '--out', chain],
+        "train --out the family's nominal plant": train + ['--family', family, '--out', chain],
+        'train --out the recording': ['train', '--from-mcap', str(recording), '--out', str(recording)],
+        'train --identified-plant the recording': ['train', '--from-mcap', str(recording), '--out',
+                                                   str(tmp_path / 'c.yaml'), '--identified-plant', str(recording)],
+        'train --identified-plant is --out': ['train', '--from-mcap', str(recording), '--out',
+                                              str(tmp_path / 'c.yaml'), '--identified-plant', str(tmp_path / 'c.yaml')],
+    }
+    results = run_cases([{'name': name, 'argv': argv, 'limit_s': CASE_LIMIT_S} for name, argv in argvs.items()],
+                        tmp_path)
+    for r in results:
+        assert r['escaped'] is None and r['rc'] == 2, r
+        lines = r['stderr'].strip().splitlines()
+        assert len(lines) == 1 and ('an input of this command' in lines[0] or 'is also --out' in lines[0]), r
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name in inputs} == inputs
+    assert not (tmp_path / 'c.yaml').exists()

@@ -13,7 +13,8 @@ from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training.engine import MAX_SEED
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.plant_file import load_plant
+from plant_sim.parameter_file import output_file_problem
+from plant_sim.plant_file import files_read, load_plant
 
 KINDS = ('ninode', 'linear_ni', 'ppf', 'lstm')
 KINDS_WITH_M = ('ninode', 'linear_ni')
@@ -38,6 +39,9 @@ def run(args) -> int:
         chain = load_plant(args.plant)
     except PlantDescriptionError as e:
         print(f'ninode init: {e}', file=sys.stderr)
+        return 2
+    if (problem := output_file_problem(args.out, files_read(args.plant))) is not None:
+        print(f'ninode init: --out {problem}', file=sys.stderr)
         return 2
     config = {'n': chain.n}
     if args.m is not None:

@@ -28,6 +28,7 @@ member) already: training keeps the certificate, it cannot create one.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -41,7 +42,7 @@ from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family, weakest_member
 from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, output_file_problem, read_file_bytes
-from plant_sim.plant_file import load_plant
+from plant_sim.plant_file import files_read, load_plant
 
 MAX_FAMILY_BATCH = 4096
 
@@ -98,8 +99,15 @@ def load_train_config_file(path) -> tuple[dict, dict]:
 
 def run(args) -> int:
     configure_jax()
+    inputs = [args.config, *(args.from_mcap or ())]
+    for source in (args.plant, args.family):
+        inputs += files_read(source) if source is not None else ()
+    if args.identified_plant is not None and os.path.abspath(args.identified_plant) == os.path.abspath(args.out):
+        print(f'ninode train: --identified-plant {args.identified_plant}: is also --out (two results, one file)',
+              file=sys.stderr)
+        return 2
     for flag, path in (('--out', args.out), ('--identified-plant', args.identified_plant)):
-        if path is not None and (problem := output_file_problem(path)) is not None:
+        if path is not None and (problem := output_file_problem(path, inputs)) is not None:
             print(f'ninode train: {flag} {problem}', file=sys.stderr)      # before the training, not after it
             return 2
     if args.from_mcap:

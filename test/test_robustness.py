@@ -80,6 +80,22 @@ def test_bad_arguments_are_refused_with_one_line(tmp_path, capsys, extra, messag
     assert not (tmp_path / 'out').exists()
 
 
+def test_a_controller_given_twice_or_two_files_of_one_name_are_refused(tmp_path, capsys):
+    """The report is keyed by controller and labelled by file name: a file given twice (however spelt) was run
+    twice and kept once without a word; two files named alike would be two columns nobody can tell apart."""
+    path = family_file(tmp_path, '      masses: [0.5, 2.0]\n')
+    (tmp_path / 'other').mkdir()
+    namesake = tmp_path / 'other' / CONTROLLER.name
+    namesake.write_bytes(CONTROLLER.read_bytes())
+    for second, message in ((CONTROLLER.parent / '..' / CONTROLLER.parent.name / CONTROLLER.name, 'given twice'),
+                            (namesake, f'two files named {CONTROLLER.stem}')):
+        assert main(['robustness', '--controller', str(CONTROLLER), '--controller', str(second), '--family',
+                     str(path), '--out', str(tmp_path / 'out')]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / 'out').exists()
+
+
 def test_a_controller_for_another_plant_size_is_refused(tmp_path, capsys):
     path = family_file(tmp_path, '      masses: [0.5, 2.0]\n')
     controller = tmp_path / 'c1.yaml'

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -77,6 +78,26 @@ def steps_problem(duration: float, timestep: float, samples: int) -> str | None:
     return None
 
 
+def controllers_problem(paths) -> str | None:
+    """Why the --controller list cannot be one report (None if it can): a file given twice (however spelt; the
+    report is keyed by controller and kept one of them silently) or two files with one name (the tables label a
+    column by the file's name without its extension)."""
+    seen = {}
+    for path in paths:
+        for other in seen.values():
+            try:
+                same = os.path.samefile(path, other)
+            except (OSError, ValueError):
+                same = os.path.abspath(path) == os.path.abspath(other)
+            if same:
+                return f'--controller {path}: given twice (as {other})'
+        if Path(path).stem in seen:
+            return (f'--controller {path} and {seen[Path(path).stem]}: two files named {Path(path).stem}; the '
+                    'report labels each controller by its file name (rename one)')
+        seen[Path(path).stem] = path
+    return None
+
+
 def fail(message: str) -> int:
     print(f'ninode robustness: {message}', file=sys.stderr)
     return EXIT_BAD_INPUT
@@ -90,6 +111,8 @@ def run(args) -> int:
         return fail(f'--duration {args.duration}: expected a number of seconds in (0, {MAX_DURATION_S:g}]')
     if (problem := output_folder_problem(args.out)) is not None:
         return fail(f'--out {problem}')
+    if (problem := controllers_problem(args.controller)) is not None:
+        return fail(problem)
     if args.plant is not None:
         return run_imperfections(args)
     try:

@@ -14,6 +14,7 @@ from ninode_ros.model import closed_loop, controllers, objective
 from ninode_ros.model.certificate import check_certificate
 from ninode_ros.training import engine
 from ninode_ros.training.job import evaluation_metadata
+from plant_sim.dynamics import plant_arrays
 from plant_sim.plant_file import load_plant
 
 from support import ARRAYS, CHAIN, ETA, PARAMS, leaves_equal, rewrite_checkpoint
@@ -113,19 +114,39 @@ def test_an_evaluation_that_diverged_is_one_line_not_a_non_finite_number():
 
 
 @pytest.mark.slow
-def test_ninode_train_whose_loop_diverges_still_writes_the_controller(tmp_path, capsys):
-    """From 8x the arm's initial swing MuJoCo's Euler step diverges at h = 2 ms under a barely trained controller:
-    `ninode train` used to end with "metadata.J: nan is not finite" and lose the training; now the file is written,
-    certified, and says what diverged."""
+def test_ninode_train_in_which_no_iterate_is_finite_writes_nothing_and_says_why(tmp_path, capsys):
+    """From 8x the arm's initial swing (q0 = 8 * its initial_positions, as `ninode experiment` scales them) MuJoCo's
+    Euler step diverges at h = 2 ms under a barely trained controller, so no iterate has a finite cost. `ninode
+    train` once lost such a run in a traceback, then wrote the starting weights with exit 0 ("best step -1"), which
+    read as a trained controller; now it says so in one line, exits 1 and writes nothing."""
     out = tmp_path / 'arm.yaml'
-    arm = load_plant(PARAMS / 'plant_arm_3link.yaml')
     argv = ['train', '--plant', str(PARAMS / 'plant_arm_3link.yaml'), '--kind', 'linear_ni', '--r', '8',
             '--steps', '1', '--horizon', '500', '--quiet', '--out', str(out)]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'no iterate had a finite cost' in err, err
+    assert 'q0 = [9.6, -6.4, 4.8]' in err and not out.exists()
+
+
+def test_train_r_scales_the_plant_files_initial_state_as_the_experiment_does(tmp_path, capsys):
+    """--r R starts at R times the plant file's initial_positions and initial_velocities (the experiment's r), not
+    at R (1, 2, ..., n), the paper chain's direction: on the 10-link beam (initial_positions 0.15 rad each) that
+    was 1 to 10 rad, and every iterate's loop diverged."""
+    plant = tmp_path / 'arm_moving.yaml'
+    text = (PARAMS / 'plant_arm_3link.yaml').read_text()
+    assert 'initial_velocities: [0.0, 0.0, 0.0]' in text
+    plant.write_text(text.replace('initial_velocities: [0.0, 0.0, 0.0]', 'initial_velocities: [0.5, 0.0, -0.5]'))
+    (tmp_path / 'arm_3link.xml').write_bytes((PARAMS / 'arm_3link.xml').read_bytes())
+    assert list(load_plant(plant).initial_velocities) == [0.5, 0.0, -0.5]
+    out = tmp_path / 'c.yaml'
+    argv = ['train', '--plant', str(plant), '--kind', 'linear_ni', '--r', '0.5', '--steps', '0', '--horizon', '20',
+            '--quiet', '--out', str(out)]
     assert cli.main(argv) == 0
-    params, metadata = controller_file.load_controller(out, plant=arm)
-    assert metadata['certificate'].holds and 'J' not in metadata['extra']
-    assert metadata['extra']['evaluation'].startswith('diverged: J = [')
-    assert 'wrote' in capsys.readouterr().out
+    assert 'q0 = [0.6, -0.4, 0.3]: J = ' in capsys.readouterr().out
+    params, metadata = controller_file.load_controller(out)
+    traj = closed_loop.rollout_jit(params, plant_arrays(load_plant(plant)), np.array([0.6, -0.4, 0.3]),
+                                   np.array([0.25, 0.0, -0.25]), n_steps=20)
+    assert float(objective.cost(traj)) == pytest.approx(metadata['extra']['J'][0], rel=1e-12)
 
 
 def test_a_step_that_blows_up_is_undone_and_retried_at_half_the_length():

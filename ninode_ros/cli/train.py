@@ -3,10 +3,12 @@
     ninode train --plant params/plant_3mass.yaml --kind ninode --r 1.0 --steps 400 --seed 0 \
         --out params/ninode_3mass_r1.yaml --checkpoint-dir /tmp/ckpt [--resume] [--config CONFIG.yaml]
 
-Initial states: q0 = r (1, 2, ..., n), v0 = 0 for each --r (several --r train one controller on all of them), or the
-plant file's initial state when --r is not given. CONFIG.yaml may hold `controller:` (the family's config fields,
-merged over the defaults of engine.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over
-engine.DEFAULT_TRAIN_CONFIGS); --steps, --lr, --horizon override it. The output records the architecture, the
+Initial states: the plant file's initial state, or q0 = r q_file, v0 = r v_file for each --r (q_file, v_file: the
+plant file's initial_positions and initial_velocities, as `ninode experiment` scales them; several --r train one
+controller on all of them). A training in which no iterate had a finite cost writes nothing and exits 1.
+CONFIG.yaml may hold `controller:` (the family's config fields, merged over the defaults of
+engine.DEFAULT_CONTROLLER_CONFIGS) and `training:` (TrainConfig fields, merged over engine.DEFAULT_TRAIN_CONFIGS);
+--steps, --lr, --horizon override it. The output records the architecture, the
 weights, the certificate against the plant, the plant's eta and hash, and the training metadata.
 A NINODE is the stiffness-scaled variant (docs/model.md §5: controller config `design_stiffness: plant`, the plant's
 certified K as the design stiffness) unless --paper-variant asks for the paper's.
@@ -39,6 +41,7 @@ from ninode_ros.files import controller_file
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
+from ninode_ros.training.experiment import initial_direction
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family, weakest_member
 from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, output_file_problem, read_file_bytes
@@ -63,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='the controller file to start from (fine-tuning; its kind and architecture are kept); '
                         'with --from-mcap default: the one the first session ran')
     parser.add_argument('--r', type=float, nargs='+', default=None,
-                        help='initial-state scale(s): q0 = r (1, 2, ..., n); default: the plant file\'s initial state')
+                        help='initial-state scale(s): q0 = r * the plant file\'s initial_positions (its velocities '
+                             'scaled alike, as ninode experiment does); default: the plant file\'s initial state')
     parser.add_argument('--config', default=None, help='YAML with optional `controller:` and `training:` mappings')
     parser.add_argument('--steps', type=int, default=None, help='gradient steps (overrides the config)')
     parser.add_argument('--lr', type=float, default=None, help='peak learning rate (overrides the config)')
@@ -168,8 +172,12 @@ def run(args) -> int:
         q0s = np.array([chain.initial_positions])
         v0s = np.array([chain.initial_velocities])
     else:
-        q0s = np.array([r * engine.paper_direction(chain.n) for r in args.r])
-        v0s = np.zeros_like(q0s)
+        try:
+            q_dir, v_dir = initial_direction(chain, args.plant or args.family)
+        except PlantDescriptionError as e:
+            print(f'ninode train: --r: {e}', file=sys.stderr)
+            return 2
+        q0s, v0s = np.array([r * q_dir for r in args.r]), np.array([r * v_dir for r in args.r])
     training_job = job.TrainingJob(args.kind, chain, q0s, v0s, args.seed, controller_overrides, train_values,
                                    family, args.family_batch, initial_params)
     try:
@@ -178,6 +186,11 @@ def run(args) -> int:
     except job.JobError as e:                  # raised before any training: a bad value or initial controller
         print(f'ninode train: {e}', file=sys.stderr)
         return 2
+    if result.history['best_step'] < 0:
+        print(f'ninode train: no iterate had a finite cost (J = {result.J[0]:.6g} from q0 = '
+              f'{np.round(q0s[0], 6).tolist()}: the closed loop diverges or overflows); nothing written to {args.out}',
+              file=sys.stderr)
+        return 1
     metadata = job.controller_metadata(training_job, result, 'ninode train', family_file=args.family)
     if initial_params is not None:
         metadata['initialised_from'] = f'{args.init} ({controller_file.content_hash(initial_params)[:12]})'

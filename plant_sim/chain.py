@@ -28,6 +28,7 @@ MAX_MASSES = 1000                 # n: the dense n x n stiffness matrix and MuJo
 VALUE_RANGES = {'masses': (1e-9, 1e9), 'k_linear': (1e-9, 1e12), 'k_cubic': (0.0, 1e12), 'damping': (0.0, 1e12),
                 'initial_positions': (-1e6, 1e6), 'initial_velocities': (-1e6, 1e6)}
 PLANT_NODE_NAME = PLANT_NODE
+FAMILY_NODE_NAME = 'plant_family'     # the node name a family file's entries are read for (plant_sim.family)
 
 
 class PlantDescriptionError(ValueError):

@@ -56,13 +56,12 @@ import mujoco
 import numpy as np
 
 from ninode_ros.text import clip
-from plant_sim.chain import MAX_PLANT_FILE_BYTES, ChainDescription, PlantDescriptionError
+from plant_sim.chain import FAMILY_NODE_NAME, MAX_PLANT_FILE_BYTES, ChainDescription, PlantDescriptionError
 from plant_sim.mjcf_bounds import MjcfBoundError, certified_stiffness, check_certifiable
 from plant_sim.mjcf_class import EQUILIBRIUM_RTOL, MjcfClassError, body_name, effective_gravity, joint_name
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 from plant_sim.plant_file import load_plant
 
-FAMILY_NODE_NAME = 'plant_family'
 SCALED_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping')          # a chain family
 MJCF_SCALED_FIELDS = ('masses', 'joint_stiffness', 'tendon_stiffness', 'joint_damping')   # an MJCF family
 POSITIVE_FIELDS = ('masses', 'k_linear')      # a zero factor would make a member that is not a plant

@@ -14,6 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from plant_sim.chain import (
+    FAMILY_NODE_NAME,
     MAX_PLANT_FILE_BYTES,
     PLANT_NODE_NAME,
     ChainDescription,
@@ -59,8 +60,6 @@ def files_read(path) -> tuple[str, ...]:
     file, and the MJCF model the plant file names (resolved as load_plant and load_family resolve them). What cannot
     be read or named is left out: the loaders report it. For refusing an output that would overwrite an input
     (parameter_file.output_file_problem)."""
-    from plant_sim.family import FAMILY_NODE_NAME  # plant_sim.family imports this module
-
     nominal = _named_file(path, FAMILY_NODE_NAME, 'plant')
     plant = path if nominal is None else nominal
     return tuple(str(p) for p in (path, nominal, _named_file(plant, PLANT_NODE_NAME, 'model', 'mjcf'))

@@ -200,7 +200,6 @@ def output_file_problem(path, inputs=()) -> str | None:
     for source in inputs:
         if source is not None and _same_existing_file(path, source):
             return f'{path}: is {os.fspath(source)}, an input of this command (writing it would replace that file)'
-
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         return f'{path}: its folder {folder} does not exist (or is not a folder)'

@@ -41,7 +41,6 @@ from ninode_ros.files import controller_file
 from ninode_ros.model.certificate import describe
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
-from ninode_ros.training.experiment import initial_direction
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family, weakest_member
 from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, output_file_problem, read_file_bytes
@@ -173,7 +172,7 @@ def run(args) -> int:
         v0s = np.array([chain.initial_velocities])
     else:
         try:
-            q_dir, v_dir = initial_direction(chain, args.plant or args.family)
+            q_dir, v_dir = engine.initial_direction(chain, args.plant or args.family)
         except PlantDescriptionError as e:
             print(f'ninode train: --r: {e}', file=sys.stderr)
             return 2

@@ -20,7 +20,7 @@ from ninode_ros.files import controller_file
 from ninode_ros.model.jax_config import configure_jax, use_compilation_cache
 from ninode_ros.sweeps.spec import Trial, trial_plant
 from ninode_ros.training import engine, job
-from ninode_ros.training.experiment import initial_direction
+from ninode_ros.training.engine import initial_direction
 
 ATTEMPTS_NAME = 'attempts.jsonl'
 CACHE_DIR = 'jax_cache'         # in the sweep's folder, one subfolder per host (model.jax_config)

@@ -55,6 +55,7 @@ from tqdm import tqdm
 from ninode_ros.model import certificate, closed_loop, controllers, ninode, objective
 from ninode_ros.text import clip
 from plant_sim.batches import member_axes, stacked_plants
+from plant_sim.chain import PlantDescriptionError
 from plant_sim.dynamics import ChainArrays, diagonal_masses, plant_eta, plant_stiffness
 
 NORMALISERS = ('open_loop', 'r2', 'none')
@@ -179,6 +180,18 @@ DEFAULT_TRAIN_CONFIGS = {
 def paper_direction(n: int) -> np.ndarray:
     """(1, 2, ..., n): q0 = r (1, 2, 3) stretches every spring of the chain by r."""
     return np.arange(1.0, n + 1.0)
+
+
+def initial_direction(plant, plant_name: str = 'plant') -> tuple[np.ndarray, np.ndarray]:
+    """(q_dir, v_dir) = the plant description's initial_positions and initial_velocities: the experiment starts at
+    r (q_dir, v_dir). PlantDescriptionError naming plant_name if the initial positions are all zero (then there is
+    nothing to regulate and |q(T)| / |q0| is undefined)."""
+    q_dir = np.asarray(plant.initial_positions, float)
+    v_dir = np.asarray(plant.initial_velocities, float)
+    if not np.any(q_dir != 0.0):
+        raise PlantDescriptionError(f'{plant_name}: initial_positions are all zero; the experiment starts from r times '
+                                    'them (set model.initial_positions or chain.initial_positions)')
+    return q_dir, v_dir
 
 
 def controller_config(kind: str, n: int, overrides: dict | None = None) -> dict:

@@ -44,8 +44,9 @@ from ninode_ros.model.ninode import STIFFNESS_SCALED
 from ninode_ros.sessions import plots
 from ninode_ros.text import finite_json
 from ninode_ros.training import engine, lqg, lqr, open_loop
+from ninode_ros.training.engine import initial_direction
 from ninode_ros.training.job import evaluation_metadata
-from plant_sim.chain import ChainDescription, PlantDescriptionError, paper_chain
+from plant_sim.chain import ChainDescription, paper_chain
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness
 
 PAPER_R = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
@@ -103,18 +104,6 @@ QUICK_PLAN = Plan(
 
 def _r_name(r: float) -> str:
     return f'{r:g}'.replace('.', 'p')
-
-
-def initial_direction(plant, plant_name: str = 'plant') -> tuple[np.ndarray, np.ndarray]:
-    """(q_dir, v_dir) = the plant description's initial_positions and initial_velocities: the experiment starts at
-    r (q_dir, v_dir). PlantDescriptionError naming plant_name if the initial positions are all zero (then there is
-    nothing to regulate and |q(T)| / |q0| is undefined)."""
-    q_dir = np.asarray(plant.initial_positions, float)
-    v_dir = np.asarray(plant.initial_velocities, float)
-    if not np.any(q_dir != 0.0):
-        raise PlantDescriptionError(f'{plant_name}: initial_positions are all zero; the experiment starts from r times '
-                                    'them (set model.initial_positions or chain.initial_positions)')
-    return q_dir, v_dir
 
 
 def run_experiment(plan: Plan, out_dir, chain=None, progress: bool = True, log=print,

@@ -324,13 +324,18 @@ def check_structure(data: bytes, path) -> None:
         raise ParameterFileError(f'{path}: malformed YAML ({clip(str(e), MAX_MESSAGE_CHARS, one_line=True)})') from None
 
 
-def read_parameters(path, node_fqn: str, limit: int = MAX_FILE_BYTES) -> dict:
+def read_parameters(path, node_fqn: str, limit: int = MAX_FILE_BYTES, data: bytes | None = None) -> dict:
     """The parameters a node named `node_fqn` (e.g. '/plant') gets from the file: {'chain.masses': [...], ...}.
 
     Guarantees: the values are the ones rcl parses and rclpy hands to that node (same precedence, same types);
     ParameterFileError (one line naming the file) for an unreadable, oversized, non-UTF-8 or malformed file, a file
-    rcl refuses, or one without an entry for the node. `limit`: the most bytes the file may have."""
-    data = read_file_bytes(path, limit)
+    rcl refuses, or one without an entry for the node. `limit`: the most bytes the file may have. `data`: the file's
+    bytes, already read by the caller (read_file_bytes), parsed in place of reading `path` again, so that a caller
+    that also hashes them sees the bytes that were parsed."""
+    if data is None:
+        data = read_file_bytes(path, limit)
+    elif len(data) > limit:
+        raise ParameterFileError(f'{path}: {len(data)} bytes, more than the {limit} a parameter file may have')
     try:
         data.decode('utf-8')
     except UnicodeDecodeError as e:

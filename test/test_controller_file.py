@@ -274,3 +274,29 @@ def test_loading_a_controller_with_jax_in_float32_says_so_instead_of_a_hash_mism
     last = result.stderr.strip().splitlines()[-1]
     assert last.startswith('RuntimeError: load_controller(params/ninode_3mass_r1.yaml): JAX is in float32'), last
     assert 'content_hash' not in result.stderr
+
+
+def test_the_file_is_read_once_so_its_hash_and_weights_are_of_one_text(tmp_path, monkeypatch):
+    """load_controller parses the bytes it read and hashes those (metadata 'file_sha256'): a file replaced by another
+    controller right after the read gives the first file's weights and the first file's sha256, never the weights of
+    one file with the hash of the other (what an old recording's file-sha256 check compares)."""
+    import hashlib
+
+    from ninode_ros.files import controller_file
+    first, second = tmp_path / 'first.yaml', tmp_path / 'second.yaml'
+    save_controller(first, random_controller('linear_ni', seed=1))
+    save_controller(second, random_controller('linear_ni', seed=2))
+    first_bytes, second_bytes = first.read_bytes(), second.read_bytes()
+    real_read = controller_file.read_file_bytes
+
+    def read_then_replace(path, limit):
+        data = real_read(path, limit)
+        first.write_bytes(second_bytes)          # the file changes as soon as it has been read
+        return data
+
+    monkeypatch.setattr(controller_file, 'read_file_bytes', read_then_replace)
+    params, info = load_controller(first)
+    assert first.read_bytes() == second_bytes
+    assert info['file_sha256'] == hashlib.sha256(first_bytes).hexdigest()
+    assert info['content_hash'] == content_hash(random_controller('linear_ni', seed=1))
+    assert leaves_equal(params.weights, random_controller('linear_ni', seed=1).weights)

@@ -48,7 +48,14 @@ from ninode_ros.model.certificate import (
 )
 from ninode_ros.model.jax_config import require_float64
 from plant_sim.dynamics import plant_eta, plant_stiffness
-from plant_sim.parameter_file import MAX_FILE_BYTES, ParameterFileError, nested, output_file_problem, read_parameters
+from plant_sim.parameter_file import (
+    MAX_FILE_BYTES,
+    ParameterFileError,
+    nested,
+    output_file_problem,
+    read_file_bytes,
+    read_parameters,
+)
 from plant_sim.plant_file import PlantDescription
 
 NODE_NAME = CONTROLLER_NODE
@@ -304,12 +311,13 @@ def _stored_certificate_check(section: dict, params, path):
     return cert
 
 
-def controller_section(path) -> dict:
+def controller_section(path, data: bytes | None = None) -> dict:
     """The `controller` mapping that the node ninode_controller gets from a parameter file, read as rcl reads it
-    (plant_sim.parameter_file: rcl's parser, rclpy's precedence, size and structure limits). ControllerFileError if
-    the file cannot be read that way or has no controller section."""
+    (plant_sim.parameter_file: rcl's parser, rclpy's precedence, size and structure limits); `data`: the file's bytes
+    when the caller has read them. ControllerFileError if the file cannot be read that way or has no controller
+    section."""
     try:
-        parameters = nested(read_parameters(path, '/' + NODE_NAME))
+        parameters = nested(read_parameters(path, '/' + NODE_NAME, data=data))
     except ParameterFileError as e:
         raise ControllerFileError(str(e)) from None
     return _get(parameters, 'controller', f'{NODE_NAME}.ros__parameters', dict, path)
@@ -318,7 +326,8 @@ def controller_section(path) -> dict:
 def load_controller(path, plant: PlantDescription | None = None):
     """Read a controller file: returns (params, metadata), metadata = {'content_hash', 'certificate' (Certificate or
     None), 'plant_eta', 'plant_hash', 'plant_stiffness' (n x n array; None when saved without a plant or before the
-    file format recorded it), 'extra' (the caller's metadata)}.
+    file format recorded it), 'extra' (the caller's metadata), 'file_sha256' (of the bytes parsed: the file is read
+    once, so this hash and the params are of the same bytes even if the file changes meanwhile)}.
 
     Refuses (ControllerFileError naming the key) a missing or mistyped key, a weight of the wrong shape, with NaN/inf or
     beyond what floating point computes the network with (certificate.unusable_weight),
@@ -327,7 +336,11 @@ def load_controller(path, plant: PlantDescription | None = None):
     (jax_config.configure_jax), where the weights would round.
     """
     require_float64(f'load_controller({path})')
-    section = controller_section(path)
+    try:
+        data = read_file_bytes(path, MAX_FILE_BYTES)
+    except ParameterFileError as e:
+        raise ControllerFileError(str(e)) from None
+    section = controller_section(path, data)
     version = _get(section, 'format_version', 'controller', int, path)
     if version not in FAMILY_KEY:
         raise ControllerFileError(f'{path}: controller.format_version = {version}, this reader knows '
@@ -382,5 +395,5 @@ def load_controller(path, plant: PlantDescription | None = None):
                                           f'fails: {e}') from None
     metadata = {'content_hash': actual_hash, 'certificate': cert, 'plant_eta': plant_eta_stored,
                 'plant_hash': plant_hash, 'plant_stiffness': plant_stiffness_stored, 'extra': extra,
-                'section': section}
+                'section': section, 'file_sha256': hashlib.sha256(data).hexdigest()}
     return params, metadata

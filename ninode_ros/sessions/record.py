@@ -14,7 +14,6 @@ the `ninode session` summary alike.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from pathlib import Path
@@ -500,17 +499,14 @@ def load_session_controller(session, override=None) -> SessionController:
         raise AnalysisError(f'{session.path}: controller parameter file {clip(str(path))} (named in the session) not '
                             'found; pass --controller')
     try:
-        params, info = load_controller(path)
-        data = path.read_bytes()
+        params, info = load_controller(path)      # reads the file once: its params and file_sha256 are of one text
     except ControllerFileError as e:
         raise AnalysisError(clip(str(e), 400)) from None
-    except OSError as e:
-        raise AnalysisError(f'{clip(str(path))}: cannot read ({e.strerror})') from None
     recorded = meta.controller_content_hash
     if recorded is not None:
         identity, matches = 'content hash', recorded == info['content_hash']
     elif meta.controller_sha256 is not None:
-        identity, matches = 'file sha256', meta.controller_sha256 == hashlib.sha256(data).hexdigest()
+        identity, matches = 'file sha256', meta.controller_sha256 == info['file_sha256']
     else:
         identity, matches = 'nothing', True
     return SessionController(params=params, path=path, content_hash=info['content_hash'], recorded_hash=recorded,

@@ -135,6 +135,20 @@ def test_the_chain_as_mjcf_has_the_chain_familys_constant(tmp_path):
     assert min(plant_eta(m) for m in members) >= plant_eta(weakest_member(mjcf))
 
 
+def test_the_committed_mjcf_chain_family_keeps_the_nominal_certificate(capsys):
+    """params/family_chain_3mass_linear.yaml (the MJCF chain, masses x [0.5, 2], every spring x [1, 2]) has no
+    gravity, so its weakest corner is the nominal chain: the same K to 1e-12 and eta_S against it 1 less the bound's
+    rounding margin. The committed nominal-trained NINODE of that plant is therefore certified for every member, and
+    `ninode certify --family` says so; each sampled member's K is at least the nominal's."""
+    family = load_family(REPO / 'params' / 'family_chain_3mass_linear.yaml')
+    nominal_k = plant_stiffness(family.nominal)
+    assert np.allclose(plant_stiffness(weakest_member(family)), nominal_k, rtol=0, atol=1e-12)
+    assert min(np.linalg.eigvalsh(plant_stiffness(m) - nominal_k)[0] for m in sample_members(family, 200)) >= -1e-9
+    controller = REPO / 'results' / 'plant_chain_3mass_linear' / 'params' / 'ninode_r1.yaml'
+    assert main(['certify', str(controller), '--family', str(REPO / 'params' / 'family_chain_3mass_linear.yaml')]) == 0
+    assert 'for every member of the family' in capsys.readouterr().out
+
+
 @pytest.mark.parametrize('scale, message', [
     ('k_linear: [0.5, 2.0]', "unknown field(s) ['k_linear'] for an MJCF plant"),
     ('joint_stiffness: [0.0, 1.0]', 'the weakest member (joint_stiffness x 0, masses x 1) has no certified eta'),

@@ -18,6 +18,7 @@ import yaml
 from ninode_ros.interface import PLANT_NODE
 from ninode_ros.text import clip
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
+from plant_sim.step_stability import chain_fastest_frequency, chain_step_growth, step_problem
 
 MIN_TIMESTEP = 1e-6
 MAX_TIMESTEP = 0.1
@@ -137,6 +138,10 @@ def validate(chain: ChainDescription) -> None:
     h = chain.timestep
     if not (isinstance(h, float) and math.isfinite(h) and MIN_TIMESTEP <= h <= MAX_TIMESTEP):
         raise ChainDescriptionError(f'chain.timestep = {h!r} out of range [{MIN_TIMESTEP}, {MAX_TIMESTEP}] s')
+    growth = chain_step_growth(chain.masses, chain.k_linear, chain.damping, h)
+    problem = step_problem(growth, h, chain_fastest_frequency(chain.masses, chain.k_linear))
+    if problem is not None:
+        raise ChainDescriptionError(f'chain.timestep: {problem}')
 
 
 def chain_from_dict(d: dict) -> ChainDescription:

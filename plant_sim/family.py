@@ -61,6 +61,7 @@ from plant_sim.mjcf_bounds import MjcfBoundError, certified_stiffness, check_cer
 from plant_sim.mjcf_class import EQUILIBRIUM_RTOL, MjcfClassError, body_name, effective_gravity, joint_name
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 from plant_sim.plant_file import load_plant
+from plant_sim.step_stability import mjcf_step_growth, step_problem
 
 SCALED_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping')          # a chain family
 MJCF_SCALED_FIELDS = ('masses', 'joint_stiffness', 'tendon_stiffness', 'joint_damping')   # an MJCF family
@@ -204,6 +205,9 @@ class PlantFamily:
             factors = {name: np.array(factors[name], float) for name in MJCF_SCALED_FIELDS}
             model = scaled_model(self.nominal.model, factors['masses'], factors['joint_stiffness'],
                                  factors['tendon_stiffness'], factors['joint_damping'])
+            problem = step_problem(mjcf_step_growth(model), float(model.opt.timestep))
+            if problem is not None:
+                raise FamilyError(f'a member ({describe_factors(factors)}): {problem}')
             return MjcfMember(self.nominal.model, factors, check_certifiable(model), self.nominal.initial_positions,
                               self.nominal.initial_velocities, member_hash(self.nominal.content_hash(), factors))
         fields = {name: tuple(float(x) for x in np.asarray(getattr(self.nominal, name)) * np.asarray(factors[name]))
@@ -278,9 +282,23 @@ def load_family(path) -> PlantFamily:
     return family
 
 
+def describe_factors(factors: dict) -> str:
+    """'masses x 2, joint_stiffness x [0.8, 1, 1.2]': each field's factors, one number when they are all equal."""
+    parts = []
+    for name, values in factors.items():
+        values = np.asarray(values, float)
+        if values.size and not np.all(values == 1.0):
+            rounded = [float(f'{v:.3g}') for v in values]
+            shown = f'{values[0]:g}' if np.all(values == values[0]) else clip(str(rounded), 60)
+            parts.append(f'{name} x {shown}')
+    return ', '.join(parts) or 'the nominal factors'
+
+
 def _check_mjcf_family(where: str, family: PlantFamily) -> None:
     """A masses range keeps q = 0 an equilibrium only if each body's weight is balanced on its own; the weakest
-    corner needs a positive eta (then every member has one: module docstring)."""
+    corner needs a positive eta (then every member has one: module docstring); every corner's Euler step must hold the
+    equilibrium (plant_sim.step_stability; family.member checks each member it makes, corners first here so that a
+    family too stiff for its timestep is refused before any work)."""
     if family.scale['masses'] != (1.0, 1.0):
         unbalanced = unbalanced_weights(family.nominal.model)
         if unbalanced:
@@ -291,6 +309,11 @@ def _check_mjcf_family(where: str, family: PlantFamily) -> None:
     except (MjcfBoundError, MjcfClassError) as e:
         raise FamilyError(f'{where}: the weakest member ({weakest_member_description(family, short=True)}) has no '
                           f'certified eta: {e}') from None
+    for ends in itertools.product((0, 1), repeat=len(MJCF_SCALED_FIELDS)):
+        try:
+            family.member(family.factors_at(dict(zip(MJCF_SCALED_FIELDS, ends))))
+        except FamilyError as e:
+            raise FamilyError(f'{where}: {e}') from None
 
 
 def weakest_member(family: PlantFamily):

@@ -1,0 +1,89 @@
+"""Whether the plant's own time step can simulate it: MuJoCo's Euler step, linearised at the equilibrium q = 0, v = 0
+with zero force, must not grow any state (spectral radius <= 1). The certificate is a statement about the
+continuous-time plant; a plant whose fastest mode is too fast for its timestep (for an undamped mode of angular
+frequency w, semi-implicit Euler is stable only for w h < 2) blows up in the plant node, in training and in every
+report whatever the controller. Such a plant is refused at load with its numbers, so that no command certifies,
+trains on or reports NaN for a plant it cannot simulate.
+
+This is a necessary condition checked at the equilibrium. Away from it the cubic springs of a chain stiffen and an
+articulated body's inertia changes, which this check does not bound.
+"""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+from scipy.linalg import eigvalsh_tridiagonal
+
+GROWTH_TOLERANCE = 1e-6      # an undamped stable mode has radius 1 exactly; finite differences are this close
+
+
+def chain_fastest_frequency(masses, k_linear) -> float:
+    """w_max = sqrt(lambda_max(M^-1 K)) of a chain (rad/s): M = diag(masses), K the springs' stiffness matrix at
+    q = 0 (tridiagonal), through the symmetric M^-1/2 K M^-1/2."""
+    m = np.asarray(masses, float)
+    k = np.asarray(k_linear, float)
+    diagonal = (k + np.append(k[1:], 0.0)) / m
+    off = -k[1:] / np.sqrt(m[:-1] * m[1:])
+    top = eigvalsh_tridiagonal(diagonal, off, select='i', select_range=(len(m) - 1, len(m) - 1))[0]
+    return math.sqrt(max(float(top), 0.0))
+
+
+def chain_step_growth(masses, k_linear, damping, h: float) -> float:
+    """Spectral radius of the chain's step (MuJoCo's Euler, damping implicit: v' = (M + hD)^-1 (M v - h K q),
+    q' = q + h v') at q = 0, or 1.0 when h w_max < 2. Without damping the radius is then 1 exactly (every mode on the
+    unit circle); implicit damping only dissipates (test_step_stability checks radius <= 1 on random damped chains
+    below the bound), so the 2n x 2n eigenvalue problem is solved only when h w_max >= 2, where damping may still
+    hold the step (one mass: stable while h^2 k < 4 m + 2 h c)."""
+    if h * chain_fastest_frequency(masses, k_linear) < 2.0:
+        return 1.0
+    return _radius(_chain_step_matrix(np.asarray(masses, float), np.asarray(k_linear, float),
+                                      np.asarray(damping, float), h))
+
+
+def _chain_step_matrix(m, k, c, h) -> np.ndarray:
+    n = len(m)
+    d = np.eye(n) - np.eye(n, k=-1)
+    stiffness = d.T @ np.diag(k) @ d
+    inverse = 1.0 / (m + h * c)                                  # (M + hD)^-1, diagonal
+    v_from_q = -h * inverse[:, None] * stiffness
+    v_from_v = np.diag(inverse * m)
+    return np.block([[np.eye(n) + h * v_from_q, h * v_from_v], [v_from_q, v_from_v]])
+
+
+def mjcf_step_growth(model: mujoco.MjModel) -> float:
+    """Spectral radius of MuJoCo's own step of `model` (whichever integrator it names: mjd_transitionFD does not
+    take RK4) at qpos = its springref, zero velocity and zero control, by centred differences of mj_step in each of
+    the 2 nv state coordinates (hinge and slide joints only, so qpos has nv entries and perturbs additively)."""
+    nv, eps = model.nv, 1e-6
+    data = mujoco.MjData(model)
+    transition = np.zeros((2 * nv, 2 * nv))
+    for column in range(2 * nv):
+        stepped = []
+        for sign in (1.0, -1.0):
+            mujoco.mj_resetData(model, data)
+            data.qpos[:] = model.qpos_spring
+            if column < nv:
+                data.qpos[column] += sign * eps
+            else:
+                data.qvel[column - nv] = sign * eps
+            mujoco.mj_step(model, data)
+            stepped.append(np.concatenate([data.qpos - model.qpos_spring, data.qvel]))
+        transition[:, column] = (stepped[0] - stepped[1]) / (2 * eps)
+    return _radius(transition)
+
+
+def _radius(matrix: np.ndarray) -> float:
+    return float(np.max(np.abs(np.linalg.eigvals(matrix))))
+
+
+def step_problem(growth: float, timestep: float, fastest: float | None = None) -> str | None:
+    """None when the step holds the equilibrium (growth <= 1 + GROWTH_TOLERANCE), else one line with the numbers."""
+    if growth <= 1.0 + GROWTH_TOLERANCE:
+        return None
+    speed = '' if fastest is None else (f'; its fastest mode is {fastest:.6g} rad/s, and Euler needs timestep < '
+                                        f'2 / {fastest:.6g} = {2.0 / fastest:.3g} s for it')
+    return (f'the timestep {timestep:g} s cannot simulate this plant: its Euler step grows the state by '
+            f'{growth:.6g} per step at the equilibrium{speed} (stiffer springs or lighter masses than the '
+            'timestep allows)')

@@ -69,7 +69,8 @@ def test_members_outside_the_certificate_are_reported_apart(tmp_path, capsys):
     (['--samples', '100000000'], '--samples 100000000'),
     (['--duration', 'nan'], '--duration nan'),
     (['--duration', '1e9'], '--duration 1000000000.0'),
-    (['--duration', '1'], 'at least two'),
+    (['--duration', '1'], '--duration 1: the convergence rate is fitted over 1 s windows and needs at least two '
+                          "(2 s, 1000 steps of the plant's 0.002 s)"),    # named as the option, not a function
 ])
 def test_bad_arguments_are_refused_with_one_line(tmp_path, capsys, extra, message):
     path = family_file(tmp_path, '      masses: [0.5, 2.0]\n')

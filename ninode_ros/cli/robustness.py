@@ -33,6 +33,7 @@ from ninode_ros.training.engine import MAX_HORIZON
 from ninode_ros.training.robustness import (
     DEFAULT_HIDDEN_MODE,
     NOISE_SEEDS,
+    RATE_WINDOW_S,
     THEOREM_COVERS,
     family_metrics,
     imperfection_sweep,
@@ -64,14 +65,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='folder for report.md, report.json and robustness.png (imperfections.png with --plant)')
 
 
-def steps_problem(duration: float, timestep: float, samples: int) -> str | None:
+def steps_problem(duration: float, timestep: float, samples: int, rate_windows: bool = False) -> str | None:
     """Why `duration` s of closed loop per member cannot be run (None if it can): fewer than MIN_STEPS steps of the
     plant's timestep, more than engine.MAX_HORIZON (each member's trajectory is kept), or more than MAX_MEMBER_STEPS
-    closed-loop steps over all `samples` members (hours of computing)."""
+    closed-loop steps over all `samples` members (hours of computing); with rate_windows (the family report, which
+    fits a convergence rate), shorter than the two RATE_WINDOW_S windows that fit needs."""
     n_steps = round(duration / timestep)
     if not MIN_STEPS <= n_steps <= MAX_HORIZON:
         return (f'--duration {duration:g}: {n_steps} steps of the plant\'s {timestep:g} s timestep; expected '
                 f'{MIN_STEPS} to {MAX_HORIZON}')
+    window = max(1, round(RATE_WINDOW_S / timestep))
+    if rate_windows and n_steps < 2 * window:
+        return (f'--duration {duration:g}: the convergence rate is fitted over {RATE_WINDOW_S:g} s windows and needs '
+                f'at least two ({2 * window * timestep:g} s, {2 * window} steps of the plant\'s {timestep:g} s)')
     if samples * n_steps > MAX_MEMBER_STEPS:
         return (f'--samples {samples} x --duration {duration:g} s = {samples * n_steps:.3g} closed-loop steps, more '
                 f'than {MAX_MEMBER_STEPS:.0e}')
@@ -123,7 +129,7 @@ def run(args) -> int:
     for path, params in controllers:
         if params.config.n != family.n:
             return fail(f'{path}: a controller for n = {params.config.n} masses, the family has {family.n}')
-    if (problem := steps_problem(args.duration, family.nominal.timestep, args.samples)) is not None:
+    if (problem := steps_problem(args.duration, family.nominal.timestep, args.samples, rate_windows=True)) is not None:
         return fail(problem)
     n_steps = round(args.duration / family.nominal.timestep)
     try:

@@ -2,11 +2,13 @@
 
     .venv/bin/python benchmarks/bench_scale.py [--sizes 3 10 30 100] [--kinds linear_ni ninode] [--horizon 5000]
                                                [--lockstep-seconds 2] [--no-lockstep] [--realtime-seconds 10]
-                                               [--no-gradient] [--no-examples]
+                                               [--no-gradient] [--no-examples] [--chain-form]
 
 Plants: the linear chain as MJCF with n = 3, 10, 30, 100 masses (plant_sim.mjcf_chain.linear_chain_mjcf, the
-3-mass values repeated, q0 a ramp), the 3-link arm and the 10-link beam (params/). For each plant and controller kind
-(the training defaults of ninode_ros.training.engine, m = max(6, 2n), the stiffness-scaled NINODE):
+3-mass values repeated, q0 a ramp; with --chain-form the same chains as chain.* plant files, k_cubic 0, simulated by
+plant_sim.dynamics' chain path instead of the articulated-body tree), the 3-link arm and the 10-link beam (params/).
+For each plant and controller kind (the training defaults of ninode_ros.training.engine, m = max(6, 2n), the
+stiffness-scaled NINODE):
   tick p50/p99   the compiled controller step (controllers.step), 2000 calls in a loop, in this process
   grad/s         gradient steps/s of the normalised cost through the `--horizon`-step closed loop (engine.loss_and_costs
                  under jax.value_and_grad, jitted; compile time shown separately)
@@ -41,6 +43,7 @@ from ninode_ros.model import controllers  # noqa: E402
 from ninode_ros.model.jax_config import configure_jax  # noqa: E402
 from ninode_ros.model.ninode import STIFFNESS_SCALED  # noqa: E402
 from ninode_ros.training import engine  # noqa: E402
+from plant_sim.chain import ChainDescription, save_chain  # noqa: E402
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness  # noqa: E402
 from plant_sim.mjcf_chain import linear_chain_mjcf  # noqa: E402
 from plant_sim.plant_file import load_plant  # noqa: E402
@@ -48,14 +51,21 @@ from plant_sim.plant_file import load_plant  # noqa: E402
 TICKS = 2000
 
 
-def chain_plant_file(folder: Path, n: int) -> Path:
+def chain_plant_file(folder: Path, n: int, chain_form: bool = False) -> Path:
+    """The n-mass linear chain's plant file: MJCF (model.mjcf), or with chain_form a chain.* file of the same
+    masses, springs (k_cubic 0), timestep and q0."""
     masses = [(0.02, 0.01, 0.03)[i % 3] for i in range(n)]
     k_linear = [(15.0, 10.0, 20.0)[i % 3] for i in range(n)]
-    (folder / f'chain_{n}.xml').write_text(linear_chain_mjcf(masses, k_linear, 0.002, f'chain_{n}'))
-    q0 = ', '.join(repr(round(3.0 * (i + 1) / n, 6)) for i in range(n))
+    q0 = [round(3.0 * (i + 1) / n, 6) for i in range(n)]
     path = folder / f'plant_chain_{n}.yaml'
+    if chain_form:
+        save_chain(ChainDescription(masses=tuple(masses), k_linear=tuple(k_linear), k_cubic=(0.0,) * n,
+                                    damping=(0.0,) * n, timestep=0.002, initial_positions=tuple(q0),
+                                    initial_velocities=(0.0,) * n), path)
+        return path
+    (folder / f'chain_{n}.xml').write_text(linear_chain_mjcf(masses, k_linear, 0.002, f'chain_{n}'))
     path.write_text(f'plant:\n  ros__parameters:\n    model:\n      mjcf: chain_{n}.xml\n'
-                    f'      initial_positions: [{q0}]\n')
+                    f'      initial_positions: [{", ".join(map(repr, q0))}]\n')
     return path
 
 
@@ -138,12 +148,15 @@ def main() -> int:
     parser.add_argument('--no-lockstep', action='store_true')
     parser.add_argument('--no-examples', action='store_true', help='only the chains')
     parser.add_argument('--no-gradient', action='store_true', help='skip the training gradient')
+    parser.add_argument('--chain-form', action='store_true',
+                        help='the chains as chain.* plant files (the pure-JAX chain path), not MJCF')
     parser.add_argument('--realtime-seconds', type=float, default=0.0,
                         help='also run a realtime session this long (default 0: none)')
     args = parser.parse_args()
     configure_jax()
     folder = Path(tempfile.mkdtemp(prefix='bench_scale_'))
-    plant_files = [(f'chain n={n}', chain_plant_file(folder, n)) for n in args.sizes]
+    form = 'chain.*' if args.chain_form else 'MJCF'
+    plant_files = [(f'chain {form}', chain_plant_file(folder, n, args.chain_form)) for n in args.sizes]
     if not args.no_examples:
         plant_files += [('arm_3link', REPO / 'params' / 'plant_arm_3link.yaml'),
                         ('beam_10link', REPO / 'params' / 'plant_beam_10link.yaml')]

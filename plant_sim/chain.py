@@ -18,7 +18,7 @@ import yaml
 from ninode_ros.interface import PLANT_NODE
 from ninode_ros.text import clip
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
-from plant_sim.step_stability import chain_fastest_frequency, chain_step_growth, step_problem
+from plant_sim.step_stability import chain_step_problem
 
 MIN_TIMESTEP = 1e-6
 MAX_TIMESTEP = 0.1
@@ -30,6 +30,17 @@ VALUE_RANGES = {'masses': (1e-9, 1e9), 'k_linear': (1e-9, 1e12), 'k_cubic': (0.0
                 'initial_positions': (-1e6, 1e6), 'initial_velocities': (-1e6, 1e6)}
 PLANT_NODE_NAME = PLANT_NODE
 FAMILY_NODE_NAME = 'plant_family'     # the node name a family file's entries are read for (plant_sim.family)
+
+
+def stiffness_matrix(k_linear) -> np.ndarray:
+    """K = D^T diag(k_l) D (n x n, tridiagonal: K_ii = k_i + k_(i+1), K_i,i+1 = -k_(i+1)), the Hessian of the chain's
+    V at q = 0 and a lower bound of it everywhere (the springs harden). Built entry by entry, not by the products."""
+    k = np.asarray(k_linear, float)
+    n = k.shape[0]
+    out = np.diag(k + np.append(k[1:], 0.0))
+    out[np.arange(n - 1), np.arange(1, n)] = -k[1:]
+    out[np.arange(1, n), np.arange(n - 1)] = -k[1:]
+    return out
 
 
 class PlantDescriptionError(ValueError):
@@ -138,8 +149,7 @@ def validate(chain: ChainDescription) -> None:
     h = chain.timestep
     if not (isinstance(h, float) and math.isfinite(h) and MIN_TIMESTEP <= h <= MAX_TIMESTEP):
         raise ChainDescriptionError(f'chain.timestep = {h!r} out of range [{MIN_TIMESTEP}, {MAX_TIMESTEP}] s')
-    growth = chain_step_growth(chain.masses, chain.k_linear, chain.damping, h)
-    problem = step_problem(growth, h, chain_fastest_frequency(chain.masses, chain.k_linear))
+    problem = chain_step_problem(chain.masses, stiffness_matrix(chain.k_linear), chain.damping, h)
     if problem is not None:
         raise ChainDescriptionError(f'chain.timestep: {problem}')
 

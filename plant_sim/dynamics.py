@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from plant_sim.chain import ChainDescription
+from plant_sim.chain import ChainDescription, stiffness_matrix
 from plant_sim.imperfections import hidden_mode_step, hidden_pull
 
 
@@ -96,14 +96,6 @@ def plant_energy(plant, q, v):
         return potential_energy(plant.k_linear, plant.k_cubic, q) + kinetic_energy(plant.masses, v)
     from plant_sim.tree import tree_energy  # lazy: JAX, MJCF plants only (as plant_arrays)
     return tree_energy(plant.tree, q, v)
-
-
-def stiffness_matrix(k_linear) -> np.ndarray:
-    """K = D^T diag(k_l) D, the Hessian of V at 0 (a lower bound of the Hessian everywhere: springs harden)."""
-    k = np.asarray(k_linear, float)
-    n = k.shape[0]
-    d = np.eye(n) - np.eye(n, k=-1)
-    return d.T @ np.diag(k) @ d
 
 
 def plant_eta(chain) -> float:

@@ -14,7 +14,8 @@ A family file is a ROS 2 parameter file for the node `plant_family`, read with r
           damping: [0.0, 3.0]
 
 A range is [low, high] with 0 <= low <= high <= MAX_SCALE (low > 0 for masses and k_linear, so every member is a
-valid chain); every corner member (each parameter at either end) must itself be a valid chain.
+valid chain); every corner member (each parameter at either end) must itself be a valid plant (load_family checks
+each corner of a chain or an MJCF family in one loop; a member that is not is named by its factors).
 
 The certificate constant of the family (docs/model.md §4.9). The certificate depends on the plant only through its
 stiffness matrix K = D^T diag(k_linear) D (eta = lambda_min(K); the stiffness-scaled NINODE's eta_S =
@@ -61,7 +62,7 @@ from plant_sim.mjcf_bounds import MjcfBoundError, certified_stiffness, check_cer
 from plant_sim.mjcf_class import EQUILIBRIUM_RTOL, MjcfClassError, body_name, effective_gravity, joint_name
 from plant_sim.parameter_file import ParameterFileError, fully_qualified, nested, read_parameters
 from plant_sim.plant_file import load_plant
-from plant_sim.step_stability import mjcf_step_growth, step_problem
+from plant_sim.step_stability import mjcf_step_problem
 
 SCALED_FIELDS = ('masses', 'k_linear', 'k_cubic', 'damping')          # a chain family
 MJCF_SCALED_FIELDS = ('masses', 'joint_stiffness', 'tendon_stiffness', 'joint_damping')   # an MJCF family
@@ -200,19 +201,24 @@ class PlantFamily:
 
     def member(self, factors: dict):
         """The member with each scaled field = nominal x factors[field] (an array of field_size(field) factors): a
-        ChainDescription, or an MjcfMember (MjcfBoundError if its eta bound is not positive)."""
+        ChainDescription, or an MjcfMember (MjcfBoundError if its eta bound is not positive). A member that is not a
+        valid plant (a chain field out of range, a step that grows the state) raises FamilyError naming its factors
+        (describe_factors) and the problem."""
         if self.is_mjcf:
             factors = {name: np.array(factors[name], float) for name in MJCF_SCALED_FIELDS}
             model = scaled_model(self.nominal.model, factors['masses'], factors['joint_stiffness'],
                                  factors['tendon_stiffness'], factors['joint_damping'])
-            problem = step_problem(mjcf_step_growth(model), float(model.opt.timestep))
+            problem = mjcf_step_problem(model)
             if problem is not None:
-                raise FamilyError(f'a member ({describe_factors(factors)}): {problem}')
+                raise FamilyError(f'the member with {describe_factors(factors)} is not a valid plant: {problem}')
             return MjcfMember(self.nominal.model, factors, check_certifiable(model), self.nominal.initial_positions,
                               self.nominal.initial_velocities, member_hash(self.nominal.content_hash(), factors))
         fields = {name: tuple(float(x) for x in np.asarray(getattr(self.nominal, name)) * np.asarray(factors[name]))
                   for name in SCALED_FIELDS}
-        return dataclasses.replace(self.nominal, **fields)
+        try:
+            return dataclasses.replace(self.nominal, **fields)
+        except PlantDescriptionError as e:
+            raise FamilyError(f'the member with {describe_factors(factors)} is not a valid plant: {e}') from None
 
     def factors_at(self, ends: dict) -> dict:
         """Factors with every entry of field f at ends[f] (0: low, 1: high; a field not in ends: 1, nominal)."""
@@ -236,7 +242,7 @@ def _range(where: str, name: str, value) -> tuple[float, float]:
 def load_family(path) -> PlantFamily:
     """The family described by a family file (module docstring); FamilyError (one line naming the file and the key)
     for anything else: a key that is not plant, seed or scale.<field>, a range that is not [low, high] within
-    bounds, a nominal plant that is not a chain file, or a corner member that is not a valid chain."""
+    bounds, a nominal plant that is not a plant file, or a corner member that is not a valid plant."""
     where = str(path)
     try:
         params = nested(read_parameters(path, fully_qualified(FAMILY_NODE_NAME), MAX_PLANT_FILE_BYTES))
@@ -272,13 +278,11 @@ def load_family(path) -> PlantFamily:
     family = PlantFamily(nominal=nominal, scale=ranges, seed=seed, plant_file=plant_file)
     if family.is_mjcf:
         _check_mjcf_family(where, family)
-        return family
-    for ends in itertools.product((0, 1), repeat=len(SCALED_FIELDS)):   # every corner is a valid chain
+    for ends in itertools.product((0, 1), repeat=len(family.fields)):   # every corner is a valid plant
         try:
-            family.member(family.factors_at(dict(zip(SCALED_FIELDS, ends))))
-        except PlantDescriptionError as e:
-            corner = ', '.join(f'{name} x {ranges[name][end]:g}' for name, end in zip(SCALED_FIELDS, ends))
-            raise FamilyError(f'{where}: the member with {corner} is not a valid chain ({e})') from None
+            family.member(family.factors_at(dict(zip(family.fields, ends))))
+        except FamilyError as e:
+            raise FamilyError(f'{where}: {e}') from None
     return family
 
 
@@ -296,9 +300,9 @@ def describe_factors(factors: dict) -> str:
 
 def _check_mjcf_family(where: str, family: PlantFamily) -> None:
     """A masses range keeps q = 0 an equilibrium only if each body's weight is balanced on its own; the weakest
-    corner needs a positive eta (then every member has one: module docstring); every corner's Euler step must hold the
-    equilibrium (plant_sim.step_stability; family.member checks each member it makes, corners first here so that a
-    family too stiff for its timestep is refused before any work)."""
+    corner needs a positive eta (then every member has one: module docstring). load_family then checks every
+    corner's step (family.member checks each member it makes; corners at load, so that a family too stiff for its
+    timestep is refused before any work)."""
     if family.scale['masses'] != (1.0, 1.0):
         unbalanced = unbalanced_weights(family.nominal.model)
         if unbalanced:
@@ -309,11 +313,6 @@ def _check_mjcf_family(where: str, family: PlantFamily) -> None:
     except (MjcfBoundError, MjcfClassError) as e:
         raise FamilyError(f'{where}: the weakest member ({weakest_member_description(family, short=True)}) has no '
                           f'certified eta: {e}') from None
-    for ends in itertools.product((0, 1), repeat=len(MJCF_SCALED_FIELDS)):
-        try:
-            family.member(family.factors_at(dict(zip(MJCF_SCALED_FIELDS, ends))))
-        except FamilyError as e:
-            raise FamilyError(f'{where}: {e}') from None
 
 
 def weakest_member(family: PlantFamily):
@@ -331,8 +330,8 @@ def weakest_member_description(family: PlantFamily, short: bool = False) -> str:
     """Which member the family's certificate is checked against (its factors), and, unless short, why that member
     covers the rest; one line."""
     corner = WEAKEST_MJCF_CORNER if family.is_mjcf else WEAKEST_CHAIN_CORNER
-    factors = ', '.join(f'{name} x {family.scale[name][end]:g}' for name, end in corner.items()
-                        if family.field_size(name))          # an MJCF model without tendons has no tendon factor
+    every = family.factors_at(corner)
+    factors = describe_factors({name: every[name] for name in corner})
     why = 'proved eta and K' if family.is_mjcf else 'eta and eta_S'
     return factors if short else f'{factors}: every member\'s {why} are at least that member\'s'
 

@@ -4,7 +4,7 @@ The committed examples params/chain_3mass_linear.xml and params/chain_100mass_li
 (test/test_mjcf_class.py checks they have not drifted). Every mass is a body under the world with one slide joint
 along x, so qpos_i is the absolute position of mass i, as in plant_sim/chain.py. Spring 1 (wall - m_1) is the
 stiffness of joint 1; spring i > 1 is a fixed tendon with length q_i - q_{i-1}, stiffness k_i and rest length 0, so the
-spring stiffness matrix is D^T diag(k) D = plant_sim.dynamics.stiffness_matrix(k). No gravity, no contacts, no damping.
+spring stiffness matrix is D^T diag(k) D = plant_sim.chain.stiffness_matrix(k). No gravity, no contacts, no damping.
 """
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ from ninode_ros.text import clip
 from plant_sim.chain import VALUE_RANGES, PlantDescriptionError
 from plant_sim.mjcf_bounds import certified_stiffness, check_certifiable
 from plant_sim.mjcf_class import compile_mjcf_text, read_mjcf_text
-from plant_sim.step_stability import mjcf_step_growth, step_problem
+from plant_sim.step_stability import mjcf_step_problem
 
 MAX_STATE_MAGNITUDE = VALUE_RANGES['initial_positions'][1]   # |q0|, |v0| entries, as for the chain
 MODEL_FIELDS = ('mjcf', 'initial_positions', 'initial_velocities')
@@ -74,7 +74,7 @@ class MjcfDescription:
     def __post_init__(self):
         model = compile_mjcf_text(self.mjcf_text, self.source)
         object.__setattr__(self, '_eta', check_certifiable(model))   # the proved eta, > 0 (MjcfBoundError if not)
-        problem = step_problem(mjcf_step_growth(model), float(model.opt.timestep))
+        problem = mjcf_step_problem(model)
         if problem is not None:
             raise MjcfDescriptionError(problem)
         object.__setattr__(self, '_model', model)

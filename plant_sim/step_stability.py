@@ -19,35 +19,36 @@ from scipy.linalg import eigvalsh_tridiagonal
 GROWTH_TOLERANCE = 1e-6      # an undamped stable mode has radius 1 exactly; finite differences are this close
 
 
-def chain_fastest_frequency(masses, k_linear) -> float:
-    """w_max = sqrt(lambda_max(M^-1 K)) of a chain (rad/s): M = diag(masses), K the springs' stiffness matrix at
-    q = 0 (tridiagonal), through the symmetric M^-1/2 K M^-1/2."""
+def chain_fastest_frequency(masses, stiffness) -> float:
+    """w_max = sqrt(lambda_max(M^-1 K)) of a chain (rad/s): M = diag(masses), K = `stiffness`, the chain's
+    tridiagonal stiffness matrix at q = 0 (plant_sim.chain.stiffness_matrix), through the symmetric tridiagonal
+    M^-1/2 K M^-1/2 (its diagonal and first off-diagonal are read from K)."""
     m = np.asarray(masses, float)
-    k = np.asarray(k_linear, float)
-    diagonal = (k + np.append(k[1:], 0.0)) / m
-    off = -k[1:] / np.sqrt(m[:-1] * m[1:])
+    k = np.asarray(stiffness, float)
+    diagonal = np.diag(k) / m
+    off = np.diag(k, 1) / np.sqrt(m[:-1] * m[1:])
     top = eigvalsh_tridiagonal(diagonal, off, select='i', select_range=(len(m) - 1, len(m) - 1))[0]
     return math.sqrt(max(float(top), 0.0))
 
 
-def chain_step_growth(masses, k_linear, damping, h: float) -> float:
-    """Spectral radius of the chain's step (MuJoCo's Euler, damping implicit: v' = (M + hD)^-1 (M v - h K q),
-    q' = q + h v') at q = 0, or 1.0 when h w_max < 2. Without damping the radius is then 1 exactly (every mode on the
-    unit circle); implicit damping only dissipates (test_step_stability checks radius <= 1 on random damped chains
-    below the bound), so the 2n x 2n eigenvalue problem is solved only when h w_max >= 2, where damping may still
-    hold the step (one mass: stable while h^2 k < 4 m + 2 h c)."""
-    if h * chain_fastest_frequency(masses, k_linear) < 2.0:
-        return 1.0
-    return _radius(_chain_step_matrix(np.asarray(masses, float), np.asarray(k_linear, float),
-                                      np.asarray(damping, float), h))
+def chain_step_problem(masses, stiffness, damping, h: float) -> str | None:
+    """None when the chain's step (MuJoCo's Euler, damping implicit: v' = (M + hD)^-1 (M v - h K q), q' = q + h v')
+    holds the equilibrium, else step_problem's line with the growth and the fastest mode. Below h w_max < 2 it holds:
+    without damping every mode is on the unit circle, and implicit damping only dissipates (test_step_stability
+    checks radius <= 1 on random damped chains below the bound), so the 2n x 2n eigenvalue problem is solved only
+    when h w_max >= 2, where damping may still hold the step (one mass: stable while h^2 k < 4 m + 2 h c)."""
+    fastest = chain_fastest_frequency(masses, stiffness)
+    if h * fastest < 2.0:
+        return None
+    return step_problem(_radius(chain_step_matrix(masses, stiffness, damping, h)), h, fastest)
 
 
-def _chain_step_matrix(m, k, c, h) -> np.ndarray:
+def chain_step_matrix(masses, stiffness, damping, h: float) -> np.ndarray:
+    """The 2n x 2n matrix of the chain's step at q = 0 acting on (q, v) (chain_step_problem's step, zero force)."""
+    m, k, c = (np.asarray(x, float) for x in (masses, stiffness, damping))
     n = len(m)
-    d = np.eye(n) - np.eye(n, k=-1)
-    stiffness = d.T @ np.diag(k) @ d
     inverse = 1.0 / (m + h * c)                                  # (M + hD)^-1, diagonal
-    v_from_q = -h * inverse[:, None] * stiffness
+    v_from_q = -h * inverse[:, None] * k
     v_from_v = np.diag(inverse * m)
     return np.block([[np.eye(n) + h * v_from_q, h * v_from_v], [v_from_q, v_from_v]])
 
@@ -72,6 +73,11 @@ def mjcf_step_growth(model: mujoco.MjModel) -> float:
             stepped.append(np.concatenate([data.qpos - model.qpos_spring, data.qvel]))
         transition[:, column] = (stepped[0] - stepped[1]) / (2 * eps)
     return _radius(transition)
+
+
+def mjcf_step_problem(model: mujoco.MjModel) -> str | None:
+    """None when MuJoCo's step of `model` holds its equilibrium (mjcf_step_growth), else step_problem's line."""
+    return step_problem(mjcf_step_growth(model), float(model.opt.timestep))
 
 
 def _radius(matrix: np.ndarray) -> float:

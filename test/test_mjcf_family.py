@@ -151,7 +151,7 @@ def test_the_committed_mjcf_chain_family_keeps_the_nominal_certificate(capsys):
 
 @pytest.mark.parametrize('scale, message', [
     ('k_linear: [0.5, 2.0]', "unknown field(s) ['k_linear'] for an MJCF plant"),
-    ('joint_stiffness: [0.0, 1.0]', 'the weakest member (joint_stiffness x 0, masses x 1) has no certified eta'),
+    ('joint_stiffness: [0.0, 1.0]', 'the weakest member (joint_stiffness x 0) has no certified eta'),
     ('masses: [0.5, 10.0]', 'springs too soft for the gravity load'),
     ('masses: [0.0, 2.0]', 'low must be positive'),
 ])

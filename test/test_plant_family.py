@@ -93,10 +93,10 @@ def test_certify_family_refuses_a_controller_the_weakest_member_breaks(tmp_path,
     ('{plant}\nscales:\n  masses: [0.5, 2.0]', "unknown key(s) ['scales']"),
     ('{plant}\nseed: -1', 'seed = -1'),
     ('{plant}\nseed: 0.5', 'seed = 0.5'),
-    ('{plant}\nscale:\n  k_linear: [1.0e-12, 1.0]', 'is not a valid chain'),
+    ('{plant}\nscale:\n  k_linear: [1.0e-12, 1.0]', 'is not a valid plant'),
     ('{plant}\nscale:\n  masses: [1.0, 1.0e5]\n  k_linear: [1.0, 10.0]', None),    # within every range: valid
     ('{plant}\nscale:\n  masses: [1.0, 1.0e5]\n  k_linear: [1.0, 1.0e5]',     # springs x 1e5 on the nominal masses:
-     'k_linear x 100000, k_cubic x 1, damping x 1 is not a valid chain (chain.timestep: the timestep 0.002 s '
+     'the member with k_linear x 100000 is not a valid plant: chain.timestep: the timestep 0.002 s '
      'cannot simulate this plant'),                                            # w = 19 116 rad/s, h w = 38
     ('plant: missing.yaml', 'plant:'),
     ('plant: family.yaml', 'names the family file itself'),

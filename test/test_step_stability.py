@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from ninode_ros.cli import main
-from plant_sim.chain import ChainDescriptionError, paper_chain
+from plant_sim.chain import ChainDescriptionError, paper_chain, stiffness_matrix
 from plant_sim.family import FamilyError, load_family
 from plant_sim.mjcf_chain import linear_chain_mjcf
 from plant_sim.mjcf_plant import MjcfDescription, MjcfDescriptionError
 from plant_sim.step_stability import (
-    _chain_step_matrix,
     chain_fastest_frequency,
-    chain_step_growth,
+    chain_step_matrix,
+    chain_step_problem,
     mjcf_step_growth,
 )
 
@@ -47,26 +47,27 @@ def test_the_chain_step_matrix_is_mujocos_step():
         mujoco.mj_forward(model, data)
         fd = np.zeros((8, 8))
         mujoco.mjd_transitionFD(model, data, 1e-6, True, fd, None, None, None)
-        mine = _chain_step_matrix(masses, k, np.zeros(4), 0.002)
+        mine = chain_step_matrix(masses, stiffness_matrix(k), np.zeros(4), 0.002)
         assert np.allclose(mine, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
         assert mjcf_step_growth(model) == pytest.approx(np.abs(np.linalg.eigvals(mine)).max(), rel=1e-6)
-    assert chain_fastest_frequency(masses, k) ** 2 == pytest.approx(
+    assert chain_fastest_frequency(masses, stiffness_matrix(k)) ** 2 == pytest.approx(
         np.linalg.eigvals(np.diag(1 / masses) @ (np.diag(k + np.append(k[1:], 0)) - np.diag(k[1:], 1)
                                                  - np.diag(k[1:], -1))).real.max(), rel=1e-10)
 
 
 def test_damping_never_destabilises_a_chain_below_the_undamped_bound():
-    """chain_step_growth answers 1 below h w_max < 2 without the eigenvalue problem; on 300 random damped chains
-    there, the true radius is indeed at most 1."""
+    """chain_step_problem answers None below h w_max < 2 without the eigenvalue problem; on 300 random damped
+    chains there, the true radius is indeed at most 1."""
     rng = np.random.default_rng(1)
     for _ in range(300):
         n = int(rng.integers(1, 6))
         masses, k = rng.uniform(0.005, 0.05, n), rng.uniform(1.0, 50.0, n)
-        w = chain_fastest_frequency(masses, k)
+        stiffness = stiffness_matrix(k)
+        w = chain_fastest_frequency(masses, stiffness)
         h = rng.uniform(0.05, 0.999) * 2.0 / w
         damping = rng.uniform(0.0, 5.0, n) * (rng.uniform(size=n) < 0.7)
-        assert chain_step_growth(masses, k, damping, h) == 1.0
-        assert np.abs(np.linalg.eigvals(_chain_step_matrix(masses, k, damping, h))).max() <= 1.0 + 1e-12
+        assert chain_step_problem(masses, stiffness, damping, h) is None
+        assert np.abs(np.linalg.eigvals(chain_step_matrix(masses, stiffness, damping, h))).max() <= 1.0 + 1e-12
 
 
 @pytest.mark.parametrize('integrator', ['Euler', 'RK4'])
@@ -80,9 +81,10 @@ def test_an_mjcf_model_too_stiff_for_its_timestep_is_refused(integrator):
 
 
 @pytest.mark.parametrize('plant, scale, message', [
-    ('plant_3mass.yaml', 'k_linear: [1.0, 1000000.0]', 'the member with masses x 1, k_linear x 1e+06'),
-    ('plant_3mass.yaml', 'masses: [0.000001, 1.0]', 'the member with masses x 1e-06'),
-    ('plant_arm_3link.yaml', 'joint_stiffness: [1.0, 1000000.0]', 'a member (joint_stiffness x 1e+06)'),
+    ('plant_3mass.yaml', 'k_linear: [1.0, 1000000.0]', 'the member with k_linear x 1e+06 is not a valid plant'),
+    ('plant_3mass.yaml', 'masses: [0.000001, 1.0]', 'the member with masses x 1e-06 is not a valid plant'),
+    ('plant_arm_3link.yaml', 'joint_stiffness: [1.0, 1000000.0]',
+     'the member with joint_stiffness x 1e+06 is not a valid plant'),
 ])
 def test_a_family_with_a_corner_too_fast_for_the_timestep_is_refused_at_load(tmp_path, capsys, plant, scale,
                                                                              message):

@@ -37,6 +37,7 @@ from ninode_ros.training.robustness import (
     THEOREM_COVERS,
     family_metrics,
     imperfection_sweep,
+    rate_window_steps,
     robustness_markdown,
     robustness_report,
 )
@@ -74,7 +75,7 @@ def steps_problem(duration: float, timestep: float, samples: int, rate_windows: 
     if not MIN_STEPS <= n_steps <= MAX_HORIZON:
         return (f'--duration {duration:g}: {n_steps} steps of the plant\'s {timestep:g} s timestep; expected '
                 f'{MIN_STEPS} to {MAX_HORIZON}')
-    window = max(1, round(RATE_WINDOW_S / timestep))
+    window = rate_window_steps(timestep)
     if rate_windows and n_steps < 2 * window:
         return (f'--duration {duration:g}: the convergence rate is fitted over {RATE_WINDOW_S:g} s windows and needs '
                 f'at least two ({2 * window * timestep:g} s, {2 * window} steps of the plant\'s {timestep:g} s)')

@@ -42,6 +42,12 @@ BATCH_MEMBERS = 100
 RATE_WINDOW_S = 1.0
 
 
+def rate_window_steps(timestep: float) -> int:
+    """The steps of one RATE_WINDOW_S window of the convergence-rate fit (at least 1); the fit needs two windows,
+    so family_metrics refuses fewer than 2 * rate_window_steps(timestep) steps."""
+    return max(1, round(RATE_WINDOW_S / timestep))
+
+
 @partial(jax.jit, static_argnames=('n_steps', 'window'))
 def _batch_metrics(params, plants, q0, v0, n_steps: int, window: int):
     def one(plant):
@@ -72,7 +78,7 @@ def family_metrics(params, members, q0, v0, n_steps: int) -> dict:
     if not members:
         raise ValueError('family_metrics: no members')
     q0, v0 = jnp.asarray(q0, float), jnp.asarray(v0, float)
-    window = max(1, round(RATE_WINDOW_S / members[0].timestep))
+    window = rate_window_steps(members[0].timestep)
     if n_steps < 2 * window:
         raise ValueError(f'family_metrics: {n_steps} steps; the convergence rate needs at least two '
                          f'{RATE_WINDOW_S:g} s windows ({2 * window} steps)')

@@ -198,7 +198,7 @@ def output_file_problem(path, inputs=()) -> str | None:
     None when it can be written (an existing regular file that is not an input is replaced)."""
     path = os.fspath(path)
     for source in inputs:
-        if source is not None and _same_existing_file(path, source):
+        if source is not None and same_file(path, source):
             return f'{path}: is {os.fspath(source)}, an input of this command (writing it would replace that file)'
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
@@ -217,8 +217,13 @@ def output_file_problem(path, inputs=()) -> str | None:
     return None
 
 
-def _same_existing_file(a, b) -> bool:
+def same_file(a, b) -> bool:
+    """True when the paths a and b name one file: the same path once links are followed (whether or not it exists
+    yet, so two outputs that would be one file are caught before either is written), or, both existing, the same
+    file (a hard link)."""
     try:
+        if os.path.realpath(a) == os.path.realpath(b):
+            return True
         return os.path.samefile(a, b)
     except (OSError, ValueError):
         return False

@@ -275,10 +275,12 @@ def test_hostile_command_line_values_and_output_paths(tmp_path):
 def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path):
     """`init --out` or `train --out` naming the plant file, the MJCF model it names, a family's nominal plant, a
     link to one of them, or the recording trained from: before, `ninode init --plant p.yaml --out p.yaml` replaced
-    the plant file with a controller. Now exit 2 with one line naming both, and every input byte for byte kept."""
+    the plant file with a controller. Now exit 2 with one line naming both, and every input byte for byte kept; so
+    is `--identified-plant` naming `--out` through a link (two results would be written to one file)."""
     for name in ('plant_3mass.yaml', 'plant_arm_3link.yaml', 'arm_3link.xml', 'family_3mass.yaml'):
         (tmp_path / name).write_bytes((REPO / 'params' / name).read_bytes())
     (tmp_path / 'link.yaml').symlink_to('plant_3mass.yaml')
+    (tmp_path / 'out_link.yaml').symlink_to('c.yaml')          # dangling: --out c.yaml does not exist yet
     recording = tmp_path / 'session.mcap'
     recording.write_bytes(b'recorded')
     inputs = {p.name: p.read_bytes() for p in tmp_path.iterdir() if not p.is_symlink()}
@@ -295,6 +297,9 @@ def test_an_output_that_is_an_input_is_refused_and_the_input_kept(tmp_path):
                                                    str(tmp_path / 'c.yaml'), '--identified-plant', str(recording)],
         'train --identified-plant is --out': ['train', '--from-mcap', str(recording), '--out',
                                               str(tmp_path / 'c.yaml'), '--identified-plant', str(tmp_path / 'c.yaml')],
+        'train --identified-plant a link to --out': ['train', '--from-mcap', str(recording), '--out',
+                                                     str(tmp_path / 'c.yaml'), '--identified-plant',
+                                                     str(tmp_path / 'out_link.yaml')],
     }
     results = run_cases([{'name': name, 'argv': argv, 'limit_s': CASE_LIMIT_S} for name, argv in argvs.items()],
                         tmp_path)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
@@ -44,7 +43,7 @@ from ninode_ros.training.robustness import (
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import MAX_SAMPLES, load_family, sample_members
 from plant_sim.imperfections import HiddenMode, ImperfectionError, check_hidden_mode_step
-from plant_sim.parameter_file import output_folder_problem
+from plant_sim.parameter_file import output_folder_problem, same_file
 from plant_sim.plant_file import load_imperfections, load_plant
 
 EXIT_WRITTEN, EXIT_BAD_INPUT = 0, 2
@@ -92,11 +91,7 @@ def controllers_problem(paths) -> str | None:
     seen = {}
     for path in paths:
         for other in seen.values():
-            try:
-                same = os.path.samefile(path, other)
-            except (OSError, ValueError):
-                same = os.path.abspath(path) == os.path.abspath(other)
-            if same:
+            if same_file(path, other):
                 return f'--controller {path}: given twice (as {other})'
         if Path(path).stem in seen:
             return (f'--controller {path} and {seen[Path(path).stem]}: two files named {Path(path).stem}; the '

@@ -30,7 +30,6 @@ member) already: training keeps the certificate, it cannot create one.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -43,7 +42,13 @@ from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
 from plant_sim.family import load_family, weakest_member
-from plant_sim.parameter_file import ParameterFileError, load_plain_yaml, output_file_problem, read_file_bytes
+from plant_sim.parameter_file import (
+    ParameterFileError,
+    load_plain_yaml,
+    output_file_problem,
+    read_file_bytes,
+    same_file,
+)
 from plant_sim.plant_file import files_read, load_plant
 
 MAX_FAMILY_BATCH = 4096
@@ -105,7 +110,7 @@ def run(args) -> int:
     inputs = [args.config, *(args.from_mcap or ())]
     for source in (args.plant, args.family):
         inputs += files_read(source) if source is not None else ()
-    if args.identified_plant is not None and os.path.abspath(args.identified_plant) == os.path.abspath(args.out):
+    if args.identified_plant is not None and same_file(args.identified_plant, args.out):
         print(f'ninode train: --identified-plant {args.identified_plant}: is also --out (two results, one file)',
               file=sys.stderr)
         return 2

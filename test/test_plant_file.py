@@ -113,6 +113,25 @@ def test_the_chain_as_mjcf_steps_like_the_linear_chain_in_mujoco():
     assert np.abs(v_mjcf - v_chain).max() <= 1e-12 * np.abs(v_chain).max()
 
 
+def test_the_100_mass_chain_file_is_its_mjcf_twin():
+    """params/plant_chain_100mass.yaml (chain.*, the pure-JAX chain path) and params/plant_chain_100mass_linear.yaml
+    (MJCF) are one plant: the same K, timestep and initial state, and 5000 MuJoCo steps under one random bounded
+    force agree to 1e-12 -- so the chain file's experiment is the MJCF example's."""
+    chain = load_plant(PARAMS / 'plant_chain_100mass.yaml')
+    mjcf = load_plant(PARAMS / 'plant_chain_100mass_linear.yaml')
+    assert not isinstance(chain, MjcfDescription) and isinstance(mjcf, MjcfDescription)
+    assert chain.k_cubic == (0.0,) * 100 and chain.damping == (0.0,) * 100
+    assert np.array_equal(plant_stiffness(mjcf), plant_stiffness(chain))
+    assert chain.timestep == mjcf.timestep
+    assert chain.initial_positions == tuple(mjcf.initial_positions)
+    assert chain.initial_velocities == tuple(mjcf.initial_velocities)
+    forces = np.random.default_rng(1).uniform(-20.0, 20.0, (5000, 100))
+    q_mjcf, v_mjcf = MujocoPlant(mjcf).rollout(forces)
+    q_chain, v_chain = MujocoPlant(chain).rollout(forces)
+    assert np.abs(q_mjcf - q_chain).max() <= 1e-12 * np.abs(q_chain).max()
+    assert np.abs(v_mjcf - v_chain).max() <= 1e-12 * np.abs(v_chain).max()
+
+
 def test_the_plant_node_resolves_model_mjcf_against_the_file_that_sets_it(tmp_path, monkeypatch):
     (tmp_path / 'a').mkdir()
     (tmp_path / 'b').mkdir()

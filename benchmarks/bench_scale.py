@@ -45,7 +45,7 @@ from ninode_ros.model.ninode import STIFFNESS_SCALED  # noqa: E402
 from ninode_ros.training import engine  # noqa: E402
 from plant_sim.chain import ChainDescription, save_chain  # noqa: E402
 from plant_sim.dynamics import plant_arrays, plant_eta, plant_stiffness  # noqa: E402
-from plant_sim.mjcf_chain import linear_chain_mjcf  # noqa: E402
+from plant_sim.mjcf_chain import linear_chain_mjcf, repeated_chain  # noqa: E402
 from plant_sim.plant_file import load_plant  # noqa: E402
 
 TICKS = 2000
@@ -54,8 +54,8 @@ TICKS = 2000
 def chain_plant_file(folder: Path, n: int, chain_form: bool = False) -> Path:
     """The n-mass linear chain's plant file: MJCF (model.mjcf), or with chain_form a chain.* file of the same
     masses, springs (k_cubic 0), timestep and q0."""
-    masses = [(0.02, 0.01, 0.03)[i % 3] for i in range(n)]
-    k_linear = [(15.0, 10.0, 20.0)[i % 3] for i in range(n)]
+    chain = repeated_chain(n)
+    masses, k_linear = chain['masses'], chain['k_linear']
     q0 = [round(3.0 * (i + 1) / n, 6) for i in range(n)]
     path = folder / f'plant_chain_{n}.yaml'
     if chain_form:

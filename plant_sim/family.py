@@ -50,6 +50,7 @@ import copy
 import dataclasses
 import hashlib
 import itertools
+import json
 import math
 from pathlib import Path
 
@@ -181,6 +182,14 @@ class PlantFamily:
     @property
     def n(self) -> int:
         return self.nominal.n
+
+    def content_hash(self) -> str:
+        """sha256 of what the family is, from the loaded values: the nominal plant's content hash, each scaled field's
+        factor range and the seed. Two files that describe the same family match (comments, key order and the nominal
+        file's name do not count), and the hash is of what was loaded, never of a second read of the file."""
+        identity = {'nominal': self.nominal.content_hash(), 'seed': self.seed,
+                    'scale': {name: [float(low), float(high)] for name, (low, high) in sorted(self.scale.items())}}
+        return hashlib.sha256(b'family\0' + json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
     @property
     def is_mjcf(self) -> bool:

@@ -11,11 +11,12 @@ from __future__ import annotations
 CHAIN_3MASS = {'masses': (0.02, 0.01, 0.03), 'k_linear': (15.0, 10.0, 20.0)}
 
 
-def chain_100mass() -> dict:
-    """The 100-mass example: the 3-mass chain's masses and k_linear repeated (33 times and one more mass/spring)."""
-    masses = tuple(CHAIN_3MASS['masses'][i % 3] for i in range(100))
-    k_linear = tuple(CHAIN_3MASS['k_linear'][i % 3] for i in range(100))
-    return {'masses': masses, 'k_linear': k_linear}
+def repeated_chain(n: int) -> dict:
+    """The n-mass chain of the scale examples: the 3-mass chain's masses and k_linear repeated (mass i weighs
+    CHAIN_3MASS['masses'][i % 3], spring i is k_linear[i % 3]); repeated_chain(100) is the 100-mass example's."""
+    if n < 1:
+        raise ValueError(f'repeated_chain: n = {n}; needs n >= 1')
+    return {name: tuple(values[i % 3] for i in range(n)) for name, values in CHAIN_3MASS.items()}
 
 
 def linear_chain_mjcf(masses, k_linear, timestep: float = 0.002, name: str = 'linear_chain') -> str:

@@ -22,7 +22,7 @@ from plant_sim.mjcf_bounds import (
     gravity_hessian_bound_matrix,
     spring_stiffness,
 )
-from plant_sim.mjcf_chain import CHAIN_3MASS, chain_100mass
+from plant_sim.mjcf_chain import CHAIN_3MASS, repeated_chain
 from plant_sim.mjcf_class import load_model
 
 from support import REPO
@@ -109,7 +109,7 @@ def test_chain_stiffness_is_the_chain_stiffness_matrix_exactly():
     three = load_model(PARAMS / 'chain_3mass_linear.xml')
     assert np.array_equal(spring_stiffness(three), stiffness_matrix(CHAIN_3MASS['k_linear']))
     hundred = load_model(PARAMS / 'chain_100mass_linear.xml')
-    assert np.array_equal(spring_stiffness(hundred), stiffness_matrix(chain_100mass()['k_linear']))
+    assert np.array_equal(spring_stiffness(hundred), stiffness_matrix(repeated_chain(100)['k_linear']))
     assert gravity_hessian_bound(three) == 0 and gravity_hessian_bound(hundred) == 0
 
 

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from plant_sim.mjcf_chain import CHAIN_3MASS, chain_100mass, linear_chain_mjcf
+from plant_sim.mjcf_chain import CHAIN_3MASS, linear_chain_mjcf, repeated_chain
 from plant_sim.mjcf_class import (
     MAX_MJCF_BYTES,
     MjcfClassError,
@@ -302,7 +302,7 @@ def test_examples_are_in_the_class(name):
 def test_committed_chains_are_the_generator_output():
     three = linear_chain_mjcf(CHAIN_3MASS['masses'], CHAIN_3MASS['k_linear'], 0.002, 'chain_3mass_linear')
     assert (PARAMS / 'chain_3mass_linear.xml').read_text() == three
-    hundred = chain_100mass()
+    hundred = repeated_chain(100)
     assert (PARAMS / 'chain_100mass_linear.xml').read_text() == linear_chain_mjcf(
         hundred['masses'], hundred['k_linear'], 0.002, 'chain_100mass_linear')
 

@@ -49,6 +49,22 @@ def test_the_family_constants_are_never_above_a_members(tmp_path):
     assert masses.min() < 0.6 * 0.01 and masses.max() > 1.8 * 0.03    # the masses vary over their whole range
 
 
+def test_the_family_hash_is_of_what_it_describes(tmp_path):
+    """Two files that describe one family (other comments, key order, file name) hash alike; another seed, range or
+    nominal plant hashes differently."""
+    body = f'{nominal_plant_line()}\nseed: 3\nscale:\n  masses: [0.5, 2.0]\n  k_linear: [1.0, 2.0]'
+    same = f'# the same family\nseed: 3\nscale:\n  k_linear: [1.0, 2.0]\n  masses: [0.5, 2.0]\n{nominal_plant_line()}'
+    first = load_family(family_file(tmp_path, body)).content_hash()
+    assert load_family(family_file(tmp_path, same, 'other.yaml')).content_hash() == first
+    stiffer = tmp_path / 'stiffer.yaml'
+    stiffer.write_text((REPO / 'params' / 'plant_3mass.yaml').read_text().replace('[15.0, 10.0, 20.0]',
+                                                                                 '[15.0, 10.0, 21.0]'))
+    others = [body.replace('seed: 3', 'seed: 4'), body.replace('[1.0, 2.0]', '[1.0, 2.5]'),
+              body.replace(str(REPO / 'params' / 'plant_3mass.yaml'), str(stiffer))]
+    hashes = {load_family(family_file(tmp_path, other, f'o{i}.yaml')).content_hash() for i, other in enumerate(others)}
+    assert len(hashes) == 3 and first not in hashes
+
+
 def test_members_are_reproducible_from_the_seed(tmp_path):
     path = family_file(tmp_path, f'{nominal_plant_line()}\nseed: 3\nscale:\n  masses: [0.5, 2.0]')
     family = load_family(path)

@@ -99,18 +99,22 @@ def test_a_plant_report_carries_the_mjcf_plant_whole_and_is_checked():
         mjcf_from_dict({**plant.to_dict(), 'extra': 1})
 
 
+def assert_same_mujoco_steps(mjcf, chain, forces):
+    """MuJoCo C steps the MJCF plant and the chain alike under `forces` (steps x n): positions and velocities agree
+    to 1e-12 of their largest value over the whole rollout."""
+    q_mjcf, v_mjcf = MujocoPlant(mjcf).rollout(forces)
+    q_chain, v_chain = MujocoPlant(chain).rollout(forces)
+    assert np.abs(q_mjcf - q_chain).max() <= 1e-12 * np.abs(q_chain).max()
+    assert np.abs(v_mjcf - v_chain).max() <= 1e-12 * np.abs(v_chain).max()
+
+
 def test_the_chain_as_mjcf_steps_like_the_linear_chain_in_mujoco():
     """params/chain_3mass_linear.xml (tendon springs in MuJoCo) against the chain path (springs applied by
     plant_sim.dynamics.spring_force) with k_cubic = 0: 5000 steps under one random bounded force, <= 1e-12."""
     mjcf = load_plant(PARAMS / 'plant_chain_3mass_linear.yaml')
     chain = dataclasses.replace(load_chain(PLANT), k_cubic=(0.0, 0.0, 0.0), initial_positions=(1.0, 2.0, 3.0))
     assert np.array_equal(plant_stiffness(mjcf), stiffness_matrix(chain.k_linear))
-    forces = np.random.default_rng(0).uniform(-20.0, 20.0, (5000, 3))
-    q_mjcf, v_mjcf = MujocoPlant(mjcf).rollout(forces)
-    q_chain, v_chain = MujocoPlant(chain).rollout(forces)
-    scale = np.abs(q_chain).max()
-    assert np.abs(q_mjcf - q_chain).max() <= 1e-12 * scale
-    assert np.abs(v_mjcf - v_chain).max() <= 1e-12 * np.abs(v_chain).max()
+    assert_same_mujoco_steps(mjcf, chain, np.random.default_rng(0).uniform(-20.0, 20.0, (5000, 3)))
 
 
 def test_the_100_mass_chain_file_is_its_mjcf_twin():
@@ -125,11 +129,7 @@ def test_the_100_mass_chain_file_is_its_mjcf_twin():
     assert chain.timestep == mjcf.timestep
     assert chain.initial_positions == tuple(mjcf.initial_positions)
     assert chain.initial_velocities == tuple(mjcf.initial_velocities)
-    forces = np.random.default_rng(1).uniform(-20.0, 20.0, (5000, 100))
-    q_mjcf, v_mjcf = MujocoPlant(mjcf).rollout(forces)
-    q_chain, v_chain = MujocoPlant(chain).rollout(forces)
-    assert np.abs(q_mjcf - q_chain).max() <= 1e-12 * np.abs(q_chain).max()
-    assert np.abs(v_mjcf - v_chain).max() <= 1e-12 * np.abs(v_chain).max()
+    assert_same_mujoco_steps(mjcf, chain, np.random.default_rng(1).uniform(-20.0, 20.0, (5000, 100)))
 
 
 def test_the_plant_node_resolves_model_mjcf_against_the_file_that_sets_it(tmp_path, monkeypatch):

@@ -224,13 +224,10 @@ def _file(where: str, key: str, value, base: Path) -> str:
 
 
 def _plant_hash(where: str, key: str, path: str, family: bool = False) -> str:
-    """The plant's content hash (a family: its file's bytes and its nominal plant's); loads the file, so a file that
-    does not load is refused here, before any trial starts."""
+    """The content hash of the plant (PlantDescription.content_hash) or family (PlantFamily.content_hash) the file
+    holds; loads the file, so a file that does not load is refused here, before any trial starts."""
     try:
-        if family:
-            loaded = load_family(path)
-            return hashlib.sha256(Path(path).read_bytes() + loaded.nominal.content_hash().encode()).hexdigest()
-        return load_plant(path).content_hash()
+        return (load_family(path) if family else load_plant(path)).content_hash()
     except (PlantDescriptionError, OSError) as e:
         raise SweepSpecError(f'{where}: {key}: {clip(str(e), 300, one_line=True)}') from None
 

@@ -56,6 +56,20 @@ def test_round_trip_is_exact(kind, tmp_path):
     assert again.read_text() == path.read_text()
 
 
+def test_substeps_travel_in_the_file_and_committed_files_keep_their_hash(tmp_path):
+    """A NINODE with substeps = 3 comes back with 3 (and another hash than at 1); a committed file, written before
+    the field existed, has no substeps key, loads with 1 and still matches the content hash it stores."""
+    params = random_controller('ninode', 2, substeps=3)
+    save_controller(tmp_path / 'c.yaml', params, plant=CHAIN)
+    loaded, metadata = load_controller(tmp_path / 'c.yaml', plant=CHAIN)
+    assert loaded.config.substeps == 3 and metadata['content_hash'] == content_hash(params)
+    assert content_hash(params) != content_hash(random_controller('ninode', 2))
+    committed = REPO / 'params' / 'ninode_scaled_3mass_r1.yaml'
+    assert 'substeps' not in committed.read_text()
+    loaded, metadata = load_controller(committed)
+    assert loaded.config.substeps == 1 and metadata['content_hash'] == content_hash(loaded)
+
+
 def test_values_are_ros_parameter_types(tmp_path):
     """Doubles with a decimal point, integer shapes, quoted hashes, no nulls, no empty or over-long arrays."""
     path = tmp_path / 'c.yaml'

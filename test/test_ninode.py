@@ -4,6 +4,8 @@ bounds, positive definite W, exact discrete dissipation, Hurwitz linearisation, 
 
 The guarantees hold for EVERY weight value, so the checks run on randomised weights. Jitted functions take the
 controller as an argument, so each configuration compiles once for the whole module."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -178,6 +180,29 @@ def test_integrators_converge_at_their_order():
             errors.append(float(jnp.linalg.norm(x2_next - fine_flow(params, x2, q, h))))
         assert errors[0] / errors[1] == pytest.approx(expected_ratio, rel=0.3)
         np.testing.assert_array_equal(np.asarray(force), np.asarray(OUTPUT(params, x2_next)))
+
+
+def test_substeps_are_rk4_steps_of_a_fraction_of_the_period():
+    """substeps = k: k RK4 steps of h / k with q held, bit for bit; the force is the output after the last. It is
+    the closed loop's own substep diagnostic (closed_loop.controller_policy) made part of the controller, and the
+    config leaves it out of files and hashes at its default, so every existing controller steps as before."""
+    x2, q = random_points(52, 1, 6)[0], random_points(53, 1, 3)[0]
+    base = random_ninode(22)
+    four = controllers.ControllerParams('ninode', dataclasses.replace(base.config, substeps=4), base.weights)
+    prepared = PREPARE(base)
+    by_hand = x2
+    for _ in range(4):
+        by_hand = rk4_step(lambda x: ninode.vector_field(prepared.config, prepared.explicit, x, q), by_hand, 0.0005)
+    x2_next, force = STEP(four, x2, q, None, 0.002)
+    np.testing.assert_array_equal(np.asarray(x2_next), np.asarray(by_hand))
+    np.testing.assert_array_equal(np.asarray(force), np.asarray(OUTPUT(base, by_hand)))
+    assert 'substeps' not in controllers.config_dict(base.config)
+    assert controllers.config_dict(four.config)['substeps'] == 4
+    for bad, message in ((0, 'substeps = 0 must be in 1..64'), (65, 'substeps = 65 must be in 1..64')):
+        with pytest.raises(ValueError, match=message):
+            controllers.init_controller('ninode', {'n': 3, 'substeps': bad}, 0, ETA)
+    with pytest.raises(ValueError, match='substeps = 2 needs integrator rk4'):
+        controllers.init_controller('ninode', {'n': 3, 'substeps': 2, **DG}, 0, ETA)
 
 
 @pytest.mark.parametrize('r', [1.0, 4.0])

@@ -128,6 +128,35 @@ def test_ninode_train_in_which_no_iterate_is_finite_writes_nothing_and_says_why(
     assert 'q0 = [9.6, -6.4, 4.8]' in err and not out.exists()
 
 
+def test_fine_tuning_may_change_the_ninodes_substeps_and_nothing_else_of_the_config(tmp_path, capsys):
+    """--init with `controller: {substeps: 4}` keeps the weights' architecture and trains the controller that steps
+    in four RK4 substeps (it is certified and its file says so); any other controller field, a substeps that is not
+    an integer in range, or a kind without substeps is one line, exit 2, nothing written."""
+    start = PARAMS / 'ninode_scaled_3mass_r1.yaml'
+    base = ['train', '--plant', str(PARAMS / 'plant_3mass.yaml'), '--steps', '1', '--horizon', '50', '--quiet']
+    (tmp_path / 'four.yaml').write_text('controller:\n  substeps: 4\n')
+    out = tmp_path / 'four_steps.yaml'
+    assert cli.main(base + ['--kind', 'ninode', '--init', str(start), '--config', str(tmp_path / 'four.yaml'),
+                            '--out', str(out)]) == 0
+    capsys.readouterr()
+    tuned, metadata = controller_file.load_controller(out)
+    initial, _ = controller_file.load_controller(start)
+    assert tuned.config.substeps == 4 and metadata['certificate'].holds
+    assert tuned.config == controllers.with_config_values(initial, {'substeps': 4}).config
+    assert jax.tree.map(np.shape, tuned.weights) == jax.tree.map(np.shape, initial.weights)
+    cases = [('m: 8', 'ninode', start, '--init keeps'), ('substeps: 2.0', 'ninode', start, 'expected an integer'),
+             ('substeps: 99', 'ninode', start, 'substeps = 99 must be in 1..64'),
+             ('substeps: 2', 'linear_ni', PARAMS / 'linear_ni_3mass_r1.yaml', "unknown field(s) ['substeps']")]
+    for i, (line, kind, init, message) in enumerate(cases):
+        config = tmp_path / f'bad{i}.yaml'
+        config.write_text(f'controller:\n  {line}\n')
+        assert cli.main(base + ['--kind', kind, '--init', str(init), '--config', str(config),
+                                '--out', str(tmp_path / 'bad.yaml')]) == 2, line
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (line, err)
+    assert not (tmp_path / 'bad.yaml').exists()
+
+
 def test_train_r_scales_the_plant_files_initial_state_as_the_experiment_does(tmp_path, capsys):
     """--r R starts at R times the plant file's initial_positions and initial_velocities (the experiment's r), not
     at R (1, 2, ..., n), the paper chain's direction: on the 10-link beam (initial_positions 0.15 rad each) that

@@ -25,7 +25,9 @@ of the --config file's training section, default 10) and at the end.
 
 --init C.yaml starts from that controller's weights instead of a seeded initialisation (fine-tuning, e.g. a nominal
 design for a family); its kind must be --kind and it must be certified against the plant (or the family's weakest
-member) already: training keeps the certificate, it cannot create one.
+member) already: training keeps the certificate, it cannot create one. Its architecture and variant are kept; the one
+`controller:` field --config may change with it is the NINODE's `substeps` (how the step is integrated, docs/model.md
+§7.2): fine-tuning a controller whose 2 ms RK4 step diverged, with a few substeps.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ import numpy as np
 from ninode_ros.cli.variant import add_variant_arguments, variant_config
 from ninode_ros.files import controller_file
 from ninode_ros.model.certificate import describe
+from ninode_ros.model.controllers import with_config_values
 from ninode_ros.model.jax_config import configure_jax
 from ninode_ros.training import engine, job, offline
 from plant_sim.chain import PlantDescriptionError
@@ -153,14 +156,19 @@ def run(args) -> int:
         return 2
     initial_params = None
     if args.init is not None:
-        if controller_overrides or args.stiffness_scaled or args.paper_variant:
-            print('ninode train: --init keeps the file\'s architecture and variant: no `controller:` in --config, '
-                  'no --stiffness-scaled / --paper-variant', file=sys.stderr)
+        if set(controller_overrides) - {'substeps'} or args.stiffness_scaled or args.paper_variant:
+            print('ninode train: --init keeps the file\'s architecture and variant: no `controller:` in --config '
+                  'but substeps, no --stiffness-scaled / --paper-variant', file=sys.stderr)
             return 2
         try:
             initial_params, _ = controller_file.load_controller(args.init)
         except (controller_file.ControllerFileError, OSError) as e:
             print(f'ninode train: --init {args.init}: {str(e).splitlines()[0][:300]}', file=sys.stderr)
+            return 2
+        try:          # substeps is how the step is integrated, not the architecture: fine-tuning may change it
+            initial_params = with_config_values(initial_params, controller_overrides)
+        except ValueError as e:
+            print(f'ninode train: --config: {e}', file=sys.stderr)
             return 2
     try:
         if initial_params is None:
@@ -205,7 +213,11 @@ def run(args) -> int:
         print(f'q0 = {np.round(q0, 6).tolist()}: J = {j:.6g}, |q(T)|/|q0| = {ratio:.3g}')
     cert = result.certificate
     print(describe(cert) if cert is not None else f'{args.kind}: no stability certificate (not an NI controller)')
-    print(f'wrote {args.out} ({result.seconds:.1f} s of training, best step {result.history["best_step"]})')
+    undone = result.history['rollbacks']
+    print(f'wrote {args.out} ({result.seconds:.1f} s of training, best step {result.history["best_step"]}'
+          + (f'; {undone} of {len(result.history["finite"])} steps undone: the loop or its gradient overflowed, '
+             'docs/model.md §7.2' if undone else '')
+          + ')')
     return 0
 
 

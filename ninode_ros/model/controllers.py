@@ -183,6 +183,17 @@ def make_config(kind: str, values: dict, eta=None, strict: bool = False, stiffne
     return config
 
 
+def with_config_values(params: ControllerParams, values: dict) -> ControllerParams:
+    """The same weights under the config with `values` replaced, checked as a file's config is (make_config,
+    strict); ValueError naming the field otherwise. For fields that leave the weights' shapes alone (substeps)."""
+    if not values:
+        return params
+    config = make_config(params.kind, {**config_dict(params.config), **values}, strict=True)
+    if weight_count(params.kind, config) != weight_count(params.kind, params.config):
+        raise ValueError(f'{params.kind} config: {sorted(values)} would change the weights\' shapes')
+    return ControllerParams(params.kind, config, params.weights)
+
+
 def weight_count(kind: str, config) -> int:
     """The number of weights a controller of this kind and config has, from the shapes init would give (traced
     abstractly: nothing is allocated, so an absurd config costs nothing to count)."""

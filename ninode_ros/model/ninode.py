@@ -63,6 +63,7 @@ def check_integrator(integrator: str, kind: str, allowed=INTEGRATORS) -> None:
 
 
 MAX_DG_ITERATIONS = 200      # fixed-point sweeps per step of the discrete-gradient integrator (the default is 12)
+MAX_SUBSTEPS = 64            # RK4 substeps per controller step (NinodeConfig.substeps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +77,10 @@ class NinodeConfig:
     integrator: 'rk4' or 'discrete_gradient'; dg_iterations: fixed-point sweeps of the discrete-gradient step.
     jr_rank: 0 for the paper's J/R MLP (m^2 outputs); r in 1..m for factors of rank r (3 m r outputs, for large m:
     see structure_matrices).
+    substeps: RK4 steps per controller step (each h / substeps, q held; 'rk4' only). The certificate is about the
+    continuous-time controller; one RK4 step of h = 2 ms can be unstable on the controller's fast states in a large
+    transient (a 100-mass chain's NINODE diverged so), and a few substeps follow the continuous dynamics. Training,
+    the node and replay all step through `step`, so they agree; the node's tick costs about substeps times more.
     design_stiffness: K_c row-major (n * n values) for the stiffness-scaled variant (docs/model.md §5), empty for the
     paper's version; with it, eta_design is the design value of eta_S = lambda_min(K_c^-1/2 K K_c^-1/2) (1 when K_c is
     the plant's K).
@@ -100,6 +105,7 @@ class NinodeConfig:
     dg_iterations: int = 12
     design_stiffness: tuple[float, ...] = ()
     jr_rank: int = dataclasses.field(default=0, metadata={'omitted_at_default': True})
+    substeps: int = dataclasses.field(default=1, metadata={'omitted_at_default': True})
 
     def __post_init__(self):
         if self.n < 1:
@@ -122,6 +128,11 @@ class NinodeConfig:
             raise ValueError(f'ninode config: z_dim = {self.z_dim} must be >= 0')
         if not 0 <= self.jr_rank <= self.m:
             raise ValueError(f'ninode config: jr_rank = {self.jr_rank} must be 0 (full) or in 1..m = {self.m}')
+        if not 1 <= self.substeps <= MAX_SUBSTEPS:
+            raise ValueError(f'ninode config: substeps = {self.substeps} must be in 1..{MAX_SUBSTEPS}')
+        if self.substeps > 1 and self.integrator != 'rk4':
+            raise ValueError(f'ninode config: substeps = {self.substeps} needs integrator rk4 (the discrete-gradient '
+                             'step is dissipative at any h)')
         if not 1 <= self.dg_iterations <= MAX_DG_ITERATIONS:
             raise ValueError(f'ninode config: dg_iterations = {self.dg_iterations} must be in 1..{MAX_DG_ITERATIONS}')
         check_integrator(self.integrator, 'ninode')
@@ -288,10 +299,17 @@ def vector_field(config: NinodeConfig, explicit: dict, x2, q, z=None):
 def step(config: NinodeConfig, explicit: dict, x2, q, z, h):
     """Advance x2 over h with q (and z) held, by the configured integrator; returns (x2_next, C2(x2_next)).
 
+    'rk4': config.substeps classic RK4 steps of h / substeps (one when substeps = 1).
     'discrete_gradient': J2, R2 at the midpoint; Phi(x2_next, q) - Phi(x2, q) = -h g^T R2 g <= 0 to solver tolerance.
     """
     if config.integrator == 'rk4':
-        x2_next = rk4_step(lambda x: vector_field(config, explicit, x, q, z), x2, h)
+        def field(x):
+            return vector_field(config, explicit, x, q, z)
+
+        if config.substeps == 1:
+            x2_next = rk4_step(field, x2, h)
+        else:
+            x2_next = jax.lax.fori_loop(0, config.substeps, lambda _, x: rk4_step(field, x, h / config.substeps), x2)
     else:
         def structure(x):
             j2, r2 = structure_matrices(config, explicit, x, z)

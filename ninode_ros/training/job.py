@@ -152,7 +152,7 @@ def controller_metadata(job: TrainingJob, result: JobResult, trained_by: str, fa
     metadata = {'trained_by': trained_by, 'seed': int(job.seed), 'steps': config.steps,
                 'learning_rate': config.learning_rate, 'horizon': config.horizon, 'reading': config.reading,
                 'normaliser': config.normaliser, 'train_seconds': round(result.seconds, 3),
-                'best_step': int(result.history['best_step']),
+                'best_step': int(result.history['best_step']), 'steps_undone': int(result.history['rollbacks']),
                 'initial_positions': [float(x) for x in np.ravel(job.q0s)],
                 'initial_velocities': [float(x) for x in np.ravel(job.v0s)],
                 **evaluation_metadata(result.J, result.q_final_ratio)}

@@ -141,7 +141,7 @@ def test_fine_tuning_may_change_the_ninodes_substeps_and_nothing_else_of_the_con
     capsys.readouterr()
     tuned, metadata = controller_file.load_controller(out)
     initial, _ = controller_file.load_controller(start)
-    assert tuned.config.substeps == 4 and metadata['certificate'].holds
+    assert tuned.config.substeps == 4 and metadata['certificate'].holds and metadata['extra']['steps_undone'] == 0
     assert tuned.config == controllers.with_config_values(initial, {'substeps': 4}).config
     assert jax.tree.map(np.shape, tuned.weights) == jax.tree.map(np.shape, initial.weights)
     cases = [('m: 8', 'ninode', start, '--init keeps'), ('substeps: 2.0', 'ninode', start, 'expected an integer'),
